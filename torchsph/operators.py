@@ -1,0 +1,232 @@
+"""SPH operators on a pair list: gather -> per-pair expression -> one scatter.
+
+Notation (NUMERICS.md §1): x_ij = x_i - x_j, r_ij = |x_ij|, gradW_ij = W'(r_ij) x_ij / r_ij
+(gradient with respect to x_i), V_j = m_j / rho_j. Every operator takes the per-step
+:class:`Pairs` geometry so that W and gradW are computed once per step and reused by every
+operator and Krylov iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .kernels import Kernel
+from .neighbours import NeighbourList, NeighbourSearch
+
+
+def scatter_sum(src: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
+    """out[k] = sum of src[p] over pairs p with index[p] = k; out has n rows.
+
+    The single reduction used by all operators (segment_sum in JAX-SPH, PyG ``scatter``).
+    """
+    out = torch.zeros((n, *src.shape[1:]), device=src.device, dtype=src.dtype)
+    return out.index_add_(0, index, src)
+
+
+@dataclass
+class Pairs:
+    """Per-step pair geometry.
+
+    Attributes:
+        i, j: (P,) pair indices (sorted by i). n: number of particles.
+        x_ij: (P, d) separation x_i - x_j (minimum image) [m]. r_ij: (P,) distance [m].
+        w_ij: (P,) W(r_ij). dw_ij: (P,) W'(r_ij). gradW_ij: (P, d) gradient wrt x_i.
+        w0: kernel self value W(0). h: smoothing length [m].
+    """
+
+    i: torch.Tensor
+    j: torch.Tensor
+    n: int
+    x_ij: torch.Tensor
+    r_ij: torch.Tensor
+    w_ij: torch.Tensor
+    dw_ij: torch.Tensor
+    gradW_ij: torch.Tensor
+    w0: float
+    h: float
+
+    @property
+    def dim(self) -> int:
+        return int(self.x_ij.shape[1])
+
+    def sum_i(self, per_pair: torch.Tensor) -> torch.Tensor:
+        """Scatter a per-pair quantity onto particle i: (P, ...) -> (n, ...)."""
+        return scatter_sum(per_pair, self.i, self.n)
+
+
+def pair_geometry(
+    x: torch.Tensor, nl: NeighbourList, kernel: Kernel, search: NeighbourSearch | None = None
+) -> Pairs:
+    """Pair geometry for the current positions x (N, d) on the list ``nl``.
+
+    Pairs of the Verlet list beyond the support get W = gradW = 0.
+    """
+    i, j = nl.i, nl.j
+    x_ij = x[i] - x[j]
+    if search is not None:
+        x_ij = search.minimum_image(x_ij)
+    r_ij = torch.linalg.vector_norm(x_ij, dim=-1)
+    w_ij = kernel.w(r_ij)
+    dw_ij = kernel.dw(r_ij)
+    gradW_ij = (dw_ij / r_ij.clamp(min=1e-12 * kernel.h))[:, None] * x_ij
+    return Pairs(
+        i=i,
+        j=j,
+        n=nl.n,
+        x_ij=x_ij,
+        r_ij=r_ij,
+        w_ij=w_ij,
+        dw_ij=dw_ij,
+        gradW_ij=gradW_ij,
+        w0=kernel.w0(),
+        h=kernel.h,
+    )
+
+
+# ---------------------------------------------------------------------- density
+def density_summation(m: torch.Tensor, pairs: Pairs) -> torch.Tensor:
+    """rho_i = m_i W(0) + sum_j m_j W_ij  [kg/m^3], (N,)."""
+    return m * pairs.w0 + pairs.sum_i(m[pairs.j] * pairs.w_ij)
+
+
+def shepard(V: torch.Tensor, pairs: Pairs) -> torch.Tensor:
+    """Kernel sum (Shepard factor) S_i = V_i W(0) + sum_j V_j W_ij (1 inside the fluid)."""
+    return V * pairs.w0 + pairs.sum_i(V[pairs.j] * pairs.w_ij)
+
+
+def continuity(rho: torch.Tensor, v: torch.Tensor, V: torch.Tensor, pairs: Pairs) -> torch.Tensor:
+    """drho_i/dt = -rho_i <div v>_i = rho_i sum_j V_j (v_i - v_j) . gradW_ij  [kg/m^3/s]."""
+    v_ij = v[pairs.i] - v[pairs.j]
+    return rho * pairs.sum_i(V[pairs.j] * (v_ij * pairs.gradW_ij).sum(-1))
+
+
+# ---------------------------------------------------------------------- gradient / divergence
+def gradient(f: torch.Tensor, V: torch.Tensor, pairs: Pairs, L: torch.Tensor | None = None):
+    """Difference-form gradient <grad f>_i = L_i sum_j V_j (f_j - f_i) gradW_ij.
+
+    Args:
+        f: (N,) scalar or (N, k) field. V: (N,) volumes. L: optional (N, d, d) correction
+            matrices (``correction_matrix``); exact for linear f when given.
+    Returns: (N, d) or (N, k, d).
+    """
+    df = f[pairs.j] - f[pairs.i]
+    w = V[pairs.j]
+    if f.dim() == 1:
+        g = pairs.sum_i((w * df)[:, None] * pairs.gradW_ij)
+        return g if L is None else torch.einsum("nab,nb->na", L, g)
+    g = pairs.sum_i((w[:, None] * df)[:, :, None] * pairs.gradW_ij[:, None, :])
+    return g if L is None else torch.einsum("nab,nkb->nka", L, g)
+
+
+def gradient_symmetric(f: torch.Tensor, rho: torch.Tensor, m: torch.Tensor, pairs: Pairs):
+    """Momentum-conserving form (grad f / rho)_i = sum_j m_j (f_i/rho_i^2 + f_j/rho_j^2) gradW_ij.
+
+    Returns (N, d), units of f / (rho m). Used for the pressure force -grad p / rho.
+    """
+    a = f / (rho * rho)
+    return pairs.sum_i((m[pairs.j] * (a[pairs.i] + a[pairs.j]))[:, None] * pairs.gradW_ij)
+
+
+def gradient_sum(f: torch.Tensor, V: torch.Tensor, pairs: Pairs) -> torch.Tensor:
+    """Sum-form gradient sum_j V_j (f_i + f_j) gradW_ij (N, d); = -D^T in the V inner product."""
+    return pairs.sum_i((V[pairs.j] * (f[pairs.i] + f[pairs.j]))[:, None] * pairs.gradW_ij)
+
+
+def divergence(u: torch.Tensor, V: torch.Tensor, pairs: Pairs, L: torch.Tensor | None = None):
+    """Difference-form divergence <div u>_i = sum_j V_j (u_j - u_i) . (L_i gradW_ij), (N,)."""
+    du = u[pairs.j] - u[pairs.i]
+    g = pairs.gradW_ij if L is None else torch.einsum("pab,pb->pa", L[pairs.i], pairs.gradW_ij)
+    return pairs.sum_i(V[pairs.j] * (du * g).sum(-1))
+
+
+def correction_matrix(
+    V: torch.Tensor, pairs: Pairs, *, mask: torch.Tensor | None = None, rcond: float = 1e-3
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Kernel-gradient correction L_i = [sum_j V_j gradW_ij (x) (x_j - x_i)]^-1 (Bonet-Lok).
+
+    Rows whose moment matrix is ill-conditioned (truncated support near a free surface:
+    smallest singular value below ``rcond`` times the full-support value 1) fall back to the
+    identity. ``mask`` (N,) bool limits which particles j contribute (e.g. fluid only).
+
+    Returns (L (N, d, d), fallback (N,) bool).
+    """
+    d = pairs.dim
+    w = V[pairs.j] if mask is None else V[pairs.j] * mask[pairs.j].to(V.dtype)
+    outer = (-pairs.x_ij)[:, None, :] * pairs.gradW_ij[:, :, None]  # gradW (x) x_ji
+    B = pairs.sum_i(w[:, None, None] * outer)  # (N, d, d)
+    smin = torch.linalg.svdvals(B)[:, -1] if B.shape[0] else B.new_zeros(0)
+    bad = ~(smin > rcond) | ~torch.isfinite(smin)
+    eye = torch.eye(d, device=B.device, dtype=B.dtype).expand_as(B)
+    B = torch.where(bad[:, None, None], eye, B)
+    return torch.linalg.inv(B), bad
+
+
+# ---------------------------------------------------------------------- second derivatives
+def laplacian_morris(f: torch.Tensor, V: torch.Tensor, pairs: Pairs, eta2: float | None = None):
+    """Morris Laplacian <lap f>_i = 2 sum_j V_j (f_i - f_j) (x_ij . gradW_ij) / (r_ij^2 + eta^2).
+
+    f: (N,) or (N, k). eta^2 = 0.01 h^2 by default. Symmetric after row scaling by V_i.
+    """
+    if eta2 is None:
+        eta2 = 0.01 * pairs.h**2
+    c = 2.0 * V[pairs.j] * (pairs.x_ij * pairs.gradW_ij).sum(-1) / (pairs.r_ij**2 + eta2)
+    df = f[pairs.i] - f[pairs.j]
+    return pairs.sum_i(c * df if f.dim() == 1 else c[:, None] * df)
+
+
+def morris_weights(V: torch.Tensor, pairs: Pairs, eta2: float | None = None) -> torch.Tensor:
+    """Per-pair Morris Laplacian weights a_ij = 2 V_j (x_ij . gradW_ij)/(r^2 + eta^2) (<= 0).
+
+    <lap f>_i = sum_j a_ij (f_i - f_j); the operator's diagonal is sum_j a_ij.
+    """
+    if eta2 is None:
+        eta2 = 0.01 * pairs.h**2
+    return 2.0 * V[pairs.j] * (pairs.x_ij * pairs.gradW_ij).sum(-1) / (pairs.r_ij**2 + eta2)
+
+
+def viscous_morris(
+    v: torch.Tensor, m: torch.Tensor, rho: torch.Tensor, mu: float, pairs: Pairs, eta2=None
+) -> torch.Tensor:
+    """Laminar viscous acceleration (Morris, Fox & Zhu 1997), constant dynamic viscosity mu:
+
+        (nu lap v)_i = sum_j m_j 2 mu (x_ij . gradW_ij) / (rho_i rho_j (r_ij^2 + eta^2)) v_ij.
+
+    Returns (N, d) [m/s^2].
+    """
+    if eta2 is None:
+        eta2 = 0.01 * pairs.h**2
+    c = (
+        2.0
+        * mu
+        * m[pairs.j]
+        * (pairs.x_ij * pairs.gradW_ij).sum(-1)
+        / (rho[pairs.i] * rho[pairs.j] * (pairs.r_ij**2 + eta2))
+    )
+    return pairs.sum_i(c[:, None] * (v[pairs.i] - v[pairs.j]))
+
+
+def artificial_viscosity(
+    v: torch.Tensor,
+    m: torch.Tensor,
+    rho: torch.Tensor,
+    pairs: Pairs,
+    *,
+    alpha: float,
+    c0: float,
+    eta2=None,
+) -> torch.Tensor:
+    """Monaghan artificial viscosity acceleration, (N, d) [m/s^2]:
+
+    -sum_j m_j Pi_ij gradW_ij,  Pi_ij = -alpha c0 h mu_ij / rho_bar,
+    mu_ij = v_ij . x_ij / (r_ij^2 + eta^2) for v_ij . x_ij < 0, else 0.
+    """
+    if eta2 is None:
+        eta2 = 0.01 * pairs.h**2
+    v_ij = v[pairs.i] - v[pairs.j]
+    vx = (v_ij * pairs.x_ij).sum(-1)
+    mu_ij = torch.clamp(vx, max=0.0) / (pairs.r_ij**2 + eta2)
+    rho_bar = 0.5 * (rho[pairs.i] + rho[pairs.j])
+    pi_ij = -alpha * c0 * pairs.h * mu_ij / rho_bar
+    return pairs.sum_i((-m[pairs.j] * pi_ij)[:, None] * pairs.gradW_ij)
