@@ -1,0 +1,102 @@
+"""XDMF sidecar so ParaView/VisIt open a run file as a time series of point clouds.
+
+``write_xdmf(run.h5)`` writes ``run.xdmf`` beside it: a temporal collection with one Uniform grid
+per frame (``Polyvertex`` topology, ``XY``/``XYZ`` geometry from ``x``, ``Time`` = frame ``t``)
+and one node-centred Attribute per other frame dataset of N rows: (N,) -> Scalar, (N, dim) ->
+Vector, other (N, k) -> Matrix. 2-D vectors are declared as Vector with Dimensions "N 2" and no
+padded copy is stored: ParaView's XDMF readers load them as 2-component arrays (the legacy reader
+pads z = 0). Data items reference ``<file name>:/frames/<k>/<field>``, the same path in the linked
+and the consolidated form of the file, relative to the .xdmf file's folder.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import xml.etree.ElementTree as ET
+
+import h5py
+import numpy as np
+
+from .writer import _sort_frame_names, atomic_replace
+
+__all__ = ["write_xdmf"]
+
+
+def _number_type(dtype: np.dtype) -> tuple[str, int]:
+    if dtype.kind == "f":
+        return "Float", dtype.itemsize
+    if dtype.kind == "i":
+        return ("Char", 1) if dtype.itemsize == 1 else ("Int", dtype.itemsize)
+    if dtype.kind in "ub":
+        return ("UChar", 1) if dtype.itemsize == 1 else ("UInt", dtype.itemsize)
+    raise ValueError(f"no XDMF number type for {dtype}")
+
+
+def _data_item(parent: ET.Element, ds: h5py.Dataset, ref: str) -> ET.Element:
+    number_type, precision = _number_type(ds.dtype)
+    item = ET.SubElement(
+        parent,
+        "DataItem",
+        Dimensions=" ".join(str(n) for n in ds.shape),
+        NumberType=number_type,
+        Precision=str(precision),
+        Format="HDF",
+    )
+    item.text = ref
+    return item
+
+
+def write_xdmf(h5_path: os.PathLike | str, *, fsync: bool = True) -> pathlib.Path:
+    """Write ``<stem>.xdmf`` for the run file ``h5_path`` atomically; returns its path."""
+    h5_path = pathlib.Path(h5_path)
+    out = h5_path.with_suffix(".xdmf")
+    root = ET.Element("Xdmf", Version="3.0")
+    domain = ET.SubElement(root, "Domain")
+    series = ET.SubElement(
+        domain, "Grid", Name="frames", GridType="Collection", CollectionType="Temporal"
+    )
+    with h5py.File(h5_path, "r") as f:
+        if "frames" not in f:
+            raise ValueError(f"{h5_path} has no /frames group; not a torchsph run file")
+        for name in _sort_frame_names(f["frames"].keys()):
+            g = f["frames"][name]
+            if "x" not in g:
+                raise ValueError(f"{h5_path}: frame {name} has no dataset 'x'")
+            x = g["x"]
+            n, dim = x.shape
+            grid = ET.SubElement(series, "Grid", Name=f"frame_{name}", GridType="Uniform")
+            ET.SubElement(grid, "Time", Value=repr(float(g.attrs["t"])))
+            ET.SubElement(
+                grid,
+                "Topology",
+                TopologyType="Polyvertex",
+                NumberOfElements=str(n),
+                NodesPerElement="1",
+            )
+            geom = ET.SubElement(grid, "Geometry", GeometryType="XY" if dim == 2 else "XYZ")
+            _data_item(geom, x, f"{h5_path.name}:/frames/{name}/x")
+            for field in g:
+                ds = g[field]
+                if field == "x" or not isinstance(ds, h5py.Dataset) or ds.ndim not in (1, 2):
+                    continue
+                if ds.shape[0] != n or ds.dtype.kind not in "fiub":
+                    continue
+                if ds.ndim == 1:
+                    kind = "Scalar"
+                elif ds.shape[1] in (dim, 3):
+                    kind = "Vector"
+                else:
+                    kind = "Matrix"
+                attr = ET.SubElement(grid, "Attribute", Name=field, AttributeType=kind)
+                attr.set("Center", "Node")
+                _data_item(attr, ds, f"{h5_path.name}:/frames/{name}/{field}")
+    ET.indent(root)
+    tmp = out.with_name(out.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(b'<?xml version="1.0" encoding="utf-8"?>\n')
+        fh.write(b'<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n')
+        fh.write(ET.tostring(root, encoding="unicode").encode("utf-8"))
+        fh.write(b"\n")
+    atomic_replace(tmp, out, fsync=fsync)
+    return out
