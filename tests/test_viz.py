@@ -357,3 +357,34 @@ def test_bad_arguments(run2d, capsys):
     assert "invalid choice" in capsys.readouterr().err
     with pytest.raises(viz.VizError, match="out of range"):
         viz.plot_frame(run2d, frame=3)
+
+
+def test_reads_files_from_the_run_writer(tmp_path):
+    """End to end with torchsph.io.RunWriter: linked frames during a run, then consolidated."""
+    torch = pytest.importorskip("torch")
+    io = pytest.importorskip("torchsph.io")
+    from types import SimpleNamespace
+
+    x, kind = _dam_break_2d(dx=0.1)
+    n = len(x)
+    state = SimpleNamespace(
+        x=torch.as_tensor(x),
+        v=torch.randn(n, 2, dtype=torch.float64),
+        p=torch.rand(n, dtype=torch.float64),
+        rho=torch.full((n,), 1000.0, dtype=torch.float64),
+        kind=torch.as_tensor(kind),
+        id=torch.arange(n),
+        t=0.0,
+    )
+    path = tmp_path / "live.h5"
+    w = io.RunWriter(path, config_yaml="scene:\n  name: live_scene\n", fsync=False)
+    for k in range(2):
+        state.t = 0.1 * k
+        w.write_frame(state)
+        w.write_series("solver", dict(t=state.t, dt=1e-3, iterations=5 + k, residual=1e-7))
+    w.flush()
+    assert viz.main(["plot", str(path), "--field", "p", "--dpi", "40"]) == 0  # linked frames
+    w.close()
+    assert viz.plot_frame(path, frame=0, dpi=40).exists()  # consolidated file
+    with viz._open_run(path) as r:
+        assert r.scene == "live_scene" and len(r.frames) == 2

@@ -175,7 +175,7 @@ def _open_run(path) -> _Run:
         if not isinstance(fr, h5py.Group):
             raise VizError(f"{path} is not a torchsph run file (no /frames group)")
         frames: list[_Frame] = []
-        for name in sorted(fr.keys()):
+        for name in sorted(fr.keys(), key=lambda s: (0, int(s), s) if s.isdigit() else (1, 0, s)):
             g = None
             try:
                 g = fr[name]
