@@ -78,6 +78,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
     ap.add_argument("--repeat", type=int, default=3, help="best of this many runs")
     ap.add_argument("--methods", nargs="+", default=["raster", "scatter"])
+    ap.add_argument("--keep", action="store_true", help="keep the synthetic run files")
     args = ap.parse_args()
 
     records = []
@@ -104,6 +105,8 @@ def main() -> None:
                 )
             )
             print(f"  {method:8s} n={n:>9,d}  best {min(times):.3f} s", flush=True)
+        if not args.keep:
+            run.unlink()
 
     print()
     print(f"{'n_particles':>12s} {'method':>8s} {'seconds':>9s}")
