@@ -1,0 +1,24 @@
+# Flexible GMRES with the multigrid preconditioner: for non-symmetric operators (consistent
+# FM/FI Laplacians, the VMS pressure block) or unequal pre/post sweeps.
+# Read by torchsph.linalg.make_solver(cfg); unknown keys or bad values raise ValueError.
+name: mg_fgmres         # label for logs
+method: gmres           # flexible restarted GMRES (a varying preconditioner is allowed)
+preconditioner: multigrid  # none | jacobi | multigrid
+rtol: 1.0e-8            # stop at ||b - A x|| <= max(rtol ||b||, atol)
+atol: 0.0               # absolute tolerance
+maxiter: 300            # inner iterations over all restart cycles
+restart: 30             # Krylov vectors per restart cycle (memory: 2 x restart vectors)
+divergence_factor: 1.0e+6  # raise SolverDivergence when ||r|| > this x ||r0||
+raise_on_fail: false    # true: raise SolverNotConverged instead of returning converged=False
+fallback: jacobi        # none | jacobi: retry a failed multigrid solve with Jacobi-PCG
+fallback_maxiter: 20000 # iteration limit of that fallback solve
+cycle: V                # V | W
+pre_sweeps: 2           # damped-Jacobi sweeps before the coarse correction
+post_sweeps: 2          # ... and after (may differ from pre_sweeps with gmres)
+omega: 0.8              # Jacobi damping, in (0, 1]
+max_levels: 10          # most levels, particles and cells included
+coarse_size: 1000       # stop coarsening at this many coarse unknowns
+prolongation: bilinear  # bilinear | constant
+coarse_solver: cholesky # cholesky | jacobi
+coarse_sweeps: 50       # Jacobi sweeps on the coarsest level when not factorised
+max_dense: 5000         # largest coarsest level factorised densely

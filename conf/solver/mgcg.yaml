@@ -1,0 +1,25 @@
+# Multigrid-preconditioned CG for the SPD pressure Poisson equation (ISPH, VMS beta -> 1).
+# Read by torchsph.linalg.make_solver(cfg); every key is optional (defaults in
+# torchsph.linalg.poisson.DEFAULTS) and checked: unknown keys or bad values raise ValueError.
+name: mgcg              # label for logs
+method: cg              # Krylov method: cg (SPD) | bicgstab | gmres (flexible, restarted)
+preconditioner: multigrid  # none | jacobi | multigrid (background-cell geometric multigrid)
+rtol: 1.0e-8            # stop at ||b - A x|| <= max(rtol ||b||, atol)  (relative tolerance)
+atol: 0.0               # absolute tolerance (units of the V-weighted residual)
+maxiter: 200            # Krylov iteration limit (MG-PCG needs ~10 to 1e-8)
+restart: 30             # gmres only: Krylov vectors per restart cycle
+divergence_factor: 1.0e+6  # raise SolverDivergence when ||r|| > this x ||r0||
+raise_on_fail: false    # true: raise SolverNotConverged instead of returning converged=False
+fallback: jacobi        # none | jacobi: retry a failed multigrid solve with Jacobi-PCG
+fallback_maxiter: 20000 # iteration limit of that fallback solve
+# ---- multigrid (used when preconditioner: multigrid)
+cycle: V                # V | W
+pre_sweeps: 2           # damped-Jacobi sweeps before the coarse correction
+post_sweeps: 2          # ... and after; must equal pre_sweeps for cg (symmetric cycle)
+omega: 0.8              # Jacobi damping, in (0, 1]
+max_levels: 10          # most levels, particles (level 0) and cells (level 1) included
+coarse_size: 1000       # stop coarsening at this many coarse unknowns
+prolongation: bilinear  # bilinear (multilinear from cell centres) | constant (aggregation)
+coarse_solver: cholesky # cholesky (dense, up to max_dense unknowns) | jacobi
+coarse_sweeps: 50       # Jacobi sweeps on the coarsest level when not factorised
+max_dense: 5000         # largest coarsest level factorised densely

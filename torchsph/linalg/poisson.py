@@ -1,0 +1,586 @@
+"""The particle Poisson operator and a configurable Poisson solver.
+
+:class:`ParticleLaplacian` is the SPD system matrix of the pressure Poisson equation,
+A = -(V-weighted Morris Laplacian) restricted to the unknown particles:
+
+    (A p)_i = -V_i sum_j a_ij (p_i - p_j),   i, j unknowns,
+
+with the per-pair Morris weights a_ij <= 0 of :func:`torchsph.operators.morris_weights`
+(<lap f>_i = sum_j a_ij (f_i - f_j), units 1/m^2), V_i the particle volume [m^d]. V_i a_ij
+is symmetric for a constant h, so A is symmetric; it is positive definite when every
+connected component of the unknowns touches a Dirichlet particle.
+
+Particle roles (masks over all N particles, in the neighbour list's sorted order):
+
+* ``dirichlet``: p is given (free surface: p = 0). Rows and columns are removed; the
+  coupling moves to the right-hand side (:meth:`ParticleLaplacian.lift`).
+* not ``active`` (e.g. wall dummy particles): contribute nothing. Their pairs are
+  dropped, which is the homogeneous Neumann condition by kernel truncation; an
+  inhomogeneous Neumann flux is a right-hand-side term the scheme adds.
+* unknowns: active and not Dirichlet.
+
+Components of the unknowns with no Dirichlet neighbour (isolated droplets or pockets whose
+free surface was not detected, a closed box) make A singular. They are detected
+(connected components by pointer jumping, no Python loop over particles) and, with
+``isolated="pin"`` (default), one particle of each is made Dirichlet with value
+``pin_value`` (0): a gauge for that component. ``"error"`` raises instead, ``"ignore"``
+skips the detection (the caller knows the unknowns are anchored). ``n_isolated`` reports
+the count.
+
+Units: A maps p [Pa] to V_i (-lap p)_i [Pa m^(d-2)]; for -lap p = f the right-hand side is
+b_i = V_i f_i + lift(g)_i (:meth:`rhs`). For the ISPH PPE lap p = s, pass f = -s.
+
+Shapes: vectors over the unknowns are (n,) (or (n, k) for k right-hand sides); full
+particle fields are (N,). :meth:`gather` and :meth:`scatter` convert.
+
+The operator is applied as a CSR SpMV (int32 indices) over the unknown-unknown pairs plus
+the diagonal: measured ~50x faster than the gather-multiply-``index_add_`` form
+(:meth:`apply_pairs`, kept as a reference) on this CPU (benchmarks/poisson_solvers.py
+prints both).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+
+from .krylov import (
+    METHODS,
+    IdentityPreconditioner,
+    JacobiPreconditioner,
+    Preconditioner,
+    SolverError,
+    SolveResult,
+)
+from .multigrid import (
+    COARSE_SOLVERS,
+    CYCLES,
+    PROLONGATIONS,
+    BackgroundCellMultigrid,
+    _csr,
+    csr_rows,
+    spmv,
+)
+from .reduce import Reducer
+
+
+# ---------------------------------------------------------------------------- components
+def connected_components(row: torch.Tensor, col: torch.Tensor, n: int, max_iter: int = 200):
+    """Connected components of an undirected graph (edges given in both directions).
+
+    FastSV-style pointer jumping (Zhang, Azad, Hu 2020): hooking onto the smallest
+    grandparent label among the neighbours, then shortcutting; O(log n) rounds on mesh-like
+    graphs, each a gather and a ``scatter_reduce`` over the edges.
+
+    Returns: (n,) int64 label per vertex = the smallest vertex index of its component.
+    """
+    dev = row.device
+    f = torch.arange(n, device=dev)
+    if n == 0 or row.numel() == 0:
+        return f
+    gf = f.clone()
+    for _ in range(max_iter):
+        mngf = gf.clone()
+        mngf.scatter_reduce_(0, row, gf[col], reduce="amin", include_self=True)
+        f_new = f.clone()
+        f_new.scatter_reduce_(0, f, mngf, reduce="amin", include_self=True)  # stochastic hooking
+        f_new = torch.minimum(f_new, mngf)  # aggressive hooking
+        f_new = torch.minimum(f_new, gf)  # shortcutting
+        f = f_new
+        gf_new = f[f]
+        if torch.equal(gf_new, gf):
+            break
+        gf = gf_new
+    else:  # pragma: no cover - would need a pathological graph
+        raise RuntimeError(f"connected_components did not converge in {max_iter} rounds")
+    # full compression to the roots
+    while True:
+        ff = f[f]
+        if torch.equal(ff, f):
+            return f
+        f = ff
+
+
+# ---------------------------------------------------------------------------- operator
+class ParticleLaplacian:
+    """A = -(V-weighted Morris Laplacian) on the unknown particles (SPD), as a CSR matrix.
+
+    Args:
+        i, j: (P,) pair indices over the N particles (both directions, sorted by i, as in
+            :class:`~torchsph.neighbours.NeighbourList`; unsorted lists are sorted here).
+        a: (P,) Morris weights a_ij <= 0 [1/m^2] (:func:`~torchsph.operators.morris_weights`).
+        V: (N,) particle volumes [m^d].
+        dirichlet: (N,) bool, particles with a given value (default none).
+        active: (N,) bool, particles that take part (default all); inactive ones (wall
+            dummies) are dropped: homogeneous Neumann by truncation.
+        isolated: "pin" | "error" | "ignore" (see the module docstring).
+        pin_value: the value given to pinned particles (default 0).
+        index_dtype: CSR index type (int32 is faster; int64 for > 2^31 entries).
+
+    Attributes:
+        N: particles; n: unknowns; index: (n,) particle index of each unknown;
+        dirichlet: (N,) bool, Dirichlet particles incl. pinned ones; pinned: (N,) bool;
+        active: (N,) bool; n_isolated: components pinned; setup_seconds.
+    """
+
+    def __init__(
+        self,
+        i: torch.Tensor,
+        j: torch.Tensor,
+        a: torch.Tensor,
+        V: torch.Tensor,
+        *,
+        dirichlet: torch.Tensor | None = None,
+        active: torch.Tensor | None = None,
+        isolated: str = "pin",
+        pin_value: float = 0.0,
+        index_dtype: torch.dtype = torch.int32,
+    ):
+        t0 = time.perf_counter()
+        if isolated not in ("pin", "error", "ignore"):
+            raise ValueError(f"isolated must be 'pin', 'error' or 'ignore', got {isolated!r}")
+        N = int(V.numel())
+        dev, dtype = V.device, V.dtype
+        if i.shape != j.shape or i.shape != a.shape:
+            raise ValueError(
+                f"i, j, a must have the same shape, got {tuple(i.shape)}, {tuple(j.shape)}, "
+                f"{tuple(a.shape)}"
+            )
+        i, j = i.to(torch.int64), j.to(torch.int64)
+        a = a.to(dtype)
+        key = i * N + j
+        if key.numel() > 1 and not bool((key[1:] >= key[:-1]).all()):
+            key, perm = torch.sort(key)
+            i, j, a = i[perm], j[perm], a[perm]
+        act = torch.ones(N, dtype=torch.bool, device=dev) if active is None else active.bool()
+        dirm = torch.zeros(N, dtype=torch.bool, device=dev) if dirichlet is None else dirichlet
+        dirm = dirm.bool()
+        act = act | dirm
+        unk = act & ~dirm
+        c = -V[i] * a  # conductance V_i |a_ij| >= 0
+        m_row = unk[i] & act[j] & (c != 0)
+        diag = torch.zeros(N, device=dev, dtype=dtype).index_add_(0, i[m_row], c[m_row])
+        uu = m_row & unk[j]
+        ud = m_row & dirm[j]
+
+        pinned = torch.zeros(N, dtype=torch.bool, device=dev)
+        self.n_isolated = 0
+        if isolated != "ignore":
+            idx = torch.nonzero(unk).flatten()
+            pos = torch.full((N,), -1, device=dev, dtype=torch.int64)
+            pos[idx] = torch.arange(idx.numel(), device=dev)
+            lab = connected_components(pos[i[uu]], pos[j[uu]], idx.numel())
+            touch = torch.zeros(idx.numel(), dtype=torch.bool, device=dev)
+            touch[pos[i[ud]]] = True
+            comp_touch = torch.zeros(idx.numel(), dtype=torch.int64, device=dev)
+            comp_touch = comp_touch.index_add_(0, lab, touch.to(torch.int64)) > 0
+            roots = (lab == torch.arange(idx.numel(), device=dev)) & ~comp_touch
+            self.n_isolated = int(roots.sum())
+            if self.n_isolated:
+                if isolated == "error":
+                    raise ValueError(
+                        f"{self.n_isolated} connected component(s) of unknowns have no "
+                        "Dirichlet particle (the Poisson matrix is singular); mark their "
+                        "free surface or use isolated='pin'"
+                    )
+                pinned[idx[roots]] = True
+                unk = unk & ~pinned
+                dirm = dirm | pinned
+                m_row = unk[i] & act[j] & (c != 0)
+                uu = m_row & unk[j]
+                ud = m_row & dirm[j]
+        self.N = N
+        self.pinned = pinned
+        self.pin_value = float(pin_value)
+        self.dirichlet = dirm
+        self.active = act
+        self.unknown = unk
+        self.index = torch.nonzero(unk).flatten()
+        self.n = int(self.index.numel())
+        n = self.n
+        pos = torch.full((N,), -1, device=dev, dtype=torch.int64)
+        pos[self.index] = torch.arange(n, device=dev)
+        self._pos = pos
+        self.diag = diag[self.index]
+
+        # ---- CSR with the diagonal merged into each (column-sorted) row, no global sort
+        r = pos[i[uu]]
+        cc = pos[j[uu]]
+        v = -c[uu]
+        nnz_off = r.numel()
+        counts = torch.bincount(r, minlength=n)
+        crow_off = torch.zeros(n + 1, device=dev, dtype=torch.int64)
+        crow_off[1:] = torch.cumsum(counts, 0)
+        n_lt = torch.bincount(r[cc < r], minlength=n)
+        e = torch.arange(nnz_off, device=dev)
+        new_off = e + r + (cc > r).to(torch.int64)
+        new_diag = crow_off[:-1] + torch.arange(n, device=dev) + n_lt
+        cols = torch.empty(nnz_off + n, device=dev, dtype=torch.int64)
+        vals = torch.empty(nnz_off + n, device=dev, dtype=dtype)
+        cols[new_off] = cc
+        vals[new_off] = v
+        cols[new_diag] = torch.arange(n, device=dev)
+        vals[new_diag] = self.diag
+        crow = crow_off + torch.arange(n + 1, device=dev)
+        self._A = _csr(crow, cols, vals, (n, n), index_dtype)
+        # ---- Dirichlet lift: b_i += sum_{j Dirichlet} V_i |a_ij| g_j
+        self._lift_row = pos[i[ud]]
+        self._lift_j = j[ud]
+        self._lift_c = c[ud]
+        self.setup_seconds = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def from_pairs(cls, pairs, V: torch.Tensor, *, eta2: float | None = None, **kwargs):
+        """Build from :class:`~torchsph.operators.Pairs` with the Morris weights."""
+        from ..operators import morris_weights
+
+        return cls(pairs.i, pairs.j, morris_weights(V, pairs, eta2), V, **kwargs)
+
+    # ------------------------------------------------------------------ operator
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.n, self.n)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.diag.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.diag.device
+
+    @property
+    def nnz(self) -> int:
+        return int(self._A.values().numel())
+
+    def apply(self, p: torch.Tensor) -> torch.Tensor:
+        """A p for p (n,) or (n, k) over the unknowns (CSR SpMV)."""
+        return spmv(self._A, p)
+
+    __call__ = apply
+
+    def apply_pairs(self, p: torch.Tensor) -> torch.Tensor:
+        """A p by gather-multiply-``index_add_`` over the stored entries (reference form)."""
+        rows = csr_rows(self._A)
+        cols = self._A.col_indices().to(torch.int64)
+        vals = self._A.values()
+        src = vals * p[cols] if p.dim() == 1 else vals[:, None] * p[cols]
+        out = torch.zeros_like(p)
+        return out.index_add_(0, rows, src)
+
+    def diagonal(self) -> torch.Tensor:
+        """diag(A) (n,) = V_i sum_j |a_ij| over active neighbours j (Dirichlet included)."""
+        return self.diag
+
+    def to_csr(self) -> torch.Tensor:
+        """A as a torch sparse CSR tensor (n, n), diagonal included, columns sorted."""
+        return self._A
+
+    def to_dense(self) -> torch.Tensor:
+        return self._A.to_dense()
+
+    # ------------------------------------------------------------------ fields
+    def gather(self, p_full: torch.Tensor) -> torch.Tensor:
+        """Unknown entries (n, ...) of a full particle field (N, ...), e.g. a warm start."""
+        return p_full[self.index]
+
+    def _full(self, g, like_shape, dtype) -> torch.Tensor:
+        if g is None:
+            return torch.zeros(like_shape, device=self.device, dtype=dtype)
+        if not isinstance(g, torch.Tensor):
+            return torch.full(like_shape, float(g), device=self.device, dtype=dtype)
+        return g.to(dtype)
+
+    def dirichlet_values(self, g=None) -> torch.Tensor:
+        """(N,) Dirichlet values: g (N,) / scalar / None (0) on Dirichlet particles,
+        ``pin_value`` on pinned ones, 0 elsewhere."""
+        gf = self._full(g, (self.N,), self.dtype)
+        out = torch.where(self.dirichlet, gf, torch.zeros_like(gf))
+        if self.n_isolated:
+            out = torch.where(self.pinned, torch.full_like(out, self.pin_value), out)
+        return out
+
+    def lift(self, g=None) -> torch.Tensor:
+        """Right-hand-side contribution (n,) of the Dirichlet values g (N,) or scalar."""
+        gd = self.dirichlet_values(g)
+        out = torch.zeros(self.n, device=self.device, dtype=self.dtype)
+        return out.index_add_(0, self._lift_row, self._lift_c * gd[self._lift_j])
+
+    def rhs(self, f: torch.Tensor, V: torch.Tensor, g=None) -> torch.Tensor:
+        """b (n,) for -lap p = f: b_i = V_i f_i + lift(g)_i. f, V: (N,) particle fields."""
+        return (V * f)[self.index] + self.lift(g)
+
+    def scatter(self, p: torch.Tensor, g=None, fill: float = 0.0) -> torch.Tensor:
+        """Full (N,) field: p on the unknowns, the Dirichlet values on Dirichlet (and pinned)
+        particles, ``fill`` on inactive ones."""
+        out = torch.full((self.N, *p.shape[1:]), float(fill), device=p.device, dtype=p.dtype)
+        gd = self.dirichlet_values(g).to(p.dtype)
+        if p.dim() > 1:
+            gd = gd.reshape(-1, *([1] * (p.dim() - 1)))
+        out = torch.where(
+            self.dirichlet.reshape(-1, *([1] * (p.dim() - 1))), gd.expand_as(out), out
+        )
+        out[self.index] = p
+        return out
+
+    def residual(self, p: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return b - self.apply(p)
+
+    def info(self) -> dict:
+        return {
+            "n_particles": self.N,
+            "n_unknowns": self.n,
+            "n_dirichlet": int(self.dirichlet.sum()),
+            "n_inactive": int((~self.active).sum()),
+            "n_isolated": self.n_isolated,
+            "nnz": self.nnz,
+            "setup_seconds": self.setup_seconds,
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"ParticleLaplacian(n={self.n}, N={self.N}, nnz={self.nnz}, "
+            f"isolated={self.n_isolated}, dtype={self.dtype})"
+        )
+
+
+# ---------------------------------------------------------------------------- configuration
+PRECONDITIONERS = ("none", "jacobi", "multigrid")
+FALLBACKS = ("none", "jacobi")
+
+_MG_KEYS = {
+    "cycle": "cycle",
+    "pre_sweeps": "pre_sweeps",
+    "post_sweeps": "post_sweeps",
+    "omega": "omega",
+    "max_levels": "max_levels",
+    "coarse_size": "coarse_size",
+    "prolongation": "prolongation",
+    "coarse_solver": "coarse_solver",
+    "coarse_sweeps": "coarse_sweeps",
+    "max_dense": "max_dense",
+}
+
+DEFAULTS = {
+    "name": None,
+    "method": "cg",
+    "preconditioner": "multigrid",
+    "rtol": 1e-8,
+    "atol": 0.0,
+    "maxiter": 500,
+    "restart": 30,
+    "divergence_factor": 1e6,
+    "raise_on_fail": False,
+    "fallback": "jacobi",
+    "fallback_maxiter": 20000,
+    "cycle": "V",
+    "pre_sweeps": 2,
+    "post_sweeps": 2,
+    "omega": 0.8,
+    "max_levels": 10,
+    "coarse_size": 1000,
+    "prolongation": "bilinear",
+    "coarse_solver": "cholesky",
+    "coarse_sweeps": 50,
+    "max_dense": 5000,
+}
+
+
+def _err(key, value, allowed):
+    return ValueError(f"solver config: {key} = {value!r} is invalid; allowed: {allowed}")
+
+
+def _as_float(key, v, lo=None, hi=None, lo_open=False, hi_open=False, allowed=""):
+    if isinstance(v, bool):
+        raise _err(key, v, allowed or "a number")
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise _err(key, v, allowed or "a number") from None
+    if not math.isfinite(f):
+        raise _err(key, v, allowed or "a finite number")
+    if lo is not None and (f < lo or (lo_open and f == lo)):
+        raise _err(key, v, allowed)
+    if hi is not None and (f > hi or (hi_open and f == hi)):
+        raise _err(key, v, allowed)
+    return f
+
+
+def _as_int(key, v, lo, allowed):
+    if isinstance(v, bool):
+        raise _err(key, v, allowed)
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if isinstance(v, str) and v.strip().lstrip("-").isdigit():
+        v = int(v)
+    if not isinstance(v, int) or v < lo:
+        raise _err(key, v, allowed)
+    return v
+
+
+def _choice(key, v, options):
+    if v not in options:
+        raise _err(key, v, f"one of {list(options)}")
+    return v
+
+
+def validate_config(cfg) -> dict:
+    """Check a solver config mapping; return a complete dict (defaults filled in).
+
+    Raises ValueError naming the key, the value and what is allowed.
+    """
+    if cfg is None:
+        cfg = {}
+    if hasattr(cfg, "items") and not isinstance(cfg, dict):
+        try:  # OmegaConf DictConfig
+            from omegaconf import OmegaConf
+
+            cfg = OmegaConf.to_container(cfg, resolve=True)
+        except Exception:  # pragma: no cover
+            cfg = dict(cfg.items())
+    if not isinstance(cfg, dict):
+        raise ValueError(f"solver config must be a mapping, got {type(cfg).__name__}")
+    unknown = sorted(set(cfg) - set(DEFAULTS))
+    if unknown:
+        raise ValueError(
+            f"solver config: unknown key(s) {unknown}; allowed keys: {sorted(DEFAULTS)}"
+        )
+    c = {**DEFAULTS, **cfg}
+    c["method"] = _choice("method", c["method"], tuple(METHODS))
+    c["preconditioner"] = _choice("preconditioner", c["preconditioner"], PRECONDITIONERS)
+    c["rtol"] = _as_float("rtol", c["rtol"], lo=0.0, hi=1.0, allowed="a number in [0, 1]")
+    c["atol"] = _as_float("atol", c["atol"], lo=0.0, allowed="a number >= 0")
+    if c["rtol"] == 0 and c["atol"] == 0:
+        raise _err("rtol", c["rtol"], "rtol > 0 or atol > 0 (both are 0)")
+    c["maxiter"] = _as_int("maxiter", c["maxiter"], 1, "an integer >= 1")
+    c["fallback_maxiter"] = _as_int("fallback_maxiter", c["fallback_maxiter"], 1, "an integer >= 1")
+    c["restart"] = _as_int("restart", c["restart"], 1, "an integer >= 1")
+    c["divergence_factor"] = _as_float(
+        "divergence_factor", c["divergence_factor"], lo=1.0, lo_open=True, allowed="a number > 1"
+    )
+    if not isinstance(c["raise_on_fail"], bool):
+        raise _err("raise_on_fail", c["raise_on_fail"], "true or false")
+    c["fallback"] = _choice("fallback", c["fallback"], FALLBACKS)
+    c["cycle"] = _choice("cycle", c["cycle"], CYCLES)
+    c["pre_sweeps"] = _as_int("pre_sweeps", c["pre_sweeps"], 0, "an integer >= 0")
+    c["post_sweeps"] = _as_int("post_sweeps", c["post_sweeps"], 0, "an integer >= 0")
+    if c["pre_sweeps"] + c["post_sweeps"] == 0:
+        raise _err("pre_sweeps", c["pre_sweeps"], "pre_sweeps + post_sweeps >= 1")
+    c["omega"] = _as_float("omega", c["omega"], lo=0.0, hi=1.0, lo_open=True, allowed="(0, 1]")
+    c["max_levels"] = _as_int("max_levels", c["max_levels"], 2, "an integer >= 2")
+    c["coarse_size"] = _as_int("coarse_size", c["coarse_size"], 1, "an integer >= 1")
+    c["prolongation"] = _choice("prolongation", c["prolongation"], PROLONGATIONS)
+    c["coarse_solver"] = _choice("coarse_solver", c["coarse_solver"], COARSE_SOLVERS)
+    c["coarse_sweeps"] = _as_int("coarse_sweeps", c["coarse_sweeps"], 1, "an integer >= 1")
+    c["max_dense"] = _as_int("max_dense", c["max_dense"], 1, "an integer >= 1")
+    if (
+        c["method"] == "cg"
+        and c["preconditioner"] == "multigrid"
+        and c["pre_sweeps"] != c["post_sweeps"]
+    ):
+        raise _err(
+            "post_sweeps",
+            c["post_sweeps"],
+            f"= pre_sweeps ({c['pre_sweeps']}) with method cg (CG needs a symmetric "
+            "preconditioner; use gmres for unequal sweeps)",
+        )
+    return c
+
+
+class PoissonSolver:
+    """A Krylov method + preconditioner for :class:`ParticleLaplacian` systems.
+
+    Build with :func:`make_solver` from a ``conf/solver/*.yaml`` mapping. ``solve`` builds
+    the preconditioner (the multigrid needs the cell grid and the positions), runs the
+    method, and on failure of a multigrid solve retries with Jacobi-PCG when
+    ``fallback: jacobi`` (the robust choice in fragmented flows, NUMERICS §6); the result's
+    ``info`` then says so.
+    """
+
+    def __init__(self, cfg: dict | None = None, reducer: Reducer | None = None):
+        self.cfg = validate_config(cfg)
+        self.reducer = reducer
+
+    def multigrid_options(self) -> dict:
+        return {k: self.cfg[k] for k in _MG_KEYS}
+
+    def preconditioner(self, op: ParticleLaplacian, *, grid=None, x=None) -> Preconditioner:
+        """The configured preconditioner for ``op`` (grid and x needed for multigrid)."""
+        kind = self.cfg["preconditioner"]
+        if kind == "none":
+            return IdentityPreconditioner()
+        if kind == "jacobi":
+            return JacobiPreconditioner(op.diagonal())
+        if grid is None or x is None:
+            raise ValueError("multigrid preconditioner needs grid= (nl.grid) and x= (positions)")
+        return BackgroundCellMultigrid(op, grid, x, **self.multigrid_options())
+
+    def solve(
+        self,
+        op: ParticleLaplacian,
+        b: torch.Tensor,
+        *,
+        x0: torch.Tensor | None = None,
+        grid=None,
+        x=None,
+        M: Preconditioner | None = None,
+    ) -> SolveResult:
+        """Solve A p = b over the unknowns; ``M`` reuses a preconditioner built earlier."""
+        c = self.cfg
+        if M is None:
+            M = self.preconditioner(op, grid=grid, x=x)
+        kw = dict(
+            rtol=c["rtol"],
+            atol=c["atol"],
+            maxiter=c["maxiter"],
+            reducer=self.reducer,
+            divergence_factor=c["divergence_factor"],
+            raise_on_fail=False,
+        )
+        if c["method"] == "gmres":
+            kw["restart"] = c["restart"]
+        method = METHODS[c["method"]]
+        error = None
+        try:
+            res = method(op, b, x0=x0, M=M, **kw)
+        except SolverError as e:
+            error, res = e, e.result
+        res.info["setup_seconds"] = getattr(M, "setup_seconds", 0.0)
+        res.info["preconditioner"] = c["preconditioner"]
+        if (
+            (res is None or not res.converged)
+            and c["fallback"] == "jacobi"
+            and (c["preconditioner"] == "multigrid")
+        ):
+            kw["maxiter"] = c["fallback_maxiter"]
+            first = res
+            res = METHODS["cg"](op, b, x0=None, M=JacobiPreconditioner(op.diagonal()), **kw)
+            res.info["fallback"] = True
+            res.info["first_attempt"] = None if first is None else first.summary()
+            error = None
+        if c["raise_on_fail"]:
+            if error is not None:
+                raise error
+            if not res.converged:
+                from .krylov import SolverNotConverged
+
+                raise SolverNotConverged(f"poisson solve not converged: {res.reason}", res)
+        elif error is not None and res is None:
+            raise error
+        return res
+
+
+def make_solver(cfg: dict | None = None, reducer: Reducer | None = None) -> PoissonSolver:
+    """A :class:`PoissonSolver` from a config mapping (e.g. ``conf/solver/mgcg.yaml``).
+
+    Keys (all optional; defaults in ``DEFAULTS``): method (cg | bicgstab | gmres),
+    preconditioner (none | jacobi | multigrid), rtol, atol, maxiter, restart (gmres),
+    divergence_factor, raise_on_fail, fallback (none | jacobi), fallback_maxiter, and the
+    multigrid options cycle (V | W), pre_sweeps, post_sweeps, omega, max_levels,
+    coarse_size, prolongation (bilinear | constant), coarse_solver (cholesky | jacobi),
+    coarse_sweeps, max_dense. Raises ValueError on an unknown key or a bad value.
+    """
+    return PoissonSolver(cfg, reducer)
