@@ -1,0 +1,19 @@
+"""torchsph: incompressible SPH on PyTorch.
+
+Explicit WCSPH, projection ISPH and a VMS-stabilised monolithic implicit scheme, with cell-list
+neighbour search whose background cells double as a geometric multigrid preconditioner.
+"""
+
+__version__ = "0.1.0"
+
+from .state import FLUID, WALL, ParticleState  # noqa: E402
+
+__all__ = ["FLUID", "WALL", "ParticleState", "__version__"]
+
+
+def __getattr__(name):
+    if name == "Simulation":
+        from .simulation import Simulation
+
+        return Simulation
+    raise AttributeError(name)

@@ -84,12 +84,13 @@ class WendlandC2(Kernel):
     @staticmethod
     def _f(q):
         a = (1.0 - 0.5 * q).clamp(min=0.0)
-        return a**4 * (2.0 * q + 1.0)
+        a2 = a * a
+        return a2 * a2 * (2.0 * q + 1.0)
 
     @staticmethod
     def _df(q):
         a = (1.0 - 0.5 * q).clamp(min=0.0)
-        return -5.0 * q * a**3
+        return -5.0 * q * (a * a * a)
 
 
 class QuinticSpline(Kernel):
@@ -110,7 +111,8 @@ class QuinticSpline(Kernel):
         a = (3.0 - s).clamp(min=0.0)
         b = (2.0 - s).clamp(min=0.0)
         c = (1.0 - s).clamp(min=0.0)
-        return a**5 - 6.0 * b**5 + 15.0 * c**5
+        a2, b2, c2 = a * a, b * b, c * c
+        return a2 * a2 * a - 6.0 * (b2 * b2 * b) + 15.0 * (c2 * c2 * c)
 
     @staticmethod
     def _df(q):
@@ -118,7 +120,8 @@ class QuinticSpline(Kernel):
         a = (3.0 - s).clamp(min=0.0)
         b = (2.0 - s).clamp(min=0.0)
         c = (1.0 - s).clamp(min=0.0)
-        return -1.5 * (5.0 * a**4 - 30.0 * b**4 + 75.0 * c**4)
+        a2, b2, c2 = a * a, b * b, c * c
+        return -7.5 * (a2 * a2 - 6.0 * (b2 * b2) + 15.0 * (c2 * c2))
 
 
 KERNELS = {k.name: k for k in (CubicSpline, WendlandC2, QuinticSpline)}

@@ -16,6 +16,15 @@ from .kernels import Kernel
 from .neighbours import NeighbourList, NeighbourSearch
 
 
+def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Row-wise dot product of (P, d) tensors -> (P,). Component sums: faster than
+    ``(a * b).sum(-1)`` for d = 2, 3 on CPU."""
+    out = a[:, 0] * b[:, 0]
+    for k in range(1, a.shape[1]):
+        out = out + a[:, k] * b[:, k]
+    return out
+
+
 def scatter_sum(src: torch.Tensor, index: torch.Tensor, n: int) -> torch.Tensor:
     """out[k] = sum of src[p] over pairs p with index[p] = k; out has n rows.
 
@@ -67,7 +76,7 @@ def pair_geometry(
     x_ij = x[i] - x[j]
     if search is not None:
         x_ij = search.minimum_image(x_ij)
-    r_ij = torch.linalg.vector_norm(x_ij, dim=-1)
+    r_ij = torch.sqrt(dot(x_ij, x_ij))
     w_ij = kernel.w(r_ij)
     dw_ij = kernel.dw(r_ij)
     gradW_ij = (dw_ij / r_ij.clamp(min=1e-12 * kernel.h))[:, None] * x_ij
@@ -99,7 +108,7 @@ def shepard(V: torch.Tensor, pairs: Pairs) -> torch.Tensor:
 def continuity(rho: torch.Tensor, v: torch.Tensor, V: torch.Tensor, pairs: Pairs) -> torch.Tensor:
     """drho_i/dt = -rho_i <div v>_i = rho_i sum_j V_j (v_i - v_j) . gradW_ij  [kg/m^3/s]."""
     v_ij = v[pairs.i] - v[pairs.j]
-    return rho * pairs.sum_i(V[pairs.j] * (v_ij * pairs.gradW_ij).sum(-1))
+    return rho * pairs.sum_i(V[pairs.j] * dot(v_ij, pairs.gradW_ij))
 
 
 # ---------------------------------------------------------------------- gradient / divergence
@@ -138,7 +147,7 @@ def divergence(u: torch.Tensor, V: torch.Tensor, pairs: Pairs, L: torch.Tensor |
     """Difference-form divergence <div u>_i = sum_j V_j (u_j - u_i) . (L_i gradW_ij), (N,)."""
     du = u[pairs.j] - u[pairs.i]
     g = pairs.gradW_ij if L is None else torch.einsum("pab,pb->pa", L[pairs.i], pairs.gradW_ij)
-    return pairs.sum_i(V[pairs.j] * (du * g).sum(-1))
+    return pairs.sum_i(V[pairs.j] * dot(du, g))
 
 
 def correction_matrix(
@@ -167,11 +176,11 @@ def correction_matrix(
 def laplacian_morris(f: torch.Tensor, V: torch.Tensor, pairs: Pairs, eta2: float | None = None):
     """Morris Laplacian <lap f>_i = 2 sum_j V_j (f_i - f_j) (x_ij . gradW_ij) / (r_ij^2 + eta^2).
 
-    f: (N,) or (N, k). eta^2 = 0.01 h^2 by default. Symmetric after row scaling by V_i.
+    f: (N,) or (N, k). eta^2 = 0.001 h^2 by default. Symmetric after row scaling by V_i.
     """
     if eta2 is None:
-        eta2 = 0.01 * pairs.h**2
-    c = 2.0 * V[pairs.j] * (pairs.x_ij * pairs.gradW_ij).sum(-1) / (pairs.r_ij**2 + eta2)
+        eta2 = 0.001 * pairs.h**2
+    c = 2.0 * V[pairs.j] * (pairs.dw_ij * pairs.r_ij) / (pairs.r_ij**2 + eta2)
     df = f[pairs.i] - f[pairs.j]
     return pairs.sum_i(c * df if f.dim() == 1 else c[:, None] * df)
 
@@ -182,28 +191,37 @@ def morris_weights(V: torch.Tensor, pairs: Pairs, eta2: float | None = None) -> 
     <lap f>_i = sum_j a_ij (f_i - f_j); the operator's diagonal is sum_j a_ij.
     """
     if eta2 is None:
-        eta2 = 0.01 * pairs.h**2
-    return 2.0 * V[pairs.j] * (pairs.x_ij * pairs.gradW_ij).sum(-1) / (pairs.r_ij**2 + eta2)
+        eta2 = 0.001 * pairs.h**2
+    return 2.0 * V[pairs.j] * (pairs.dw_ij * pairs.r_ij) / (pairs.r_ij**2 + eta2)
 
 
 def viscous_morris(
-    v: torch.Tensor, m: torch.Tensor, rho: torch.Tensor, mu: float, pairs: Pairs, eta2=None
+    v: torch.Tensor,
+    m: torch.Tensor,
+    rho: torch.Tensor,
+    mu: float,
+    pairs: Pairs,
+    eta2=None,
+    pair_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Laminar viscous acceleration (Morris, Fox & Zhu 1997), constant dynamic viscosity mu:
 
         (nu lap v)_i = sum_j m_j 2 mu (x_ij . gradW_ij) / (rho_i rho_j (r_ij^2 + eta^2)) v_ij.
 
+    ``pair_mask`` (P,) weights pairs (e.g. 0 for fluid-wall pairs of free-slip walls).
     Returns (N, d) [m/s^2].
     """
     if eta2 is None:
-        eta2 = 0.01 * pairs.h**2
+        eta2 = 0.001 * pairs.h**2
     c = (
         2.0
         * mu
         * m[pairs.j]
-        * (pairs.x_ij * pairs.gradW_ij).sum(-1)
+        * (pairs.dw_ij * pairs.r_ij)
         / (rho[pairs.i] * rho[pairs.j] * (pairs.r_ij**2 + eta2))
     )
+    if pair_mask is not None:
+        c = c * pair_mask
     return pairs.sum_i(c[:, None] * (v[pairs.i] - v[pairs.j]))
 
 
@@ -223,10 +241,53 @@ def artificial_viscosity(
     mu_ij = v_ij . x_ij / (r_ij^2 + eta^2) for v_ij . x_ij < 0, else 0.
     """
     if eta2 is None:
-        eta2 = 0.01 * pairs.h**2
+        eta2 = 0.001 * pairs.h**2
     v_ij = v[pairs.i] - v[pairs.j]
-    vx = (v_ij * pairs.x_ij).sum(-1)
+    vx = dot(v_ij, pairs.x_ij)
     mu_ij = torch.clamp(vx, max=0.0) / (pairs.r_ij**2 + eta2)
     rho_bar = 0.5 * (rho[pairs.i] + rho[pairs.j])
     pi_ij = -alpha * c0 * pairs.h * mu_ij / rho_bar
     return pairs.sum_i((-m[pairs.j] * pi_ij)[:, None] * pairs.gradW_ij)
+
+
+class Neighbourhood:
+    """The neighbour-list life cycle for a scheme: rebuild when the skin is exceeded (the
+    caller's decision, jax-md style), reorder the state on rebuild, then the pair geometry.
+
+    Holds topology only (the current :class:`NeighbourList`), never particle fields.
+
+    Args:
+        search: a :class:`NeighbourSearch`. kernel: the smoothing kernel.
+        sort: reorder particles by cell on every rebuild (locality).
+    """
+
+    def __init__(self, search: NeighbourSearch, kernel: Kernel, *, sort: bool = True):
+        self.search = search
+        self.kernel = kernel
+        self.sort = sort
+        self.nl: NeighbourList | None = None
+        self.n_builds = 0
+        self.version = 0  # bumped on every rebuild (caches keyed on it)
+
+    def rebuild(self, state):
+        """Build a new list from ``state.x``; returns the state in the list's order."""
+        self.nl = self.search.build(state.x, sort=self.sort)
+        self.n_builds += 1
+        self.version += 1
+        state = state.permute(self.nl.order) if self.sort else state
+        x = self.search.wrap(state.x)
+        return state.replace(x=x)
+
+    def update(self, state, *, force: bool = False):
+        """Rebuild if needed; return (state, pairs) with pairs at ``state.x``."""
+        if force or self.nl is None or self.search.needs_rebuild(self.nl, state.x):
+            state = self.rebuild(state)
+        elif any(self.search.periodic):
+            state = state.replace(x=self.search.wrap(state.x))
+        return state, pair_geometry(state.x, self.nl, self.kernel, self.search)
+
+    def restore(self, x_ref: torch.Tensor) -> None:
+        """Rebuild the list exactly as it was from its build positions (restart)."""
+        self.nl = self.search.build(x_ref, sort=False)
+        self.n_builds += 1
+        self.version += 1

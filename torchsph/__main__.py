@@ -1,0 +1,7 @@
+"""``python -m torchsph ...`` (also under torchrun / mpirun)."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

@@ -1,0 +1,145 @@
+"""Command line: ``torchsph [hydra overrides]`` runs a simulation; ``torchsph plot|animate|report
+RUN.h5`` makes pictures of a run.
+
+The run's last line on standard output is ``output: <path of the HDF5 file>``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+VIZ_COMMANDS = ("plot", "animate", "report")
+
+
+def _setup_runtime(rt: dict) -> None:
+    import torch
+
+    if rt["threads"] > 0:
+        torch.set_num_threads(rt["threads"])
+    torch.manual_seed(rt["seed"])
+
+
+def run_from_config(cfg, run_dir: Path) -> Path:
+    """Run the composed config, writing into ``run_dir``; returns the HDF5 path."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from .config import validate
+    from .io.checkpoint import load_checkpoint
+    from .io.writer import RunWriter
+    from .simulation import DTYPES, Simulation
+
+    c = validate(cfg)
+    _setup_runtime(c["runtime"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    resolved = OmegaConf.to_yaml(OmegaConf.create(c))
+    (run_dir / "config_resolved.yaml").write_text(resolved)
+    sim = Simulation.from_config(c)
+    out = c["output"]
+    stem = out["name"] or c["scene"]["name"]
+    h5 = run_dir / f"{stem}.h5"
+    ckpt = run_dir / "checkpoint.pt"
+    step0, schedule = 0, None
+    if c["restart"]:
+        payload = load_checkpoint(c["restart"])
+        state, step0, schedule = sim.restore(
+            payload,
+            device=torch.device(c["runtime"]["device"]),
+            dtype=DTYPES[c["runtime"]["dtype"]],
+        )
+    else:
+        state = sim.initial_state()
+    state_fields = tuple(f for f in out["fields"] if f in ("x", "v", "p", "rho", "kind", "id", "m"))
+    meta = {
+        "scene": c["scene"]["name"],
+        "scheme": c["scheme"]["name"],
+        "dim": state.dim,
+        "dx": c["scene"]["dx"],
+        "n_particles": state.n,
+        "device": str(state.device),
+        "dtype": c["runtime"]["dtype"],
+        "kernel": c["kernel"]["name"],
+        "h": sim.neighbours.kernel.h,
+    }
+    if c["restart"] and h5.exists():
+        writer = RunWriter.open_existing(
+            h5, t_restart=state.t, config_yaml=resolved, metadata=meta, fields=state_fields
+        )
+    else:
+        writer = RunWriter(h5, config_yaml=resolved, metadata=meta, fields=state_fields)
+    writer.requested_extra = tuple(f for f in out["fields"] if f not in state_fields)
+    try:
+        state, info = sim.run(
+            state,
+            t_end=c["scene"]["t_end"],
+            n_steps=out["max_steps"],
+            writer=writer,
+            every=out["every"],
+            checkpoint_path=ckpt,
+            checkpoint_every=out["checkpoint_every"],
+            progress=out["progress"] and not os.environ.get("TORCHSPH_NO_PROGRESS"),
+            step0=step0,
+            schedule=schedule,
+        )
+    except BaseException:
+        writer.flush()
+        raise
+    path = writer.close(consolidate=True)
+    print(
+        f"{c['scene']['name']}/{c['scheme']['name']}: {state.n} particles, {info.steps} steps to "
+        f"t = {state.t:.6g} s in {info.seconds:.1f} s "
+        f"({info.seconds / max(info.steps, 1) / max(state.n, 1) * 1e6:.2f} us/particle-step), "
+        f"{info.neighbour_builds} neighbour builds; checkpoint: {ckpt}"
+    )
+    return path
+
+
+def _hydra_main(argv: list[str]) -> int:
+    import hydra
+    from hydra.core.hydra_config import HydraConfig
+
+    from .config import ConfigError
+    from .io.checkpoint import CheckpointError
+    from .simulation import SimulationError
+
+    result = {"rc": 0}
+
+    @hydra.main(config_path="pkg://torchsph.conf", config_name="config", version_base="1.3")
+    def task(cfg) -> None:
+        run_dir = Path(HydraConfig.get().runtime.output_dir)
+        try:
+            path = run_from_config(cfg, run_dir)
+        except (ConfigError, CheckpointError) as exc:
+            print(f"torchsph: error: {exc}", file=sys.stderr)
+            result["rc"] = 2
+            if HydraConfig.get().mode.name == "RUN":
+                raise SystemExit(2) from None
+            return
+        except SimulationError as exc:
+            print(f"torchsph: simulation failed: {exc}", file=sys.stderr)
+            result["rc"] = 3
+            raise SystemExit(3) from None
+        print(f"output: {path}", flush=True)
+
+    sys.argv = [sys.argv[0], *argv]
+    task()
+    return result["rc"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in VIZ_COMMANDS:
+        from . import viz
+
+        return viz.main(argv)
+    return _hydra_main(argv)
+
+
+def entry() -> None:  # pragma: no cover
+    sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,272 @@
+"""Explicit weakly compressible SPH (the fast baseline).
+
+Rates (fluid particles i, all neighbours j; walls by Adami extrapolation):
+
+    drho_i/dt = rho_i sum_j V_j (v_i - v_j) . gradW_ij + delta h c0 sum_j V_j psi_ij . gradW_ij
+    dv_i/dt   = -sum_j m_j (p_i/rho_i^2 + p_j/rho_j^2) gradW_ij + nu lap v + Pi + g
+
+delta-SPH density diffusion psi_ij = 2 (rho_j - rho_i) x_ji / r_ij^2 - (<grad rho>_i + <grad rho>_j)
+with renormalised gradients (Antuono et al. 2010; Marrone et al. 2011), over fluid pairs; the
+``molteni`` form drops the gradient term. Equation of state: Tait
+p = (c0^2 rho0 / gamma) ((rho/rho0)^gamma - 1) or linear p = c0^2 (rho - rho0).
+
+Time integration: kick-drift-kick leapfrog with one rate evaluation per step
+(v_{n+1/2} = v_n + dt/2 a_n; x_{n+1} = x_n + dt v_{n+1/2}; a_{n+1} at (x_{n+1}, v_{n+1/2});
+v_{n+1} = v_{n+1/2} + dt/2 a_{n+1}; density likewise). The rates of the last evaluation are
+carried in ``state.extra`` so a restart continues bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ..boundary import WallPairs, extrapolate_wall
+from ..operators import (
+    Neighbourhood,
+    Pairs,
+    artificial_viscosity,
+    correction_matrix,
+    dot,
+    gradient,
+    gradient_symmetric,
+    viscous_morris,
+)
+from ..state import FLUID, WALL, ParticleState
+
+
+class EquationOfState:
+    """Tait (gamma > 1) or linear (gamma = 1) equation of state with sound speed c0 [m/s]."""
+
+    def __init__(self, *, rho0: float, c0: float, kind: str = "tait", gamma: float = 7.0):
+        if kind not in ("tait", "linear"):
+            raise ValueError(f"scheme.eos = {kind!r}: allowed 'tait', 'linear'")
+        self.rho0, self.c0, self.kind = float(rho0), float(c0), kind
+        self.gamma = float(gamma) if kind == "tait" else 1.0
+        self.B = self.c0**2 * self.rho0 / self.gamma
+
+    def pressure(self, rho: torch.Tensor) -> torch.Tensor:
+        if self.kind == "linear":
+            return self.c0**2 * (rho - self.rho0)
+        return self.B * ((rho / self.rho0) ** self.gamma - 1.0)
+
+    def density(self, p: torch.Tensor) -> torch.Tensor:
+        if self.kind == "linear":
+            return self.rho0 + p / self.c0**2
+        return self.rho0 * (p / self.B + 1.0).clamp(min=1e-3) ** (1.0 / self.gamma)
+
+
+class WCSPH(nn.Module):
+    """Explicit WCSPH scheme. Holds constants only; ``step(state, dt)`` returns a new state.
+
+    Args:
+        neighbours: the :class:`Neighbourhood` (search + kernel + list life cycle).
+        rho0 [kg/m^3], c0 [m/s] artificial sound speed, gravity (d,) [m/s^2], nu [m^2/s].
+        eos: 'tait' | 'linear'; gamma: Tait exponent.
+        delta: delta-SPH coefficient (0 = off); delta_form: 'antuono' | 'molteni'.
+        alpha: Monaghan artificial viscosity (0 = off).
+        cfl: acoustic CFL number; dt: fixed step [s] or None for the adaptive rule.
+        no_slip: no-slip (True) or free-slip walls.
+        p_clamp_walls: clamp negative wall pressure to 0 (prevents wall sticking).
+    """
+
+    name = "wcsph"
+
+    def __init__(
+        self,
+        *,
+        neighbours: Neighbourhood,
+        rho0: float,
+        c0: float,
+        gravity,
+        nu: float = 0.0,
+        eos: str = "tait",
+        gamma: float = 7.0,
+        delta: float = 0.1,
+        delta_form: str = "antuono",
+        alpha: float = 0.0,
+        cfl: float = 0.25,
+        dt: float | None = None,
+        no_slip: bool = True,
+        p_clamp_walls: bool = False,
+    ):
+        super().__init__()
+        if delta_form not in ("antuono", "molteni"):
+            raise ValueError(f"scheme.delta_form = {delta_form!r}: allowed 'antuono', 'molteni'")
+        self.neighbours = neighbours
+        self.eos = EquationOfState(rho0=rho0, c0=c0, kind=eos, gamma=gamma)
+        self.rho0, self.c0, self.nu = float(rho0), float(c0), float(nu)
+        self.register_buffer("gravity", torch.as_tensor(gravity, dtype=torch.float64))
+        self.delta, self.delta_form, self.alpha = float(delta), delta_form, float(alpha)
+        self.cfl, self.dt_fixed = float(cfl), dt
+        self.no_slip, self.p_clamp_walls = bool(no_slip), bool(p_clamp_walls)
+        self._wall_cache = (None, None)
+
+    @property
+    def h(self) -> float:
+        return self.neighbours.kernel.h
+
+    # ------------------------------------------------------------------ time step
+    def stable_dt(self, state: ParticleState) -> float:
+        """dt = min(cfl h / (c0 + |v|max), 0.125 h^2 / nu, 0.25 sqrt(h / |a|max)) [s]."""
+        if self.dt_fixed is not None:
+            return float(self.dt_fixed)
+        h = self.h
+        vmax = state.v.abs().amax() if state.n else state.v.new_zeros(())
+        a = state.extra.get("dv_dt")
+        amax = torch.linalg.vector_norm(a, dim=-1).amax() if a is not None else vmax * 0
+        vals = torch.stack([vmax, amax]).tolist()  # one host sync: dt is a decision
+        dt = self.cfl * h / (self.c0 + vals[0] * math.sqrt(state.dim))
+        if self.nu > 0:
+            dt = min(dt, 0.125 * h * h / self.nu)
+        g = float(torch.linalg.vector_norm(self.gravity))
+        acc = max(vals[1], g)
+        if acc > 0:
+            dt = min(dt, 0.25 * math.sqrt(h / acc))
+        return dt
+
+    # ------------------------------------------------------------------ rates
+    def _wall_pairs(self, state: ParticleState, pairs: Pairs) -> WallPairs | None:
+        version, wp = self._wall_cache
+        if version == self.neighbours.version and wp is not None:
+            return wp
+        wall = state.kind == WALL
+        if not bool(wall.any()):
+            wp = None
+        else:
+            wp = WallPairs.from_pairs(pairs, wall, state.kind == FLUID)
+        self._wall_cache = (self.neighbours.version, wp)
+        return wp
+
+    def _walls(self, state: ParticleState, pairs: Pairs, rho: torch.Tensor):
+        """Pressure (N,), density (N,), viscous velocity (N, d) with wall rows extrapolated."""
+        g = self.gravity.to(state.dtype)
+        p = self.eos.pressure(rho)
+        wp = self._wall_pairs(state, pairs)
+        if wp is None:
+            return p, rho, state.v
+        wall = state.kind == WALL
+        p, v_visc = extrapolate_wall(
+            p=p,
+            rho=rho,
+            v=state.v,
+            pairs=pairs,
+            wp=wp,
+            wall=wall,
+            gravity=g,
+            v_wall=state.extra.get("v_wall"),
+            no_slip=self.no_slip,
+        )
+        if self.p_clamp_walls:
+            p = torch.where(wall, p.clamp(min=0.0), p)
+        rho = torch.where(wall, self.eos.density(p), rho)
+        return p, rho, v_visc
+
+    def acceleration(self, state: ParticleState, pairs: Pairs) -> dict[str, torch.Tensor]:
+        """dv_dt (N, d) [m/s^2] at the state, and the wall-updated p (N,) and rho (N,).
+
+        dv_i/dt = -sum_j m_j (p_i/rho_i^2 + p_j/rho_j^2) gradW_ij + nu lap v + Pi_ij + g.
+        """
+        fluid = state.kind == FLUID
+        g = self.gravity.to(state.dtype)
+        p, rho, v_visc = self._walls(state, pairs, state.rho)
+        m = state.m
+        if not bool(fluid.all()):
+            # wall particles keep their volume V_w = m_w / rho0: m_w,eff = rho_w V_w (Adami 2012)
+            m = torch.where(fluid, m, m * rho / self.rho0)
+        dv_dt = -gradient_symmetric(p, rho, m, pairs) + g
+        if self.nu > 0:
+            if not self.no_slip and bool((~fluid).any()):
+                v_visc = torch.where(fluid[:, None], v_visc, 0.0 * v_visc)
+                ff = (fluid[pairs.i] & fluid[pairs.j]).to(p.dtype)
+                visc = viscous_morris(v_visc, m, rho, self.nu * self.rho0, pairs, pair_mask=ff)
+            else:
+                visc = viscous_morris(v_visc, m, rho, self.nu * self.rho0, pairs)
+            dv_dt = dv_dt + visc
+        if self.alpha > 0:
+            dv_dt = dv_dt + artificial_viscosity(
+                v_visc, m, rho, pairs, alpha=self.alpha, c0=self.c0
+            )
+        dv_dt = torch.where(fluid[:, None], dv_dt, torch.zeros_like(dv_dt))
+        return {"dv_dt": dv_dt, "p": p, "rho": rho}
+
+    def density_rate(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
+        """drho_i/dt (N,) with velocity v (N, d) (walls: their prescribed velocity)."""
+        fluid = state.kind == FLUID
+        if "v_wall" in state.extra:
+            v = torch.where(fluid[:, None], v, state.extra["v_wall"])
+        elif not bool(fluid.all()):
+            v = torch.where(fluid[:, None], v, torch.zeros_like(v))
+        rho = state.rho
+        V = (
+            state.m / rho
+            if bool(fluid.all())
+            else torch.where(fluid, state.m / rho, state.m / self.rho0)
+        )
+        v_ij = v[pairs.i] - v[pairs.j]
+        drho_dt = rho * pairs.sum_i(V[pairs.j] * dot(v_ij, pairs.gradW_ij))
+        if self.delta > 0:
+            drho_dt = drho_dt + self._density_diffusion(rho, V, pairs, fluid)
+        return torch.where(fluid, drho_dt, torch.zeros_like(drho_dt))
+
+    def _density_diffusion(self, rho, V, pairs: Pairs, fluid):
+        ff = (fluid[pairs.i] & fluid[pairs.j]).to(rho.dtype)
+        r2 = pairs.r_ij**2 + 0.01 * pairs.h**2
+        x_ji = -pairs.x_ij
+        psi = (2.0 * (rho[pairs.j] - rho[pairs.i]) / r2)[:, None] * x_ji
+        if self.delta_form == "antuono":
+            Vf = V * fluid.to(V.dtype)
+            L, _ = correction_matrix(Vf, pairs)
+            grho = gradient(rho, Vf, pairs, L)
+            psi = psi - (grho[pairs.i] + grho[pairs.j])
+        term = ff * V[pairs.j] * dot(psi, pairs.gradW_ij)
+        return self.delta * pairs.h * self.c0 * pairs.sum_i(term)
+
+    # ------------------------------------------------------------------ step
+    def initialise(self, state: ParticleState) -> ParticleState:
+        """Rates at the initial state (the first half kick needs them).
+
+        The fluid density is set from the scene's initial pressure by the equation of state and
+        the mass scaled with it (m = rho V, V kept), so that positions, volumes and densities
+        agree: a hydrostatic start is then in discrete equilibrium.
+        """
+        fluid = state.kind == FLUID
+        rho = torch.where(fluid, self.eos.density(state.p), state.rho)
+        state = state.replace(rho=rho, m=state.m * rho / state.rho)
+        state, pairs = self.neighbours.update(state)
+        r = self.acceleration(state, pairs)
+        fluid = state.kind == FLUID
+        return state.replace(p=r["p"], rho=torch.where(fluid, state.rho, r["rho"])).with_extra(
+            dv_dt=r["dv_dt"]
+        )
+
+    def step(self, state: ParticleState, dt: float) -> ParticleState:
+        """One step of length dt [s]: kick-drift-kick with the density on the drift stage.
+
+        v+ = v_n + dt/2 a_n;  rho_{n+1} = rho_n + dt drho/dt(x_n, v+);  x_{n+1} = x_n + dt v+;
+        a_{n+1} = a(x_{n+1}, rho_{n+1}, v+);  v_{n+1} = v+ + dt/2 a_{n+1}.
+        The (rho, v) pair is a Stormer-Verlet pair: acoustic modes are stable for c0 dt/h < ~1.
+        """
+        if "dv_dt" not in state.extra:
+            state = self.initialise(state)
+        state, pairs = self.neighbours.update(state)  # geometry at x_n (no rebuild)
+        fluid = state.kind == FLUID
+        v_half = state.v + 0.5 * dt * state.extra["dv_dt"]
+        if "v_wall" in state.extra:
+            v_half = torch.where(fluid[:, None], v_half, state.extra["v_wall"])
+        rho_new = state.rho + dt * self.density_rate(state, pairs, v_half)
+        x_new = state.x + dt * v_half
+        s = state.replace(x=x_new, v=v_half, rho=rho_new)
+        s, pairs = self.neighbours.update(s)
+        r = self.acceleration(s, pairs)
+        is_fluid = s.kind == FLUID
+        v_new = s.v + 0.5 * dt * r["dv_dt"]
+        if "v_wall" in s.extra:
+            v_new = torch.where(is_fluid[:, None], v_new, s.extra["v_wall"])
+        rho_new = torch.where(is_fluid, s.rho, r["rho"])
+        return s.replace(v=v_new, rho=rho_new, p=r["p"], t=s.t + dt).with_extra(dv_dt=r["dv_dt"])
+
+    def forward(self, state: ParticleState, dt: float) -> ParticleState:
+        return self.step(state, dt)

@@ -1,0 +1,301 @@
+"""The simulation: a ``torch.nn.Module`` that steps a particle state, and the run loop.
+
+``Simulation.from_config(cfg)`` is where the Hydra/OmegaConf config stops: everything below
+takes keyword arguments.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .config import ConfigError, validate
+from .kernels import make_kernel
+from .neighbours import NeighbourSearch
+from .operators import Neighbourhood
+from .scenes import Scene, build_scene
+from .state import FLUID, ParticleState
+
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+class SimulationError(RuntimeError):
+    """The run stopped: non-finite fields, particles outside the domain, solver failure."""
+
+
+def make_scheme(name: str, *, neighbours: Neighbourhood, scene: Scene, **kw) -> nn.Module:
+    """Build scheme ``name`` for ``scene`` from its config keys (minus ``name``)."""
+    if name == "wcsph":
+        from .schemes.wcsph import WCSPH
+
+        c0 = kw.pop("c0_factor") * scene.u_ref
+        return WCSPH(
+            neighbours=neighbours, rho0=scene.rho0, c0=c0, gravity=scene.gravity, nu=scene.nu, **kw
+        )
+    raise ConfigError(f"scheme.name = {name!r}: allowed ['wcsph']")
+
+
+@dataclass
+class RunInfo:
+    """What a run did: steps, wall time, neighbour builds, final time, output paths."""
+
+    steps: int
+    seconds: float
+    neighbour_builds: int
+    t: float
+    output: Path | None = None
+    checkpoint: Path | None = None
+
+
+class Simulation(nn.Module):
+    """Steps a :class:`ParticleState` with a scheme; holds constants, never particle data.
+
+    Args:
+        scene: the set-up (geometry, materials, physics flags, initial state).
+        scheme: a scheme module with ``step(state, dt)`` and ``stable_dt(state)``.
+        neighbours: the neighbour-list life cycle shared with the scheme.
+    """
+
+    def __init__(self, *, scene: Scene, scheme: nn.Module, neighbours: Neighbourhood):
+        super().__init__()
+        self.scene = scene
+        self.scheme = scheme
+        self.neighbours = neighbours
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_config(cls, cfg) -> Simulation:
+        """Build from a composed config (OmegaConf or nested dict); validates it first."""
+        c = validate(cfg)
+        dtype = DTYPES[c["runtime"]["dtype"]]
+        device = torch.device(c["runtime"]["device"])
+        sc = dict(c["scene"])
+        name = sc.pop("name")
+        h = c["kernel"]["h_factor"] * sc["dx"]
+        dim = sc.get("dim", 2)
+        kernel = make_kernel(c["kernel"]["name"], dim, h)
+        scene = build_scene(name, support=kernel.support, device=device, dtype=dtype, **sc)
+        nb_cfg = c["neighbours"]
+        search = NeighbourSearch(
+            support=kernel.support,
+            lo=scene.lo,
+            hi=scene.hi,
+            periodic=scene.periodic,
+            skin=nb_cfg["skin"] * kernel.support,
+            max_candidates=nb_cfg["max_candidates"],
+        )
+        neighbours = Neighbourhood(search, kernel, sort=nb_cfg["sort"])
+        sk = dict(c["scheme"])
+        scheme = make_scheme(sk.pop("name"), neighbours=neighbours, scene=scene, **sk)
+        sim = cls(scene=scene, scheme=scheme, neighbours=neighbours)
+        sim.config = c
+        return sim
+
+    def initial_state(self) -> ParticleState:
+        """The scene's initial state (a fresh copy)."""
+        return self.scene.state.permute(
+            torch.arange(self.scene.state.n, device=self.scene.state.device)
+        )
+
+    # ---------------------------------------------------------------- stepping
+    def forward(self, state: ParticleState, dt: float) -> ParticleState:
+        """Advance one step of dt [s]."""
+        return self.scheme.step(state, dt)
+
+    def stable_dt(self, state: ParticleState) -> float:
+        return self.scheme.stable_dt(state)
+
+    def check(self, state: ParticleState, step: int) -> None:
+        """Raise SimulationError naming the field, step, time and first particle ids on
+        non-finite values or particles outside the domain."""
+        for name in ("x", "v", "p", "rho"):
+            t = getattr(state, name)
+            bad = ~torch.isfinite(t)
+            if bad.dim() > 1:
+                bad = bad.any(-1)
+            if bool(bad.any()):
+                ids = state.id[bad][:5].tolist()
+                raise SimulationError(
+                    f"non-finite {name} at step {step}, t = {state.t:.6g} s, particle ids {ids}"
+                )
+        out = self.neighbours.search.overflow(state.x)
+        if bool(out.any()):
+            ids = state.id[out][:5].tolist()
+            raise SimulationError(
+                f"{int(out.sum())} particle(s) left the domain {self.scene.lo} .. {self.scene.hi} "
+                f"at step {step}, t = {state.t:.6g} s; first ids {ids}"
+            )
+
+    def run(
+        self,
+        state: ParticleState,
+        *,
+        t_end: float | None = None,
+        n_steps: int | None = None,
+        writer=None,
+        every: float = 0.0,
+        checkpoint_path: Path | None = None,
+        checkpoint_every: float = 0.0,
+        progress: bool = False,
+        check_every: int = 20,
+        step0: int = 0,
+        schedule: dict | None = None,
+    ) -> tuple[ParticleState, RunInfo]:
+        """Advance to ``t_end`` [s] (or ``n_steps`` steps), writing frames every ``every`` s
+        and checkpoints every ``checkpoint_every`` s. Returns (state, RunInfo).
+
+        On failure (SimulationError, solver error, overflow) the last good state is written as
+        a checkpoint (``checkpoint_path`` with suffix ``.failed.pt``) before re-raising.
+        """
+        from .io.checkpoint import save_checkpoint
+
+        if t_end is None and n_steps is None:
+            t_end = self.scene.t_end
+        t_end = math.inf if t_end is None else float(t_end)
+        n_max = math.inf if n_steps is None else int(step0 + n_steps)
+        sched = dict(schedule or {})
+        next_frame = sched.get("next_frame", state.t + every if every > 0 else math.inf)
+        next_ckpt = sched.get(
+            "next_checkpoint", state.t + checkpoint_every if checkpoint_every > 0 else math.inf
+        )
+        step = step0
+        builds0 = self.neighbours.n_builds
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            total = t_end if math.isfinite(t_end) else None
+            bar = tqdm(
+                total=total,
+                initial=state.t,
+                unit="s(sim)",
+                dynamic_ncols=True,
+                bar_format="{l_bar}{bar}| {n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]",
+            )
+        if writer is not None and writer.n_frames == 0:
+            writer.write_frame(state, extra_fields=self._frame_extras(state, writer))
+        last_good = state
+        t0 = time.perf_counter()
+        eps = 1e-12 * max(1.0, abs(t_end) if math.isfinite(t_end) else 1.0)
+
+        def payload(s, st):
+            return self.checkpoint_payload(
+                s, step=st, schedule={"next_frame": next_frame, "next_checkpoint": next_ckpt}
+            )
+
+        try:
+            while state.t < t_end - eps and step < n_max:
+                dt = self.stable_dt(state)
+                if math.isfinite(t_end):
+                    dt = min(dt, t_end - state.t)
+                state = self.forward(state, dt)
+                step += 1
+                if check_every and step % check_every == 0:
+                    self.check(state, step)
+                    last_good = state
+                if writer is not None and state.t >= next_frame - eps:
+                    self.check(state, step)
+                    writer.write_frame(state, extra_fields=self._frame_extras(state, writer))
+                    writer.write_series("diagnostics", self.diagnostics(state, step=step, dt=dt))
+                    while next_frame <= state.t + eps:
+                        next_frame += every
+                if checkpoint_path is not None and state.t >= next_ckpt - eps:
+                    while next_ckpt <= state.t + eps:
+                        next_ckpt += checkpoint_every
+                    save_checkpoint(checkpoint_path, payload(state, step))
+                if bar is not None:
+                    el = time.perf_counter() - t0
+                    bar.n = state.t
+                    bar.set_postfix_str(
+                        f"step {step}, dt {dt:.3g} s, {(step - step0) / max(el, 1e-9):.1f} steps/s",
+                        refresh=False,
+                    )
+                    bar.update(0)
+            self.check(state, step)
+        except Exception as exc:
+            if checkpoint_path is not None:
+                fail = Path(checkpoint_path).with_suffix(".failed.pt")
+                save_checkpoint(fail, payload(last_good, step))
+                raise SimulationError(f"{exc}\nlast good state saved to {fail}") from exc
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+        if writer is not None and (writer.n_frames == 0 or writer.times[-1] < state.t - eps):
+            writer.write_frame(state, extra_fields=self._frame_extras(state, writer))
+            writer.write_series("diagnostics", self.diagnostics(state, step=step, dt=0.0))
+        ck = None
+        if checkpoint_path is not None:
+            ck = save_checkpoint(checkpoint_path, payload(state, step))
+        info = RunInfo(
+            steps=step - step0,
+            seconds=time.perf_counter() - t0,
+            neighbour_builds=self.neighbours.n_builds - builds0,
+            t=state.t,
+            checkpoint=ck,
+        )
+        info.total_steps = step
+        return state, info
+
+    # ---------------------------------------------------------------- diagnostics & restart
+    def diagnostics(self, state: ParticleState, *, step: int, dt: float) -> dict:
+        """Kinetic energy [J (per m in 2D)], fluid mass [kg], max speed [m/s] (host values)."""
+        f = state.kind == FLUID
+        m = state.m[f]
+        v2 = (state.v[f] ** 2).sum(-1)
+        vals = torch.stack(
+            [0.5 * (m * v2).sum(), m.sum(), v2.max().sqrt() if v2.numel() else m.sum() * 0]
+        )
+        ke, mass, vmax = vals.tolist()
+        return {
+            "t": state.t,
+            "step": step,
+            "dt": dt,
+            "kinetic_energy": ke,
+            "mass": mass,
+            "max_speed": vmax,
+        }
+
+    def _frame_extras(self, state, writer):
+        fields = getattr(writer, "requested_extra", None) or ()
+        out = {}
+        if "speed" in fields:
+            out["speed"] = torch.linalg.vector_norm(state.v, dim=-1)
+        if "m" in fields:
+            out["m"] = state.m
+        return out or None
+
+    def checkpoint_payload(self, state: ParticleState, *, step: int, schedule: dict) -> dict:
+        from .io.checkpoint import state_to_dict
+
+        nl = self.neighbours.nl
+        return {
+            "state": state_to_dict(state),
+            "step": int(step),
+            "x_ref": None if nl is None else nl.x_ref,
+            "schedule": {k: float(v) for k, v in schedule.items()},
+            "config": getattr(self, "config", None) and _yaml(self.config),
+        }
+
+    def restore(self, payload: dict, *, device=None, dtype=None) -> tuple[ParticleState, int, dict]:
+        """State, step and output schedule from a checkpoint payload; the neighbour list is
+        rebuilt exactly as it was, so the continuation is bit-identical."""
+        from .io.checkpoint import state_from_dict
+
+        state = state_from_dict(payload["state"], device=device)
+        if dtype is not None:
+            state = state.to(dtype=dtype)
+        if payload.get("x_ref") is not None:
+            self.neighbours.restore(payload["x_ref"].to(device=state.device, dtype=state.dtype))
+        return state, int(payload["step"]), dict(payload.get("schedule") or {})
+
+
+def _yaml(c: dict) -> str:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_yaml(OmegaConf.create(c))
