@@ -220,7 +220,7 @@ def run_problem(prob, *, rtol=1e-8, constant=False, jacobi_maxiter=50000, repeat
         prob["pairs"], prob["V"], dirichlet=prob["dirichlet"], active=prob["active"]
     )
     t_op = time.perf_counter() - t0
-    b = A.rhs(prob["f"], prob["V"], prob["g"])
+    b = A.rhs(prob["f"], prob["g"])
     v = torch.randn(A.n, dtype=b.dtype)
     t_csr = _time_op(A.apply, v)
     t_pairs = _time_op(A.apply_pairs, v, reps=2)

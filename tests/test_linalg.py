@@ -267,7 +267,7 @@ def test_scatter_gather_rhs():
     A = ParticleLaplacian.from_pairs(pairs, V, dirichlet=dirichlet, active=active)
     g = torch.full((A.N,), 2.0, dtype=torch.float64)
     # a constant solution satisfies -lap p = 0 with p = 2 on Dirichlet: A 2 = lift(2)
-    b = A.rhs(torch.zeros(A.N, dtype=torch.float64), V, g)
+    b = A.rhs(None, g)
     res = cg(A, b, M=JacobiPreconditioner(A.diagonal()), rtol=1e-12)
     assert torch.allclose(res.x, torch.full_like(res.x, 2.0), atol=1e-9)
     p = A.scatter(res.x, g, fill=-1.0)

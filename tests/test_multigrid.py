@@ -47,7 +47,7 @@ def manufactured(n_side, dim=2, dtype=torch.float64, disorder=0.0, periodic=Fals
         pex = pex * torch.cos(math.pi * x[:, a])
     f = ((dim - 1) + 0.25) * math.pi**2 * pex
     A = ParticleLaplacian.from_pairs(pairs, V, dirichlet=dirichlet, active=fluid | dirichlet)
-    b = A.rhs(f, V, pex)
+    b = A.rhs(f, pex)
     return A, b, nl, x, pex
 
 
@@ -197,7 +197,7 @@ def test_fragmented_islands_and_solver_config():
     )
     assert A.n_isolated >= 1
     f = torch.ones(x.shape[0], dtype=torch.float64)
-    b = A.rhs(f, V)
+    b = A.rhs(f)
     solver = make_solver({"method": "cg", "preconditioner": "multigrid"})
     res = solver.solve(A, b, grid=nl.grid, x=x)
     assert res.converged and res.iterations <= 20 and not res.info.get("fallback")

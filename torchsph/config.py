@@ -61,6 +61,9 @@ SCHEME_KEYS: dict[str, dict[str, Key]] = {
         "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
         "dt": _num(*POS, nullable=True),
         "no_slip": _bool(),
+        "density": _str({"continuity", "summation"}),
+        "shifting": _num(lambda v: 0 <= v <= 2.5, "a number in [0, 2.5] (above ~2.5 shifting is unstable) or null", nullable=True),
+        "p_background": _num(*NONNEG),
     },
 }
 
@@ -234,6 +237,16 @@ def validate(cfg: Mapping) -> dict:
     out["restart"] = r
     # cross-key checks
     sc = out["scene"]
+    free_surface = sc["name"] in ("dam_break", "hydrostatic")
+    sk = out["scheme"]
+    if free_surface and sk.get("density") == "summation":
+        raise ConfigError(
+            f"scheme.density = summation: not allowed with a free surface (scene {sc['name']}); use continuity"
+        )
+    if free_surface and sk.get("p_background", 0) > 0:
+        raise ConfigError(
+            f"scheme.p_background = {sk['p_background']}: must be 0 with a free surface (scene {sc['name']})"
+        )
     if sc["t_end"] <= 0:
         raise ConfigError(f"scene.t_end = {sc['t_end']}: expected a number > 0")
     if sc["name"] == "taylor_green" and sc["dim"] != 2:

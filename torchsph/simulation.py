@@ -34,8 +34,16 @@ def make_scheme(name: str, *, neighbours: Neighbourhood, scene: Scene, **kw) -> 
         from .schemes.wcsph import WCSPH
 
         c0 = kw.pop("c0_factor") * scene.u_ref
+        if kw.get("shifting") is None:
+            kw["shifting"] = 0.0 if scene.free_surface else 2.0
         return WCSPH(
-            neighbours=neighbours, rho0=scene.rho0, c0=c0, gravity=scene.gravity, nu=scene.nu, **kw
+            neighbours=neighbours,
+            rho0=scene.rho0,
+            c0=c0,
+            gravity=scene.gravity,
+            nu=scene.nu,
+            u_ref=scene.u_ref,
+            **kw,
         )
     raise ConfigError(f"scheme.name = {name!r}: allowed ['wcsph']")
 

@@ -9,3 +9,6 @@ alpha: 0.0           # Monaghan artificial viscosity coefficient (0 = off)
 cfl: 0.25            # acoustic CFL number for the adaptive time step
 dt: null             # fixed time step [s]; null = adaptive (CFL, viscous, body-force limits)
 no_slip: true        # true: no-slip walls; false: free slip
+density: continuity  # continuity (with delta-SPH; free surfaces) | summation (no free surface)
+shifting: null       # particle shifting coefficient A (0 = off); null = 2 without a free surface, else 0
+p_background: 0.0    # background pressure [Pa] in the momentum equation (no free surface only)

@@ -4,7 +4,7 @@ particle Poisson operator and a configurable Poisson solver.
     from torchsph.linalg import ParticleLaplacian, BackgroundCellMultigrid, cg
     A = ParticleLaplacian.from_pairs(pairs, V, dirichlet=free_surface, active=fluid)
     M = BackgroundCellMultigrid(A, nl.grid, x)
-    res = cg(A, A.rhs(f, V), M=M, rtol=1e-8)
+    res = cg(A, A.rhs(f), M=M, rtol=1e-8)
     p = A.scatter(res.x)
 """
 

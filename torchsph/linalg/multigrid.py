@@ -193,12 +193,25 @@ def hat_prolongation(
     if bool((s <= 0).any()):
         raise RuntimeError("bilinear prolongation: a fine point has no kept coarse cell")
     w = w / s
-    keep = w > 0
-    row = torch.arange(n, device=dev).unsqueeze(1).expand_as(col)
-    # corners of one point may map to the same periodic cell on tiny grids: coalesce
-    return csr_from_coo(
-        row[keep], col[keep], w[keep], (n, n_coarse), index_dtype=index_dtype, coalesce=True
-    )
+    # sort each row's corners by column (dropped ones last), no global sort
+    col = torch.where(w > 0, col, torch.full_like(col, n_coarse))
+    col, perm = torch.sort(col, dim=1)
+    w = torch.gather(w, 1, perm)
+    valid = col < n_coarse
+    if bool(((col[:, 1:] == col[:, :-1]) & valid[:, 1:]).any()):
+        # corners of one point on the same (periodic) cell: sum them
+        row = torch.arange(n, device=dev).unsqueeze(1).expand_as(col)
+        return csr_from_coo(
+            row[valid],
+            col[valid],
+            w[valid],
+            (n, n_coarse),
+            index_dtype=index_dtype,
+            coalesce=True,
+        )
+    crow = torch.zeros(n + 1, device=dev, dtype=torch.int64)
+    crow[1:] = torch.cumsum(valid.sum(1), 0)
+    return _csr(crow, col[valid], w[valid], (n, n_coarse), index_dtype)
 
 
 def _coarsen_shape(shape):
@@ -314,7 +327,8 @@ class BackgroundCellMultigrid(Preconditioner):
         d = grid.dim
         self.dim = d
 
-        levels = [Level(A=A0, dinv=self._dinv(A0), n=n0)]
+        diag0 = op.diagonal() if hasattr(op, "diagonal") else csr_diagonal(A0)
+        levels = [Level(A=A0, dinv=self._dinv(diag0), n=n0)]
         if n0 > 0:
             # ---- level 0 -> 1: particles -> neighbour-search cells
             cell = grid.cell[index]
@@ -334,7 +348,7 @@ class BackgroundCellMultigrid(Preconditioner):
                 R = csr_transpose(P)
                 Ac = csr_matmul(R, csr_matmul(levels[-1].A, P))
                 levels[-1].P, levels[-1].R = P, R
-                levels.append(Level(A=Ac, dinv=self._dinv(Ac), n=n_c, shape=shape))
+                levels.append(Level(A=Ac, dinv=self._dinv(csr_diagonal(Ac)), n=n_c, shape=shape))
                 # ---- next: this level's kept cells become the fine points
                 cells = torch.nonzero(kept).flatten()
                 coords = self._coords(cells, shape)
@@ -370,8 +384,8 @@ class BackgroundCellMultigrid(Preconditioner):
         self.setup_seconds = time.perf_counter() - t0
 
     # ------------------------------------------------------------------ helpers
-    def _dinv(self, A):
-        diag = csr_diagonal(A)
+    @staticmethod
+    def _dinv(diag):
         safe = torch.where(diag > 0, diag, torch.ones_like(diag))
         return torch.where(diag > 0, 1.0 / safe, torch.zeros_like(diag))
 

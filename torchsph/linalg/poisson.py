@@ -28,7 +28,7 @@ skips the detection (the caller knows the unknowns are anchored). ``n_isolated``
 the count.
 
 Units: A maps p [Pa] to V_i (-lap p)_i [Pa m^(d-2)]; for -lap p = f the right-hand side is
-b_i = V_i f_i + lift(g)_i (:meth:`rhs`). For the ISPH PPE lap p = s, pass f = -s.
+b_i = V_i f_i + lift(g)_i (:meth:`rhs`, f [Pa/m^2]). For the ISPH PPE lap p = s, pass f = -s.
 
 Shapes: vectors over the unknowns are (n,) (or (n, k) for k right-hand sides); full
 particle fields are (N,). :meth:`gather` and :meth:`scatter` convert.
@@ -83,7 +83,9 @@ def connected_components(row: torch.Tensor, col: torch.Tensor, n: int, max_iter:
     gf = f.clone()
     for _ in range(max_iter):
         mngf = gf.clone()
-        mngf.scatter_reduce_(0, row, gf[col], reduce="amin", include_self=True)
+        mngf.scatter_reduce_(
+            0, row, torch.index_select(gf, 0, col), reduce="amin", include_self=True
+        )
         f_new = f.clone()
         f_new.scatter_reduce_(0, f, mngf, reduce="amin", include_self=True)  # stochastic hooking
         f_new = torch.minimum(f_new, mngf)  # aggressive hooking
@@ -142,41 +144,37 @@ class ParticleLaplacian:
         if isolated not in ("pin", "error", "ignore"):
             raise ValueError(f"isolated must be 'pin', 'error' or 'ignore', got {isolated!r}")
         N = int(V.numel())
-        dev, dtype = V.device, V.dtype
         if i.shape != j.shape or i.shape != a.shape:
             raise ValueError(
                 f"i, j, a must have the same shape, got {tuple(i.shape)}, {tuple(j.shape)}, "
                 f"{tuple(a.shape)}"
             )
         i, j = i.to(torch.int64), j.to(torch.int64)
-        a = a.to(dtype)
-        key = i * N + j
-        if key.numel() > 1 and not bool((key[1:] >= key[:-1]).all()):
-            key, perm = torch.sort(key)
-            i, j, a = i[perm], j[perm], a[perm]
+        a = a.to(V.dtype)
+        if i.numel() > 1:
+            key = i * N + j
+            if not bool((key[1:] > key[:-1]).all()):
+                key, perm = torch.sort(key)
+                i, j, a = i[perm], j[perm], a[perm]
+            del key
+        dev = V.device
         act = torch.ones(N, dtype=torch.bool, device=dev) if active is None else active.bool()
         dirm = torch.zeros(N, dtype=torch.bool, device=dev) if dirichlet is None else dirichlet
         dirm = dirm.bool()
         act = act | dirm
-        unk = act & ~dirm
-        c = -V[i] * a  # conductance V_i |a_ij| >= 0
-        m_row = unk[i] & act[j] & (c != 0)
-        diag = torch.zeros(N, device=dev, dtype=dtype).index_add_(0, i[m_row], c[m_row])
-        uu = m_row & unk[j]
-        ud = m_row & dirm[j]
-
-        pinned = torch.zeros(N, dtype=torch.bool, device=dev)
+        self.N = N
+        self.pin_value = float(pin_value)
+        self.active = act
+        self._build(i, j, a, V, dirm, index_dtype)
+        self.pinned = torch.zeros(N, dtype=torch.bool, device=dev)
         self.n_isolated = 0
         if isolated != "ignore":
-            idx = torch.nonzero(unk).flatten()
-            pos = torch.full((N,), -1, device=dev, dtype=torch.int64)
-            pos[idx] = torch.arange(idx.numel(), device=dev)
-            lab = connected_components(pos[i[uu]], pos[j[uu]], idx.numel())
-            touch = torch.zeros(idx.numel(), dtype=torch.bool, device=dev)
-            touch[pos[i[ud]]] = True
-            comp_touch = torch.zeros(idx.numel(), dtype=torch.int64, device=dev)
-            comp_touch = comp_touch.index_add_(0, lab, touch.to(torch.int64)) > 0
-            roots = (lab == torch.arange(idx.numel(), device=dev)) & ~comp_touch
+            lab = connected_components(self._row_u, self._col_u, self.n)
+            touch = torch.zeros(self.n, dtype=torch.int64, device=dev)
+            touch[self._lift_row] = 1
+            comp_touch = torch.zeros(self.n, dtype=torch.int64, device=dev)
+            comp_touch = comp_touch.index_add_(0, lab, touch) > 0
+            roots = (lab == torch.arange(self.n, device=dev)) & ~comp_touch
             self.n_isolated = int(roots.sum())
             if self.n_isolated:
                 if isolated == "error":
@@ -185,51 +183,65 @@ class ParticleLaplacian:
                         "Dirichlet particle (the Poisson matrix is singular); mark their "
                         "free surface or use isolated='pin'"
                     )
-                pinned[idx[roots]] = True
-                unk = unk & ~pinned
-                dirm = dirm | pinned
-                m_row = unk[i] & act[j] & (c != 0)
-                uu = m_row & unk[j]
-                ud = m_row & dirm[j]
-        self.N = N
-        self.pinned = pinned
-        self.pin_value = float(pin_value)
+                self.pinned[self.index[roots]] = True
+                self._build(i, j, a, V, dirm | self.pinned, index_dtype)
+        del self._row_u, self._col_u
+        self.setup_seconds = time.perf_counter() - t0
+
+    def _build(self, i, j, a, V, dirm, index_dtype):
+        """Masks, diagonal, the compressed CSR matrix and the Dirichlet lift pairs."""
+        sel = torch.index_select
+        N, dev, dtype = self.N, V.device, V.dtype
+        act = self.active
+        unk = act & ~dirm
         self.dirichlet = dirm
-        self.active = act
         self.unknown = unk
+        # per-pair conductance V_i |a_ij| on rows of unknowns towards active particles
+        keep = sel(unk, 0, i) & sel(act, 0, j) & (a != 0)
+        w = torch.where(keep, -sel(V, 0, i) * a, torch.zeros((), device=dev, dtype=dtype))
+        # diagonal by one SpMV of the (N x N) conductance matrix with ones (rows sorted)
+        crow_all = torch.zeros(N + 1, device=dev, dtype=torch.int64)
+        crow_all[1:] = torch.cumsum(torch.bincount(i, minlength=N), 0)
+        C = _csr(crow_all, j, w, (N, N), torch.int64)
+        diag = spmv(C, torch.ones(N, device=dev, dtype=dtype))
+        del C
         self.index = torch.nonzero(unk).flatten()
-        self.n = int(self.index.numel())
-        n = self.n
+        n = self.n = int(self.index.numel())
         pos = torch.full((N,), -1, device=dev, dtype=torch.int64)
         pos[self.index] = torch.arange(n, device=dev)
-        self._pos = pos
-        self.diag = diag[self.index]
-
-        # ---- CSR with the diagonal merged into each (column-sorted) row, no global sort
-        r = pos[i[uu]]
-        cc = pos[j[uu]]
-        v = -c[uu]
+        self.diag = sel(diag, 0, self.index)
+        self.volume = sel(V, 0, self.index)
+        # ---- unknown-unknown pairs, compressed numbering (rows stay sorted, cols too)
+        jd = sel(dirm, 0, j)
+        uu = torch.nonzero(keep & ~jd).flatten()
+        ud = torch.nonzero(keep & jd).flatten()
+        r = sel(pos, 0, sel(i, 0, uu))
+        cc = sel(pos, 0, sel(j, 0, uu))
+        v = -sel(w, 0, uu)
+        self._row_u, self._col_u = r, cc
+        # ---- CSR with the diagonal merged into each column-sorted row (no global sort)
         nnz_off = r.numel()
-        counts = torch.bincount(r, minlength=n)
         crow_off = torch.zeros(n + 1, device=dev, dtype=torch.int64)
-        crow_off[1:] = torch.cumsum(counts, 0)
-        n_lt = torch.bincount(r[cc < r], minlength=n)
-        e = torch.arange(nnz_off, device=dev)
-        new_off = e + r + (cc > r).to(torch.int64)
-        new_diag = crow_off[:-1] + torch.arange(n, device=dev) + n_lt
+        crow_off[1:] = torch.cumsum(torch.bincount(r, minlength=n), 0)
+        below = cc < r
+        cs = torch.zeros(nnz_off + 1, device=dev, dtype=torch.int64)
+        cs[1:] = torch.cumsum(below.to(torch.int64), 0)
+        n_lt = sel(cs, 0, crow_off[1:]) - sel(cs, 0, crow_off[:-1])
+        ar = torch.arange(n, device=dev)
+        new_off = torch.arange(nnz_off, device=dev) + r + (~below).to(torch.int64)
+        new_diag = crow_off[:-1] + ar + n_lt
         cols = torch.empty(nnz_off + n, device=dev, dtype=torch.int64)
         vals = torch.empty(nnz_off + n, device=dev, dtype=dtype)
-        cols[new_off] = cc
-        vals[new_off] = v
-        cols[new_diag] = torch.arange(n, device=dev)
-        vals[new_diag] = self.diag
+        cols.index_copy_(0, new_off, cc)
+        vals.index_copy_(0, new_off, v)
+        cols.index_copy_(0, new_diag, ar)
+        vals.index_copy_(0, new_diag, self.diag)
         crow = crow_off + torch.arange(n + 1, device=dev)
         self._A = _csr(crow, cols, vals, (n, n), index_dtype)
         # ---- Dirichlet lift: b_i += sum_{j Dirichlet} V_i |a_ij| g_j
-        self._lift_row = pos[i[ud]]
-        self._lift_j = j[ud]
-        self._lift_c = c[ud]
-        self.setup_seconds = time.perf_counter() - t0
+        self._lift_row = sel(pos, 0, sel(i, 0, ud))
+        self._lift_j = sel(j, 0, ud)
+        self._lift_c = sel(w, 0, ud)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -309,9 +321,16 @@ class ParticleLaplacian:
         out = torch.zeros(self.n, device=self.device, dtype=self.dtype)
         return out.index_add_(0, self._lift_row, self._lift_c * gd[self._lift_j])
 
-    def rhs(self, f: torch.Tensor, V: torch.Tensor, g=None) -> torch.Tensor:
-        """b (n,) for -lap p = f: b_i = V_i f_i + lift(g)_i. f, V: (N,) particle fields."""
-        return (V * f)[self.index] + self.lift(g)
+    def rhs(self, f: torch.Tensor | None, g=None) -> torch.Tensor:
+        """b (n,) for -lap p = f: b_i = V_i f_i + lift(g)_i.
+
+        f: (N,) source [Pa/m^2] on all particles (None: 0); g: Dirichlet values (N,) or a
+        scalar (None: 0). For the PPE lap p = s pass f = -s.
+        """
+        b = self.lift(g)
+        if f is not None:
+            b = b + self.volume * torch.index_select(f.to(self.dtype), 0, self.index)
+        return b
 
     def scatter(self, p: torch.Tensor, g=None, fill: float = 0.0) -> torch.Tensor:
         """Full (N,) field: p on the unknowns, the Dirichlet values on Dirichlet (and pinned)

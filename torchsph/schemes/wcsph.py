@@ -29,6 +29,7 @@ from ..operators import (
     Pairs,
     artificial_viscosity,
     correction_matrix,
+    density_summation,
     dot,
     gradient,
     gradient_symmetric,
@@ -70,6 +71,15 @@ class WCSPH(nn.Module):
         cfl: acoustic CFL number; dt: fixed step [s] or None for the adaptive rule.
         no_slip: no-slip (True) or free-slip walls.
         p_clamp_walls: clamp negative wall pressure to 0 (prevents wall sticking).
+        density: 'continuity' (with delta-SPH; free surfaces) or 'summation'
+            (rho_i = sum_j m_j W_ij; no free surface, e.g. periodic boxes).
+        shifting: particle shifting coefficient A (0 = off): after each drift the fluid moves by
+            dr_i = -A u_ref dt (2h) sum_j [1 + 0.2 (W_ij / W(dx))^4] V_j gradW_ij
+            (delta+-SPH form of Sun et al. 2017 with A = 4 Ma CFL-like scaling; Lind et al.
+            2012). For flows without a free surface (periodic boxes, closed channels).
+        u_ref: velocity scale [m/s] of the shifting law.
+        p_background: background pressure [Pa] added in the momentum equation only (against
+            the tensile instability of flows without a free surface; 0 with a free surface).
     """
 
     name = "wcsph"
@@ -91,6 +101,10 @@ class WCSPH(nn.Module):
         dt: float | None = None,
         no_slip: bool = True,
         p_clamp_walls: bool = False,
+        p_background: float = 0.0,
+        density: str = "continuity",
+        shifting: float = 0.0,
+        u_ref: float = 1.0,
     ):
         super().__init__()
         if delta_form not in ("antuono", "molteni"):
@@ -102,6 +116,11 @@ class WCSPH(nn.Module):
         self.delta, self.delta_form, self.alpha = float(delta), delta_form, float(alpha)
         self.cfl, self.dt_fixed = float(cfl), dt
         self.no_slip, self.p_clamp_walls = bool(no_slip), bool(p_clamp_walls)
+        self.p_background = float(p_background)
+        if density not in ("continuity", "summation"):
+            raise ValueError(f"scheme.density = {density!r}: allowed 'continuity', 'summation'")
+        self.density = density
+        self.shifting, self.u_ref = float(shifting), float(u_ref)
         self._wall_cache = (None, None)
 
     @property
@@ -176,7 +195,8 @@ class WCSPH(nn.Module):
         if not bool(fluid.all()):
             # wall particles keep their volume V_w = m_w / rho0: m_w,eff = rho_w V_w (Adami 2012)
             m = torch.where(fluid, m, m * rho / self.rho0)
-        dv_dt = -gradient_symmetric(p, rho, m, pairs) + g
+        p_mom = p + self.p_background if self.p_background else p
+        dv_dt = -gradient_symmetric(p_mom, rho, m, pairs) + g
         if self.nu > 0:
             if not self.no_slip and bool((~fluid).any()):
                 v_visc = torch.where(fluid[:, None], v_visc, 0.0 * v_visc)
@@ -224,6 +244,17 @@ class WCSPH(nn.Module):
         term = ff * V[pairs.j] * dot(psi, pairs.gradW_ij)
         return self.delta * pairs.h * self.c0 * pairs.sum_i(term)
 
+    def shift(self, state: ParticleState, pairs: Pairs, dt: float) -> torch.Tensor:
+        """Particle shifting displacement (N, d) [m] of the fluid (Sun et al. 2017 form)."""
+        fluid = state.kind == FLUID
+        V = state.m / state.rho
+        dx = V.mean() ** (1.0 / state.dim)
+        w_dx = self.neighbours.kernel.w(dx)
+        f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
+        gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
+        dr = -self.shifting * self.u_ref * dt * 2.0 * pairs.h * gradC
+        return torch.where(fluid[:, None], dr, torch.zeros_like(dr))
+
     # ------------------------------------------------------------------ step
     def initialise(self, state: ParticleState) -> ParticleState:
         """Rates at the initial state (the first half kick needs them).
@@ -256,10 +287,17 @@ class WCSPH(nn.Module):
         v_half = state.v + 0.5 * dt * state.extra["dv_dt"]
         if "v_wall" in state.extra:
             v_half = torch.where(fluid[:, None], v_half, state.extra["v_wall"])
-        rho_new = state.rho + dt * self.density_rate(state, pairs, v_half)
         x_new = state.x + dt * v_half
-        s = state.replace(x=x_new, v=v_half, rho=rho_new)
-        s, pairs = self.neighbours.update(s)
+        if self.shifting > 0:
+            x_new = x_new + self.shift(state, pairs, dt)
+        if self.density == "continuity":
+            rho_new = state.rho + dt * self.density_rate(state, pairs, v_half)
+            s = state.replace(x=x_new, v=v_half, rho=rho_new)
+            s, pairs = self.neighbours.update(s)
+        else:
+            s, pairs = self.neighbours.update(state.replace(x=x_new, v=v_half))
+            rho_sum = density_summation(s.m, pairs)
+            s = s.replace(rho=torch.where(s.kind == FLUID, rho_sum, s.rho))
         r = self.acceleration(s, pairs)
         is_fluid = s.kind == FLUID
         v_new = s.v + 0.5 * dt * r["dv_dt"]
