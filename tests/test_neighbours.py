@@ -44,8 +44,9 @@ def test_pairs_equal_brute_force(dim, periodic, layout):
 
 def test_points_exactly_on_cell_faces_and_cutoff():
     # cell size 0.25; points on faces and pairs exactly at the cutoff distance (excluded)
-    x = torch.tensor([[0.25, 0.25], [0.5, 0.25], [0.25, 0.5], [0.0, 0.0], [0.7499, 0.25]],
-                     dtype=torch.float64)
+    x = torch.tensor(
+        [[0.25, 0.25], [0.5, 0.25], [0.25, 0.5], [0.0, 0.0], [0.7499, 0.25]], dtype=torch.float64
+    )
     search = NeighbourSearch(support=0.25, lo=[0, 0], hi=[1, 1])
     nl = search.build(x)
     xs = x[nl.order]

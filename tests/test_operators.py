@@ -27,8 +27,9 @@ def _cloud(n, dx, disorder, dtype, seed=0):
 def _pairs(x, dx, kernel="quintic_spline", hf=1.3, periodic=True):
     k = make_kernel(kernel, 2, hf * dx)
     L = x.max().item() + dx / 2
-    nb = Neighbourhood(NeighbourSearch(support=k.support, lo=[0, 0], hi=[L, L],
-                                       periodic=[periodic, periodic]), k)
+    nb = Neighbourhood(
+        NeighbourSearch(support=k.support, lo=[0, 0], hi=[L, L], periodic=[periodic, periodic]), k
+    )
     state = make_state(x, rho0=1000.0, dx=dx)
     return nb.update(state)
 

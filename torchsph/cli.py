@@ -96,6 +96,20 @@ def run_from_config(cfg, run_dir: Path) -> Path:
     return path
 
 
+def compose(overrides=()):
+    """The composed (unvalidated) config for ``overrides``, as the command line would build it.
+
+    For scripts and tests: ``Simulation.from_config(compose(["scene=hydrostatic"]))``.
+    """
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module("torchsph.conf", version_base="1.3"):
+        return hydra_compose("config", overrides=list(overrides))
+
+
 def _hydra_main(argv: list[str]) -> int:
     import hydra
     from hydra.core.hydra_config import HydraConfig
@@ -123,8 +137,15 @@ def _hydra_main(argv: list[str]) -> int:
             raise SystemExit(3) from None
         print(f"output: {path}", flush=True)
 
-    sys.argv = [sys.argv[0], *argv]
-    task()
+    saved = sys.argv
+    sys.argv = [saved[0], *argv]
+    try:
+        task()
+    except SystemExit as exc:  # Hydra and the task exit through SystemExit: return the code
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
+    finally:
+        sys.argv = saved
     return result["rc"]
 
 

@@ -62,7 +62,11 @@ SCHEME_KEYS: dict[str, dict[str, Key]] = {
         "dt": _num(*POS, nullable=True),
         "no_slip": _bool(),
         "density": _str({"continuity", "summation"}),
-        "shifting": _num(lambda v: 0 <= v <= 2.5, "a number in [0, 2.5] (above ~2.5 shifting is unstable) or null", nullable=True),
+        "shifting": _num(
+            lambda v: 0 <= v <= 2.5,
+            "a number in [0, 2.5] (above ~2.5 shifting is unstable) or null",
+            nullable=True,
+        ),
         "p_background": _num(*NONNEG),
     },
 }

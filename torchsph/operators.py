@@ -8,6 +8,7 @@ operator and Krylov iteration.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import torch
@@ -267,11 +268,16 @@ class Neighbourhood:
         self.sort = sort
         self.nl: NeighbourList | None = None
         self.n_builds = 0
+        self.build_seconds = 0.0  # wall time spent in builds (synchronised on CUDA)
         self.version = 0  # bumped on every rebuild (caches keyed on it)
 
     def rebuild(self, state):
         """Build a new list from ``state.x``; returns the state in the list's order."""
+        t0 = time.perf_counter()
         self.nl = self.search.build(state.x, sort=self.sort)
+        if state.x.is_cuda:
+            torch.cuda.synchronize(state.x.device)
+        self.build_seconds += time.perf_counter() - t0
         self.n_builds += 1
         self.version += 1
         state = state.permute(self.nl.order) if self.sort else state

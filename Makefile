@@ -1,0 +1,39 @@
+# torchsph: the two set-up commands are `make run` and `make test`; both create .venv first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+# torch is pinned for this install path (the CPU wheel on disk); the package itself asks for a range
+TORCH ?= torch==2.13.0
+ARGS ?=
+
+.PHONY: install run test test-all lint format bench clean
+
+$(BIN)/torchsph: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet "$(TORCH)"
+	$(BIN)/pip install --quiet -e ".[dev]"
+	@touch $@
+
+install: $(BIN)/torchsph  ## create .venv and install torchsph with the test tools
+
+run: install  ## run the default scene (2D dam break at dx = 0.01 m, about a minute)
+	$(BIN)/torchsph $(ARGS)
+
+test: install  ## the default test run (fast tests; slow/gpu ones are deselected)
+	$(BIN)/python -m pytest -q $(ARGS)
+
+test-all: install  ## everything that runs without a GPU, slow validations included
+	$(BIN)/python -m pytest -q -m "not gpu" $(ARGS)
+
+lint: install
+	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+
+format: install
+	$(BIN)/ruff format . && $(BIN)/ruff check --fix .
+
+bench: install  ## throughput benchmark (writes runs/bench/throughput.json)
+	$(BIN)/python benchmarks/throughput.py $(ARGS)
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache .ruff_cache

@@ -1,0 +1,109 @@
+"""The command line: overrides, output layout, error messages, restart from a checkpoint."""
+
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from torchsph.cli import main
+
+BASE = [
+    "scene=hydrostatic",
+    "scene.dx=0.05",
+    "scene.H=0.3",
+    "scene.W=0.3",
+    "runtime.threads=1",
+    "output.progress=false",
+]
+
+
+def _run(tmp_path, name, args):
+    run_dir = tmp_path / name
+    rc = main([*BASE, *args, f"hydra.run.dir={run_dir}"])
+    return rc, run_dir
+
+
+def test_console_script_writes_frames(tmp_path):
+    run_dir = tmp_path / "run"
+    env = dict(os.environ, TORCHSPH_NO_PROGRESS="1")
+    cmd = [sys.executable, "-m", "torchsph", *BASE, "scene.t_end=0.05", "output.every=0.01"]
+    proc = subprocess.run(
+        [*cmd, f"hydra.run.dir={run_dir}"], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    last = proc.stdout.strip().splitlines()[-1]
+    assert last.startswith("output: ")
+    path = last.removeprefix("output: ")
+    assert (run_dir / "config_resolved.yaml").exists()
+    assert (run_dir / "hydrostatic.xdmf").exists()
+    with h5py.File(path, "r") as f:
+        keys = sorted(f["frames"].keys(), key=int)
+        t = np.array([f["frames"][k].attrs["t"] for k in keys])
+        # frame 0 at t = 0, then one per 0.01 s (first step at or past each time), last at t_end
+        assert len(keys) == 6, keys
+        assert t[0] == 0.0 and abs(t[-1] - 0.05) < 1e-12
+        assert np.all(np.diff(t) > 0.005)
+        fr = f["frames"][keys[-1]]
+        n = fr["x"].shape[0]
+        assert fr["x"].shape == (n, 2) and fr["v"].shape == (n, 2)
+        for k in ("p", "rho", "kind", "id"):
+            assert fr[k].shape == (n,)
+        assert set(np.unique(fr["kind"][()])) == {0, 1}
+        assert "scene:" in f.attrs["config"] and "hydrostatic" in f.attrs["config"]
+
+
+@pytest.mark.parametrize(
+    "override, words",
+    [
+        ("scene.dx=-0.01", ["scene.dx", "-0.01", "> 0"]),
+        ("+scene.dxx=0.01", ["scene.dxx", "unknown"]),
+        ("runtime.dtype=float16", ["runtime.dtype", "float16", "float32"]),
+        ("scheme.eos=ideal", ["scheme.eos", "ideal", "tait"]),
+    ],
+)
+def test_bad_override_exits_with_message(tmp_path, capsys, override, words):
+    rc, _ = _run(tmp_path, "bad", ["scene.t_end=0.01", override])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    for w in words:
+        assert w in err, (w, err)
+
+
+def test_unknown_key_without_plus_is_refused():
+    proc = subprocess.run(
+        [sys.executable, "-m", "torchsph", "scene.dxx=0.01"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode != 0
+    assert "dxx" in proc.stderr
+
+
+def test_restart_is_bit_identical(tmp_path):
+    def last_frame(run_dir):
+        with h5py.File(run_dir / "hydrostatic.h5", "r") as f:
+            keys = sorted(f["frames"].keys(), key=int)
+            fr = f["frames"][keys[-1]]
+            return {k: fr[k][()] for k in ("x", "v", "p", "rho", "id")}, fr.attrs["t"]
+
+    common = ["scene.t_end=10", "output.every=0.005", "runtime.dtype=float64"]
+    rc, full = _run(tmp_path, "full", [*common, "output.max_steps=60"])
+    assert rc == 0
+    rc, first = _run(tmp_path, "first", [*common, "output.max_steps=25"])
+    assert rc == 0
+    ck = first / "checkpoint.pt"
+    assert ck.exists()
+    rc, second = _run(tmp_path, "second", [*common, "output.max_steps=35", f"restart={ck}"])
+    assert rc == 0
+    a, ta = last_frame(full)
+    b, tb = last_frame(second)
+    assert ta == tb
+    order_a, order_b = np.argsort(a["id"]), np.argsort(b["id"])
+    for k in ("x", "v", "p", "rho"):
+        assert np.array_equal(a[k][order_a], b[k][order_b]), k
+    assert torch.get_default_dtype() == torch.float32  # the run did not leak global state
