@@ -11,7 +11,7 @@ import torch
 torch.set_num_threads(int(os.environ.get("TORCHSPH_TEST_THREADS", "2")))
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
+SHARED_DATA = Path(os.environ.get("TORCHSPH_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
 def tol(dtype: torch.dtype, *, f64: float = 1e-12, f32: float = 1e-5) -> float:

@@ -49,28 +49,6 @@ def _str(choices=None, nullable=False):
 POS = (lambda v: v > 0, "a number > 0")
 NONNEG = (lambda v: v >= 0, "a number >= 0")
 
-SCHEME_KEYS: dict[str, dict[str, Key]] = {
-    "wcsph": {
-        "name": _str({"wcsph"}),
-        "c0_factor": _num(lambda v: v >= 1, "a number >= 1 (c0 / velocity scale)"),
-        "eos": _str({"tait", "linear"}),
-        "gamma": _num(lambda v: v >= 1, "a number >= 1"),
-        "delta": _num(*NONNEG),
-        "delta_form": _str({"antuono", "molteni"}),
-        "alpha": _num(*NONNEG),
-        "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
-        "dt": _num(*POS, nullable=True),
-        "no_slip": _bool(),
-        "density": _str({"continuity", "summation"}),
-        "shifting": _num(
-            lambda v: 0 <= v <= 2.5,
-            "a number in [0, 2.5] (above ~2.5 shifting is unstable) or null",
-            nullable=True,
-        ),
-        "p_background": _num(*NONNEG),
-    },
-}
-
 KERNEL_KEYS = {
     "name": _str({"cubic_spline", "wendland_c2", "quintic_spline"}),
     "h_factor": _num(
@@ -118,6 +96,14 @@ SCENE_POSITIVE = {
     "width",
 }
 SCENE_NONNEG = {"nu", "g", "F", "disorder"}
+
+
+FREE_SURFACE_SCENES = ("dam_break", "hydrostatic")
+
+
+def has_free_surface(scene_cfg: Mapping) -> bool:
+    """Whether the configured scene has a free surface (decided before the scene is built)."""
+    return scene_cfg["name"] in FREE_SURFACE_SCENES
 
 
 def _check_group(group: str, cfg: Mapping, spec: Mapping[str, Key]) -> dict:
@@ -194,7 +180,32 @@ def _check_device(dev: str) -> None:
         raise ConfigError(f"runtime.device = {dev!r}: expected cpu, cuda or cuda:N")
 
 
-TOP_KEYS = {"scene", "scheme", "kernel", "neighbours", "runtime", "output", "restart", "experiment"}
+TOP_KEYS = {
+    "scene",
+    "scheme",
+    "solver",
+    "kernel",
+    "neighbours",
+    "runtime",
+    "output",
+    "restart",
+    "experiment",
+}
+
+
+def _check_solver(cfg) -> dict | None:
+    """The linear-solver group (used by implicit schemes), checked by torchsph.linalg."""
+    if cfg is None:
+        return None
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(f"solver = {cfg!r}: expected a config group (e.g. solver=mgcg)")
+    from .linalg import make_solver
+
+    try:
+        make_solver(dict(cfg))
+    except ValueError as exc:
+        raise ConfigError(str(exc).replace("solver config: ", "solver.")) from None
+    return dict(cfg)
 
 
 def validate(cfg: Mapping) -> dict:
@@ -220,11 +231,12 @@ def validate(cfg: Mapping) -> dict:
     out: dict[str, Any] = {}
     scene = dict(cfg["scene"])
     out["scene"] = _check_group("scene", scene, scene_spec(scene.get("name")))
+    from .schemes import scheme_module
+
     scheme = dict(cfg["scheme"])
-    sname = scheme.get("name")
-    if sname not in SCHEME_KEYS:
-        raise ConfigError(f"scheme.name = {sname!r}: allowed {sorted(SCHEME_KEYS)}")
-    out["scheme"] = _check_group("scheme", scheme, SCHEME_KEYS[sname])
+    smod = scheme_module(scheme.get("name"))
+    out["scheme"] = _check_group("scheme", scheme, smod.CONFIG_KEYS)
+    out["solver"] = _check_solver(cfg.get("solver"))
     out["kernel"] = _check_group("kernel", cfg["kernel"], KERNEL_KEYS)
     out["neighbours"] = _check_group("neighbours", cfg.get("neighbours", {}), NEIGHBOUR_KEYS)
     out["runtime"] = _check_group("runtime", cfg["runtime"], RUNTIME_KEYS)
@@ -241,16 +253,8 @@ def validate(cfg: Mapping) -> dict:
     out["restart"] = r
     # cross-key checks
     sc = out["scene"]
-    free_surface = sc["name"] in ("dam_break", "hydrostatic")
-    sk = out["scheme"]
-    if free_surface and sk.get("density") == "summation":
-        raise ConfigError(
-            f"scheme.density = summation: not allowed with a free surface (scene {sc['name']}); use continuity"
-        )
-    if free_surface and sk.get("p_background", 0) > 0:
-        raise ConfigError(
-            f"scheme.p_background = {sk['p_background']}: must be 0 with a free surface (scene {sc['name']})"
-        )
+    if hasattr(smod, "cross_check"):
+        smod.cross_check(out)
     if sc["t_end"] <= 0:
         raise ConfigError(f"scene.t_end = {sc['t_end']}: expected a number > 0")
     if sc["name"] == "taylor_green" and sc["dim"] != 2:

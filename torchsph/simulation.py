@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .config import ConfigError, validate
+from .config import validate
 from .kernels import make_kernel
 from .neighbours import NeighbourSearch
 from .operators import Neighbourhood
@@ -28,24 +28,13 @@ class SimulationError(RuntimeError):
     """The run stopped: non-finite fields, particles outside the domain, solver failure."""
 
 
-def make_scheme(name: str, *, neighbours: Neighbourhood, scene: Scene, **kw) -> nn.Module:
-    """Build scheme ``name`` for ``scene`` from its config keys (minus ``name``)."""
-    if name == "wcsph":
-        from .schemes.wcsph import WCSPH
+def make_scheme(
+    name: str, *, neighbours: Neighbourhood, scene: Scene, solver: dict | None = None, **kw
+) -> nn.Module:
+    """Build scheme ``name`` for ``scene`` from its validated config keys (minus ``name``)."""
+    from .schemes import scheme_module
 
-        c0 = kw.pop("c0_factor") * scene.u_ref
-        if kw.get("shifting") is None:
-            kw["shifting"] = 0.0 if scene.free_surface else 2.0
-        return WCSPH(
-            neighbours=neighbours,
-            rho0=scene.rho0,
-            c0=c0,
-            gravity=scene.gravity,
-            nu=scene.nu,
-            u_ref=scene.u_ref,
-            **kw,
-        )
-    raise ConfigError(f"scheme.name = {name!r}: allowed ['wcsph']")
+    return scheme_module(name).from_config(kw, neighbours=neighbours, scene=scene, solver=solver)
 
 
 @dataclass
@@ -99,7 +88,9 @@ class Simulation(nn.Module):
         )
         neighbours = Neighbourhood(search, kernel, sort=nb_cfg["sort"])
         sk = dict(c["scheme"])
-        scheme = make_scheme(sk.pop("name"), neighbours=neighbours, scene=scene, **sk)
+        scheme = make_scheme(
+            sk.pop("name"), neighbours=neighbours, scene=scene, solver=c.get("solver"), **sk
+        )
         sim = cls(scene=scene, scheme=scheme, neighbours=neighbours)
         sim.config = c
         return sim

@@ -1,0 +1,38 @@
+"""Time-stepping schemes, looked up by name.
+
+Each scheme module defines ``CONFIG_KEYS`` (the allowed keys of its ``conf/scheme/<name>.yaml``,
+as :class:`torchsph.config.Key` checks) and ``from_config(cfg, *, neighbours, scene, solver)``
+returning an ``nn.Module`` with ``step(state, dt)``, ``stable_dt(state)`` and
+``initialise(state)``. ``cfg`` is the validated scheme group without ``name``; ``solver`` the
+validated ``solver`` group (implicit schemes) or None. A module may also define
+``cross_check(cfg: dict) -> None`` raising ConfigError for combinations it cannot run.
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+SCHEMES = {
+    "wcsph": "torchsph.schemes.wcsph",  # explicit weakly compressible SPH
+    "isph": "torchsph.schemes.isph",  # projection incompressible SPH
+    "vms": "torchsph.schemes.vms",  # velocity-pressure monolithic implicit, VMS-stabilised
+}
+
+
+def available() -> list[str]:
+    """Scheme names whose module is present."""
+    out = []
+    for name, mod in SCHEMES.items():
+        if importlib.util.find_spec(mod) is not None:
+            out.append(name)
+    return out
+
+
+def scheme_module(name) -> ModuleType:
+    """The module of scheme ``name``; ConfigError if the name is unknown."""
+    from ..config import ConfigError
+
+    if name not in SCHEMES or importlib.util.find_spec(SCHEMES[name]) is None:
+        raise ConfigError(f"scheme.name = {name!r}: allowed {available()}")
+    return importlib.import_module(SCHEMES[name])

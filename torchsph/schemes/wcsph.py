@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from ..boundary import WallPairs, extrapolate_wall
+from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
 from ..operators import (
     Neighbourhood,
     Pairs,
@@ -308,3 +309,57 @@ class WCSPH(nn.Module):
 
     def forward(self, state: ParticleState, dt: float) -> ParticleState:
         return self.step(state, dt)
+
+
+# ---------------------------------------------------------------- configuration
+CONFIG_KEYS = {
+    "name": _str({"wcsph"}),
+    "c0_factor": _num(lambda v: v >= 1, "a number >= 1 (c0 / velocity scale)"),
+    "eos": _str({"tait", "linear"}),
+    "gamma": _num(lambda v: v >= 1, "a number >= 1"),
+    "delta": _num(*NONNEG),
+    "delta_form": _str({"antuono", "molteni"}),
+    "alpha": _num(*NONNEG),
+    "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "dt": _num(*POS, nullable=True),
+    "no_slip": _bool(),
+    "density": _str({"continuity", "summation"}),
+    "shifting": _num(
+        lambda v: 0 <= v <= 2.5,
+        "a number in [0, 2.5] (above ~2.5 shifting is unstable) or null",
+        nullable=True,
+    ),
+    "p_background": _num(*NONNEG),
+}
+
+
+def cross_check(cfg: dict) -> None:
+    """Combinations the scheme cannot run (raises ConfigError)."""
+    sc, sk = cfg["scene"], cfg["scheme"]
+    if has_free_surface(sc) and sk["density"] == "summation":
+        raise ConfigError(
+            f"scheme.density = summation: not allowed with a free surface (scene {sc['name']}); "
+            "use continuity"
+        )
+    if has_free_surface(sc) and sk["p_background"] > 0:
+        raise ConfigError(
+            f"scheme.p_background = {sk['p_background']}: must be 0 with a free surface "
+            f"(scene {sc['name']})"
+        )
+
+
+def from_config(cfg: dict, *, neighbours, scene, solver=None) -> WCSPH:
+    """WCSPH from the validated scheme group (without ``name``)."""
+    kw = dict(cfg)
+    c0 = kw.pop("c0_factor") * scene.u_ref
+    if kw.get("shifting") is None:
+        kw["shifting"] = 0.0 if scene.free_surface else 2.0
+    return WCSPH(
+        neighbours=neighbours,
+        rho0=scene.rho0,
+        c0=c0,
+        gravity=scene.gravity,
+        nu=scene.nu,
+        u_ref=scene.u_ref,
+        **kw,
+    )
