@@ -194,6 +194,9 @@ class Simulation(nn.Module):
                     dt = min(dt, t_end - state.t)
                 state = self.forward(state, dt)
                 step += 1
+                stats = getattr(self.scheme, "last_stats", None)  # implicit schemes' solves
+                if writer is not None and stats:
+                    writer.write_series("solver", {"t": state.t, "step": step, **stats})
                 if check_every and step % check_every == 0:
                     self.check(state, step)
                     last_good = state
@@ -210,10 +213,12 @@ class Simulation(nn.Module):
                 if bar is not None:
                     el = time.perf_counter() - t0
                     bar.n = state.t
-                    bar.set_postfix_str(
-                        f"step {step}, dt {dt:.3g} s, {(step - step0) / max(el, 1e-9):.1f} steps/s",
-                        refresh=False,
+                    post = (
+                        f"step {step}, dt {dt:.3g} s, {(step - step0) / max(el, 1e-9):.1f} steps/s"
                     )
+                    if stats and "iterations" in stats:
+                        post += f", {stats['iterations']} its"
+                    bar.set_postfix_str(post, refresh=False)
                     bar.update(0)
             self.check(state, step)
         except Exception as exc:
