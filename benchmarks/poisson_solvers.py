@@ -205,6 +205,60 @@ def fragmented(dx: float, *, seed: int = 0, n_drops: int = 150, dtype=None):
     )
 
 
+def snapshot(path: str, frame: int = -1, *, seed: int = 0, dtype=None):
+    """A real free-surface snapshot: one frame of a torchsph run file (e.g. a WCSPH dam break
+    after the wall impact). Free surface by the position divergence
+    (:func:`torchsph.free_surface.detect`), walls as inactive Neumann dummies; the same
+    stand-in source as ``fragmented``."""
+    import h5py
+
+    from torchsph import free_surface
+
+    dtype = dtype or torch.float64
+    with h5py.File(path, "r") as fh:
+        keys = sorted(fh["frames"].keys(), key=int)
+        fr = fh["frames"][keys[frame]]
+        x = torch.as_tensor(fr["x"][()], dtype=dtype)
+        kind = torch.as_tensor(fr["kind"][()])
+        t = float(fr.attrs["t"])
+        dx = float(fh.attrs["dx"])
+        h_fac = float(fh.attrs["h"]) / dx
+    dim = x.shape[1]
+    kernel = WendlandC2(dim, 1.2 * dx)  # as the other problems
+    lo = (x.min(0).values - dx).tolist()
+    hi = (x.max(0).values + dx).tolist()
+    search = NeighbourSearch(support=kernel.support, lo=lo, hi=hi)
+    t0 = time.perf_counter()
+    nl = search.build(x)
+    t_nl = time.perf_counter() - t0
+    x, kind = x[nl.order], kind[nl.order]
+    pairs = pair_geometry(x, nl, kernel)
+    V = torch.full((x.shape[0],), dx**dim, dtype=dtype)
+    fluid = kind == 0
+    dirichlet = free_surface.detect(V, kind, pairs, method="number_density", w0=kernel.w0())
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.randn(x.shape[0], generator=g, dtype=dtype)
+    f = 1.0 + 0.5 * torch.sin(3 * math.pi * x[:, 0]) * torch.cos(2 * math.pi * x[:, 1])
+    f = f + 0.2 * noise
+    return dict(
+        name=f"snapshot_t{t:.2f}",
+        dim=dim,
+        x=x,
+        nl=nl,
+        pairs=pairs,
+        V=V,
+        dirichlet=dirichlet,
+        active=fluid,
+        f=f,
+        g=None,
+        p_exact=None,
+        dx=dx,
+        t_neighbours=t_nl,
+        n_fluid=int(fluid.sum()),
+        h_factor_of_run=h_fac,
+    )
+
+
 # ---------------------------------------------------------------------------- measurement
 def _time_op(fn, v, reps=5):
     fn(v)
@@ -323,7 +377,14 @@ def main(argv=None):
     ap.add_argument("--disorder", type=float, default=0.0, help="also run 2D with this jitter")
     ap.add_argument("--repeat", type=int, default=1, help="solves per case (best kept)")
     ap.add_argument("--no-constant", action="store_true", help="skip piecewise-constant MG")
-    ap.add_argument("--only", choices=["2d", "3d", "fragmented"], default=None)
+    ap.add_argument("--only", choices=["2d", "3d", "fragmented", "snapshot"], default=None)
+    ap.add_argument(
+        "--snapshot",
+        action="append",
+        default=[],
+        metavar="RUN.h5[:FRAME]",
+        help="also solve on a frame of a run file (e.g. a dam break after impact); repeatable",
+    )
     ap.add_argument("--out", default=os.path.join("runs", "bench", "poisson_solvers.json"))
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -347,6 +408,10 @@ def main(argv=None):
     if args.only in (None, "fragmented"):
         for dx in frag:
             records += run_problem(fragmented(dx), repeat=args.repeat)
+    if args.only in (None, "snapshot"):
+        for spec in args.snapshot:
+            path, _, k = spec.partition(":")
+            records += run_problem(snapshot(path, int(k) if k else -1), repeat=args.repeat)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     tmp = args.out + ".tmp"
     with open(tmp, "w") as fh:

@@ -83,3 +83,18 @@ def test_pair_list_memory_is_bounded():
     per_particle = nl.nbytes() / x.shape[0]
     assert nl.n_pairs / x.shape[0] < 30
     assert per_particle < 600, per_particle
+
+
+def test_open_top_keeps_pairs_exact():
+    """Particles above an open upper face are clamped into the top cell layer: same pairs."""
+    from torchsph.neighbours import NeighbourSearch, brute_force_pairs
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(400, 2, generator=g, dtype=torch.float64) * torch.tensor([1.0, 3.0])
+    search = NeighbourSearch(support=0.1, lo=[0.0, 0.0], hi=[1.0, 1.0], open_hi=[False, True])
+    nl = search.build(x, sort=False)
+    got = set(zip(nl.i.tolist(), nl.j.tolist()))
+    assert got == brute_force_pairs(x, search.cutoff)
+    assert not bool(search.overflow(x).any())
+    closed = NeighbourSearch(support=0.1, lo=[0.0, 0.0], hi=[1.0, 1.0])
+    assert bool(closed.overflow(x).any())

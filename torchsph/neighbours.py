@@ -126,6 +126,9 @@ class NeighbourSearch:
         skin: Verlet skin [m]; the list holds pairs with r < support + skin and stays valid
             while no particle has moved more than skin / 2.
         max_candidates: candidate pairs processed per chunk (bounds transient memory).
+        open_hi: per-axis flags for an open upper face (a free surface with no lid): particles
+            beyond it are counted in the last cell layer. Pairs stay exact (the clamp is
+            monotone and cells are at least a cutoff wide); only that layer gets crowded.
     """
 
     def __init__(
@@ -137,6 +140,7 @@ class NeighbourSearch:
         periodic=None,
         skin: float = 0.0,
         max_candidates: int = 2_000_000,
+        open_hi=None,
     ):
         self.lo = [float(a) for a in lo]
         self.hi = [float(b) for b in hi]
@@ -150,6 +154,9 @@ class NeighbourSearch:
             raise ValueError(f"support must be > 0, got {support}")
         if skin < 0:
             raise ValueError(f"skin must be >= 0, got {skin}")
+        self.open_hi = tuple(bool(o) for o in (open_hi or [False] * d))
+        if len(self.open_hi) != d or any(o and p for o, p in zip(self.open_hi, self.periodic)):
+            raise ValueError(f"open_hi must have {d} entries, none on a periodic axis: {open_hi}")
         self.support = float(support)
         self.skin = float(skin)
         self.cutoff = self.support + self.skin
@@ -215,6 +222,9 @@ class NeighbourSearch:
         shape = torch.tensor(self.shape, device=x.device, dtype=torch.int64)
         per = torch.tensor(self.periodic, device=x.device)
         c = torch.where(per, torch.remainder(c, shape), c)
+        if any(self.open_hi):
+            top = torch.tensor(self.open_hi, device=x.device)
+            c = torch.where(top & (c >= shape), shape - 1, c)
         bad = ((c < 0) | (c >= shape)).any(-1)
         if bool(bad.any()):
             idx = torch.nonzero(bad).flatten()[:5].tolist()
@@ -339,11 +349,12 @@ class NeighbourSearch:
         return bool(self.max_displacement(nl, x) > 0.5 * self.skin)
 
     def overflow(self, x: torch.Tensor) -> torch.Tensor:
-        """(N,) bool: particles outside the grid on non-periodic axes."""
+        """(N,) bool: particles outside the grid on non-periodic axes (open faces excepted)."""
         lo = torch.tensor(self.lo, device=x.device, dtype=x.dtype)
         hi = torch.tensor(self.hi, device=x.device, dtype=x.dtype)
         per = torch.tensor(self.periodic, device=x.device)
-        out = ((x < lo) | (x >= hi)) & ~per
+        top = torch.tensor(self.open_hi, device=x.device)
+        out = ((x < lo) | ((x >= hi) & ~top)) & ~per
         return out.any(-1)
 
 

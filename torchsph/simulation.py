@@ -85,6 +85,7 @@ class Simulation(nn.Module):
             periodic=scene.periodic,
             skin=nb_cfg["skin"] * kernel.support,
             max_candidates=nb_cfg["max_candidates"],
+            open_hi=scene.open_hi,
         )
         neighbours = Neighbourhood(search, kernel, sort=nb_cfg["sort"])
         sk = dict(c["scheme"])

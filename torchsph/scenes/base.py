@@ -25,6 +25,8 @@ class Scene:
         t_end: default end time [s]. free_surface: whether a free surface exists.
         wall_velocity: (dim,) tensor per wall particle in ``state.extra['v_wall']`` if moving.
         length: reference length [m] (e.g. water depth H).
+        open_hi: per-axis open upper faces (a free surface with no lid: splashes may leave the
+            grid upwards without stopping the run); None = all closed.
         info: scene-specific numbers (e.g. tank geometry, probe points).
         analytic: optional callables of (x, t) for validation (``'v'``, ``'p'``).
     """
@@ -42,6 +44,7 @@ class Scene:
     t_end: float
     free_surface: bool
     length: float = 1.0
+    open_hi: list[bool] | None = None
     info: dict = field(default_factory=dict)
     analytic: dict[str, Callable] = field(default_factory=dict)
 

@@ -74,6 +74,7 @@ def hydrostatic(
         u_ref=math.sqrt(g * H),
         t_end=t_end,
         free_surface=True,
+        open_hi=[False] * (dim - 1) + [True],
         length=H,
         info={"H": H, "W": W},
         analytic={"p": p_exact},
@@ -262,6 +263,7 @@ def dam_break(
         u_ref=2.0 * math.sqrt(g * H),
         t_end=t_end,
         free_surface=True,
+        open_hi=[False] * (dim - 1) + [True],
         length=H,
         info={
             "H": H,
