@@ -98,3 +98,19 @@ def test_open_top_keeps_pairs_exact():
     assert not bool(search.overflow(x).any())
     closed = NeighbourSearch(support=0.1, lo=[0.0, 0.0], hi=[1.0, 1.0])
     assert bool(closed.overflow(x).any())
+
+
+@pytest.mark.parametrize("dx", [0.04, 0.035])
+def test_scene_lengths_snap_to_the_lattice(dx):
+    """A tank width that is not a multiple of dx is snapped (with a warning), so the walls
+    still enclose the fluid inside the grid."""
+    from torchsph.cli import compose
+    from torchsph.simulation import Simulation
+
+    with pytest.warns(UserWarning, match="snapped"):
+        sim = Simulation.from_config(compose(["scene=hydrostatic", f"scene.dx={dx}"]))
+    s = sim.initial_state()
+    assert not bool(sim.neighbours.search.overflow(s.x).any())
+    W = sim.scene.info["snapped"]["W"][1]
+    fluid = s.x[s.kind == 0]
+    assert abs(float(fluid[:, 0].max()) - (W - dx / 2)) < 1e-12

@@ -5,6 +5,7 @@ radius [m], to size the wall layers), ``device`` and ``dtype``, and returns a :c
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 
@@ -292,4 +293,25 @@ def build_scene(name: str, *, support: float, device=None, dtype=torch.float64, 
         builder = SCENES[name]
     except KeyError:
         raise ValueError(f"scene.name = {name!r}: allowed {sorted(SCENES)}") from None
-    return builder(support=support, device=device, dtype=dtype, **kwargs)
+    snapped = {}
+    dx = kwargs.get("dx")
+    for key in SNAP_KEYS & set(kwargs):
+        asked = float(kwargs[key])
+        used = dx * max(1, round(asked / dx))
+        if abs(used - asked) > 1e-9 * max(asked, dx):
+            snapped[key] = (asked, used)
+            kwargs[key] = used
+    if snapped:
+        text = ", ".join(f"scene.{k} = {a:g} -> {u:g}" for k, (a, u) in sorted(snapped.items()))
+        warnings.warn(
+            f"scene {name}: lengths snapped to whole multiples of dx = {dx:g} ({text})",
+            stacklevel=2,
+        )
+    scene = builder(support=support, device=device, dtype=dtype, **kwargs)
+    if snapped:
+        scene.info["snapped"] = {k: list(v) for k, v in snapped.items()}
+    return scene
+
+
+# geometry lengths that the particle lattice must fill exactly (snapped to multiples of dx)
+SNAP_KEYS = {"H", "W", "L", "tank_length", "tank_height", "width"}
