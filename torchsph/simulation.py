@@ -58,11 +58,15 @@ class Simulation(nn.Module):
         neighbours: the neighbour-list life cycle shared with the scheme.
     """
 
-    def __init__(self, *, scene: Scene, scheme: nn.Module, neighbours: Neighbourhood):
+    def __init__(self, *, scene: Scene, scheme: nn.Module, neighbours: Neighbourhood, domain=None):
         super().__init__()
         self.scene = scene
         self.scheme = scheme
         self.neighbours = neighbours
+        # distributed runs: a torchsph.distributed.Domain (None = one process, a strict no-op)
+        self.domain = domain
+        if domain is not None:
+            domain.attach(neighbours)
 
     # ---------------------------------------------------------------- construction
     @classmethod
@@ -92,23 +96,36 @@ class Simulation(nn.Module):
         scheme = make_scheme(
             sk.pop("name"), neighbours=neighbours, scene=scene, solver=c.get("solver"), **sk
         )
-        sim = cls(scene=scene, scheme=scheme, neighbours=neighbours)
+        from .distributed.domain import make_domain
+
+        domain = make_domain(
+            search, support=kernel.support, depth=getattr(scheme, "halo_depth", 4)
+        )  # None unless torch.distributed runs with > 1 rank
+        sim = cls(scene=scene, scheme=scheme, neighbours=neighbours, domain=domain)
         sim.config = c
         return sim
 
     def initial_state(self) -> ParticleState:
-        """The scene's initial state (a fresh copy)."""
-        return self.scene.state.permute(
+        """The scene's initial state (a fresh copy; this rank's part when distributed)."""
+        state = self.scene.state.permute(
             torch.arange(self.scene.state.n, device=self.scene.state.device)
         )
+        return state if self.domain is None else self.domain.distribute(state)
 
     # ---------------------------------------------------------------- stepping
     def forward(self, state: ParticleState, dt: float) -> ParticleState:
         """Advance one step of dt [s]."""
-        return self.scheme.step(state, dt)
+        if self.domain is None:
+            return self.scheme.step(state, dt)
+        d = self.domain
+        if getattr(self.scheme, "name", "") == "wcsph" and "dv_dt" not in state.extra:
+            state = d.strip(self.scheme.initialise(d.exchange(state)))  # exact first rates
+        return d.strip(self.scheme.step(d.exchange(state), dt))
 
     def stable_dt(self, state: ParticleState) -> float:
-        return self.scheme.stable_dt(state)
+        if self.domain is None:
+            return self.scheme.stable_dt(state)
+        return self.domain.min(self.scheme.stable_dt(state) if state.n else math.inf)
 
     def check(self, state: ParticleState, step: int) -> None:
         """Raise SimulationError naming the field, step, time and first particle ids on
@@ -183,6 +200,9 @@ class Simulation(nn.Module):
         t0 = time.perf_counter()
         eps = 1e-12 * max(1.0, abs(t_end) if math.isfinite(t_end) else 1.0)
 
+        def _save(path, pl):  # distributed: rank 0 holds the gathered payload
+            return Path(path) if pl is None else save_checkpoint(path, pl)
+
         def payload(s, st):
             return self.checkpoint_payload(
                 s, step=st, schedule={"next_frame": next_frame, "next_checkpoint": next_ckpt}
@@ -210,7 +230,7 @@ class Simulation(nn.Module):
                 if checkpoint_path is not None and state.t >= next_ckpt - eps:
                     while next_ckpt <= state.t + eps:
                         next_ckpt += checkpoint_every
-                    save_checkpoint(checkpoint_path, payload(state, step))
+                    _save(checkpoint_path, payload(state, step))
                 if bar is not None:
                     el = time.perf_counter() - t0
                     bar.n = state.t
@@ -225,7 +245,12 @@ class Simulation(nn.Module):
         except Exception as exc:
             if checkpoint_path is not None:
                 fail = Path(checkpoint_path).with_suffix(".failed.pt")
-                save_checkpoint(fail, payload(last_good, step))
+                if self.domain is not None:  # no collectives on the failure path
+                    fail = fail.with_suffix(f".rank{self.domain.rank}.pt")
+                    pl = self.checkpoint_payload(last_good, step=step, schedule={}, gather=False)
+                    save_checkpoint(fail, pl)
+                else:
+                    save_checkpoint(fail, payload(last_good, step))
                 raise SimulationError(f"{exc}\nlast good state saved to {fail}") from exc
             raise
         finally:
@@ -236,7 +261,7 @@ class Simulation(nn.Module):
             writer.write_series("diagnostics", self.diagnostics(state, step=step, dt=0.0))
         ck = None
         if checkpoint_path is not None:
-            ck = save_checkpoint(checkpoint_path, payload(state, step))
+            ck = _save(checkpoint_path, payload(state, step))
         info = RunInfo(
             steps=step - step0,
             seconds=time.perf_counter() - t0,
@@ -256,6 +281,10 @@ class Simulation(nn.Module):
         vals = torch.stack(
             [0.5 * (m * v2).sum(), m.sum(), v2.max().sqrt() if v2.numel() else m.sum() * 0]
         )
+        if self.domain is not None:  # global sums and maximum
+            vals = torch.cat(
+                [self.domain.allreduce(vals[:2], "sum"), self.domain.allreduce(vals[2:], "max")]
+            )
         ke, mass, vmax = vals.tolist()
         return {
             "t": state.t,
@@ -275,10 +304,16 @@ class Simulation(nn.Module):
             out["m"] = state.m
         return out or None
 
-    def checkpoint_payload(self, state: ParticleState, *, step: int, schedule: dict) -> dict:
+    def checkpoint_payload(
+        self, state: ParticleState, *, step: int, schedule: dict, gather: bool = True
+    ) -> dict | None:
         from .io.checkpoint import state_to_dict
 
         nl = self.neighbours.nl
+        if self.domain is not None:  # all ranks' particles by global id, on rank 0
+            state, nl = (self.domain.gather(state) if gather else state), None
+            if state is None:
+                return None
         return {
             "state": state_to_dict(state),
             "step": int(step),
@@ -295,6 +330,12 @@ class Simulation(nn.Module):
         state = state_from_dict(payload["state"], device=device)
         if dtype is not None:
             state = state.to(dtype=dtype)
+        if self.domain is not None:  # any rank count: re-decompose the saved particles
+            return (
+                self.domain.distribute(state),
+                int(payload["step"]),
+                dict(payload.get("schedule") or {}),
+            )
         if payload.get("x_ref") is not None:
             self.neighbours.restore(payload["x_ref"].to(device=state.device, dtype=state.dtype))
         return state, int(payload["step"]), dict(payload.get("schedule") or {})

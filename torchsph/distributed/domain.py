@@ -1,0 +1,555 @@
+"""Domain decomposition, particle migration and halo (ghost) exchange over ``torch.distributed``.
+
+Decomposition: every rank owns an axis-aligned box of background cells (the neighbour-search
+grid, so cuts lie on cell boundaries). ``method="rcb"`` bisects recursively along the longest
+*occupied* axis of each box, splitting its particles in proportion to the ranks on each side;
+``method="slabs"`` makes all cuts along one axis. Both are built from per-cell particle-count
+histograms reduced with one ``all_reduce`` per bisection level (no particle is moved to build
+them) and are recomputed when the load imbalance max/mean exceeds ``rebalance``.
+
+Life cycle (driven by :class:`~torchsph.simulation.Simulation`, schemes stay unaware):
+
+    local = domain.exchange(owned)   # owned + ghosts, in the neighbour list's current order
+    local = scheme.step(local, dt)   # runs on owned and ghost particles alike
+    owned = domain.strip(local)      # owned particles only, in the domain's canonical order
+
+At a *domain rebuild* (first call, or when some particle has moved more than skin/2 since the
+last one, checked globally) particles migrate to the rank owning their cell and the ghost lists
+are rebuilt: rank s sends to rank r every owned particle within ``halo_width`` (Euclidean,
+minimum image on periodic axes) of r's box. Between rebuilds the ghost set and its order are
+fixed and only the float fields travel (one ``all_to_all_single`` per exchange), so the
+neighbour list of the local particles stays valid across steps exactly as in a serial run.
+
+The halo is deep enough that an explicit step computes every owned particle exactly as the
+serial run does (up to the order of floating-point sums): ``halo_width = depth * support +
+2 * skin`` where ``depth`` is the number of dependent neighbour passes of one step (WCSPH with
+delta-SPH and Adami walls: 4). Implicit schemes refresh ghost values of a vector inside their
+Krylov iterations with :meth:`Domain.halo_update` and reduce with a
+:class:`~torchsph.distributed.comm.DistributedReducer` (:meth:`Domain.reducer`).
+
+One process: :func:`make_domain` returns ``None`` and nothing here runs (strict no-op).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+
+from ..state import ParticleState
+from .comm import DistributedReducer, is_distributed
+
+_CORE_F = ("x", "v", "p", "rho", "m")
+_CORE_I = ("kind", "id")
+
+
+@dataclass
+class _Field:
+    name: str  # "x", ..., or "extra.<key>"
+    tail: tuple[int, ...]
+    dtype: torch.dtype
+    width: int
+
+
+class _Packer:
+    """Packs the per-particle tensors of a state into one float (n, kf) and one int64 (n, ki)
+    buffer (one message per buffer) and back."""
+
+    def __init__(self, state: ParticleState):
+        self.f: list[_Field] = []
+        self.i: list[_Field] = []
+        for name, t in state.tensors().items():
+            tail = tuple(t.shape[1:])
+            fl = _Field(name, tail, t.dtype, math.prod(tail) if tail else 1)
+            (self.f if t.is_floating_point() else self.i).append(fl)
+        self.kf = sum(f.width for f in self.f)
+        self.ki = sum(f.width for f in self.i)
+        self.key = tuple((f.name, f.tail, f.dtype) for f in self.f + self.i)
+        self.dtype = state.dtype
+
+    @staticmethod
+    def _get(state, name):
+        return state.extra[name[6:]] if name.startswith("extra.") else getattr(state, name)
+
+    def pack_f(self, state, rows=None) -> torch.Tensor:
+        cols = []
+        for f in self.f:
+            t = self._get(state, f.name)
+            if rows is not None:
+                t = t[rows]
+            cols.append(t.reshape(t.shape[0], -1).to(self.dtype))
+        return torch.cat(cols, 1) if cols else state.x.new_zeros(state.n, 0)
+
+    def pack_i(self, state, rows=None) -> torch.Tensor:
+        cols = []
+        for f in self.i:
+            t = self._get(state, f.name)
+            if rows is not None:
+                t = t[rows]
+            cols.append(t.reshape(t.shape[0], -1).to(torch.int64))
+        n = state.n if rows is None else int(rows.numel())
+        return torch.cat(cols, 1) if cols else state.id.new_zeros(n, 0)
+
+    def unpack(self, F: torch.Tensor, I: torch.Tensor, t: float) -> ParticleState:
+        vals = {}
+        o = 0
+        for f in self.f:
+            vals[f.name] = F[:, o : o + f.width].reshape(F.shape[0], *f.tail).to(f.dtype)
+            o += f.width
+        o = 0
+        for f in self.i:
+            vals[f.name] = I[:, o : o + f.width].reshape(I.shape[0], *f.tail).to(f.dtype)
+            o += f.width
+        extra = {k[6:]: v for k, v in vals.items() if k.startswith("extra.")}
+        core = {k: vals[k] for k in (*_CORE_F, *_CORE_I)}
+        return ParticleState(**core, t=t, extra=extra)
+
+
+def _cat_states(a: ParticleState, b: ParticleState) -> ParticleState:
+    return ParticleState(
+        **{k: torch.cat([getattr(a, k), getattr(b, k)]) for k in (*_CORE_F, *_CORE_I)},
+        t=a.t,
+        extra={k: torch.cat([a.extra[k], b.extra[k]]) for k in a.extra},
+    )
+
+
+class Domain:
+    """Decomposition + migration + halos for one rank of a ``torch.distributed`` group.
+
+    Args:
+        search: the (global) :class:`~torchsph.neighbours.NeighbourSearch`: its grid gives the
+            cell boundaries, the periodic axes and the Verlet skin.
+        halo_width: ghost depth [m] measured from the owned box (``depth * support + 2 skin``).
+        method: "rcb" (recursive coordinate bisection) | "slabs".
+        rebalance: re-decompose at a domain rebuild when max/mean owned count exceeds this.
+        group: process group (default world).
+    """
+
+    def __init__(
+        self,
+        search,
+        *,
+        halo_width: float,
+        method: str = "rcb",
+        rebalance: float = 1.2,
+        group=None,
+    ):
+        if method not in ("rcb", "slabs"):
+            raise ValueError(f"domain method {method!r}: allowed 'rcb', 'slabs'")
+        self.search = search
+        self.group = group
+        self.rank = dist.get_rank(group) if is_distributed() else 0
+        self.world = dist.get_world_size(group) if is_distributed() else 1
+        self.halo_width = float(halo_width)
+        self.method = method
+        self.rebalance = float(rebalance)
+        self.trigger = 0.5 * float(search.skin)
+        self.dim = search.dim
+        self.shape = tuple(search.shape)
+        self.periodic = tuple(search.periodic)
+        self.boxes: list[tuple[list[int], list[int]]] | None = None
+        self.neighbours = None
+        self._reset_plan()
+        self.stats = {
+            "exchanges": 0,
+            "rebuilds": 0,
+            "rebalances": 0,
+            "migrated": 0,
+            "halo_bytes": 0,
+            "messages": 0,
+            "comm_seconds": 0.0,
+        }
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def single(self) -> bool:
+        return self.world == 1
+
+    def _reset_plan(self):
+        self._plan = None
+        self.canon = None  # current local row -> canonical row (None: identity)
+        self._inv = None
+        self._x_ref = None
+        self._ghost_i = None
+        self._packer = None
+        self.n_owned = 0
+        self.n_ghost = 0
+
+    def _all_to_all(self, send: torch.Tensor, send_counts, recv_counts) -> torch.Tensor:
+        out = send.new_empty((int(sum(recv_counts)), *send.shape[1:]))
+        t0 = time.perf_counter()
+        dist.all_to_all_single(
+            out, send.contiguous(), list(recv_counts), list(send_counts), group=self.group
+        )
+        self.stats["comm_seconds"] += time.perf_counter() - t0
+        return out
+
+    def _counts(self, send_counts: list[int], device) -> list[int]:
+        sc = torch.tensor(send_counts, dtype=torch.int64, device=device)
+        rc = torch.empty_like(sc)
+        t0 = time.perf_counter()
+        dist.all_to_all_single(rc, sc, group=self.group)
+        self.stats["comm_seconds"] += time.perf_counter() - t0
+        return rc.tolist()
+
+    def allreduce(self, t: torch.Tensor, op: str = "sum") -> torch.Tensor:
+        """All-reduce a tensor ('sum' | 'max' | 'min'), returning a new tensor."""
+        if self.single:
+            return t
+        t = t.clone()
+        ops = {"sum": dist.ReduceOp.SUM, "max": dist.ReduceOp.MAX, "min": dist.ReduceOp.MIN}
+        t0 = time.perf_counter()
+        dist.all_reduce(t, op=ops[op], group=self.group)
+        self.stats["comm_seconds"] += time.perf_counter() - t0
+        return t
+
+    def min(self, value: float) -> float:
+        """Global minimum of a host float (e.g. the stable time step)."""
+        if self.single:
+            return value
+        return float(self.allreduce(torch.tensor([value], dtype=torch.float64), "min")[0])
+
+    def reducer(self, owned: torch.Tensor | None = None) -> DistributedReducer:
+        """A Krylov reducer over this group; ``owned`` defaults to :meth:`owned_mask`."""
+        return DistributedReducer(self.owned_mask() if owned is None else owned, self.group)
+
+    # ------------------------------------------------------------------ geometry
+    def _grid(self, device, dtype):
+        lo = torch.tensor(self.search.lo, device=device, dtype=dtype)
+        size = torch.tensor(self.search.cell_size, device=device, dtype=dtype)
+        return lo, size
+
+    def _cells(self, x: torch.Tensor) -> torch.Tensor:
+        """Cell coordinates (n, d) of positions, clamped into the grid."""
+        lo, size = self._grid(x.device, x.dtype)
+        c = torch.floor((self.search.wrap(x) - lo) / size).to(torch.int64)
+        shape = torch.tensor(self.shape, device=x.device, dtype=torch.int64)
+        return torch.minimum(c.clamp(min=0), shape - 1)
+
+    def owner(self, x: torch.Tensor) -> torch.Tensor:
+        """(n,) owning rank of each position (by its cell)."""
+        c = self._cells(x)
+        own = torch.full((x.shape[0],), -1, dtype=torch.int64, device=x.device)
+        for r, (blo, bhi) in enumerate(self.boxes):
+            lo = torch.tensor(blo, device=x.device)
+            hi = torch.tensor(bhi, device=x.device)
+            inside = ((c >= lo) & (c < hi)).all(-1)
+            own = torch.where(inside, torch.full_like(own, r), own)
+        return own
+
+    def box_distance2(self, x: torch.Tensor, r: int) -> torch.Tensor:
+        """Squared Euclidean distance (minimum image) from positions x to rank r's box."""
+        glo, size = self._grid(x.device, x.dtype)
+        xw = self.search.wrap(x)
+        blo, bhi = self.boxes[r]
+        d2 = torch.zeros(x.shape[0], device=x.device, dtype=x.dtype)
+        for k in range(self.dim):
+            a = float(glo[k] + blo[k] * size[k])
+            b = float(glo[k] + bhi[k] * size[k])
+            xk = xw[:, k]
+            if self.periodic[k]:
+                if blo[k] == 0 and bhi[k] == self.shape[k]:
+                    continue
+                L = self.search.hi[k] - self.search.lo[k]
+                delta = xk - 0.5 * (a + b)
+                delta = delta - L * torch.round(delta / L)
+                dk = (delta.abs() - 0.5 * (b - a)).clamp(min=0.0)
+            else:
+                dk = torch.zeros_like(xk)
+                if blo[k] > 0:
+                    dk = dk + (a - xk).clamp(min=0.0)
+                if bhi[k] < self.shape[k]:
+                    dk = dk + (xk - b).clamp(min=0.0)
+            d2 = d2 + dk * dk
+        return d2
+
+    def decompose(self, x: torch.Tensor, *, reduce: bool = True) -> None:
+        """Compute the rank boxes from positions x (this rank's particles; with ``reduce``
+        the histograms are summed over ranks, otherwise x must be all particles)."""
+        c = self._cells(x)
+        d, P = self.dim, self.world
+        size = list(self.search.cell_size)
+        work = [([0] * d, list(self.shape), 0, P)]
+        done: dict[int, tuple[list[int], list[int]]] = {}
+        slab_axis = None
+        while work:
+            level = []
+            for b in work:
+                if b[3] - b[2] == 1:
+                    done[b[2]] = (b[0], b[1])
+                else:
+                    level.append(b)
+            if not level:
+                break
+            hs = []
+            for lo, hi, _, _ in level:
+                lo_t = torch.tensor(lo, device=x.device)
+                hi_t = torch.tensor(hi, device=x.device)
+                cin = c[((c >= lo_t) & (c < hi_t)).all(-1)]
+                for k in range(d):
+                    hs.append(torch.bincount(cin[:, k] - lo[k], minlength=hi[k] - lo[k]))
+            H = torch.cat(hs).to(torch.int64)
+            if reduce and not self.single:
+                H = self.allreduce(H, "sum")
+            H = H.cpu()
+            work = []
+            o = 0
+            for lo, hi, r0, r1 in level:
+                hk = []
+                for k in range(d):
+                    n = hi[k] - lo[k]
+                    hk.append(H[o : o + n])
+                    o += n
+                ext = []
+                for k in range(d):
+                    nz = torch.nonzero(hk[k]).flatten()
+                    span = (int(nz[-1]) - int(nz[0]) + 1) if nz.numel() else hi[k] - lo[k]
+                    ok = hi[k] - lo[k] >= 2
+                    ext.append(span * size[k] if ok else -1.0)
+                if self.method == "slabs":
+                    if slab_axis is None:
+                        slab_axis = max(range(d), key=lambda k: ext[k])
+                    axis = slab_axis
+                else:
+                    axis = max(range(d), key=lambda k: ext[k])
+                h = hk[axis]
+                n = hi[axis] - lo[axis]
+                nl = (r1 - r0) // 2
+                total = int(h.sum())
+                if n < 2:
+                    cut = n  # nothing to split: the left part takes the box
+                elif total == 0:
+                    cut = max(1, min(n - 1, round(n * nl / (r1 - r0))))
+                else:
+                    target = total * nl / (r1 - r0)
+                    cs = torch.cumsum(h, 0).to(torch.float64)
+                    j = int(torch.searchsorted(cs, torch.tensor([target], dtype=torch.float64)))
+                    # boundary after cell j or after cell j-1: whichever is closer to the target
+                    cands = [jj for jj in (j, j + 1) if 1 <= jj <= n - 1] or [max(1, min(n - 1, j))]
+                    cut = min(cands, key=lambda jj: abs(float(cs[jj - 1]) - target))
+                left_hi = list(hi)
+                left_hi[axis] = lo[axis] + cut
+                right_lo = list(lo)
+                right_lo[axis] = lo[axis] + cut
+                work.append((lo, left_hi, r0, r0 + nl))
+                work.append((right_lo, hi, r0 + nl, r1))
+        self.boxes = [done[r] for r in range(P)]
+
+    # ------------------------------------------------------------------ set-up
+    def attach(self, neighbours) -> None:
+        """Follow the reorderings a :class:`~torchsph.operators.Neighbourhood` applies to the
+        local particles at its rebuilds, so that :meth:`strip` and :meth:`halo_update` know
+        where owned and ghost rows are."""
+        if self.single or getattr(neighbours, "_domain", None) is self:
+            return
+        self.neighbours = neighbours
+        neighbours._domain = self
+        rebuild = neighbours.rebuild
+
+        def tracked_rebuild(state):
+            out = rebuild(state)
+            if neighbours.sort and self._plan is not None and state.n == self.n_local:
+                order = neighbours.nl.order
+                self.canon = order if self.canon is None else self.canon[order]
+                self._inv = None
+            return out
+
+        neighbours.rebuild = tracked_rebuild
+
+    @property
+    def n_local(self) -> int:
+        return self.n_owned + self.n_ghost
+
+    def distribute(self, state: ParticleState) -> ParticleState:
+        """This rank's particles of a full state held identically by every rank (scene set-up
+        or checkpoint); decomposes by its particle counts (no communication)."""
+        if self.single:
+            return state
+        self.decompose(state.x, reduce=False)
+        self._reset_plan()
+        return state.select(self.owner(state.x) == self.rank)
+
+    # ------------------------------------------------------------------ exchange / strip
+    def _needs_rebuild(self, own: ParticleState) -> bool:
+        if self._plan is None or self._x_ref is None or own.n != self.n_owned:
+            flag = 1.0
+        elif self.trigger <= 0:
+            flag = 1.0
+        else:
+            dx = self.search.minimum_image(own.x - self._x_ref)
+            m = (dx * dx).sum(-1).max().sqrt() if own.n else own.x.new_zeros(())
+            flag = float(m > self.trigger)
+        flag_t = torch.tensor([flag], dtype=torch.float64, device=own.device)
+        return bool(self.allreduce(flag_t, "max")[0] > 0)
+
+    def _migrate(self, own: ParticleState) -> ParticleState:
+        counts = torch.zeros(self.world, dtype=torch.float64, device=own.device)
+        counts[self.rank] = own.n
+        counts = self.allreduce(counts, "sum")
+        mean = float(counts.mean())
+        if self.boxes is None or (mean > 0 and float(counts.max()) / mean > self.rebalance):
+            self.decompose(own.x, reduce=True)
+            self.stats["rebalances"] += 1
+        dest = self.owner(own.x)
+        order = torch.argsort(dest, stable=True)
+        send_counts = torch.bincount(dest, minlength=self.world).tolist()
+        recv_counts = self._counts(send_counts, own.device)
+        pk = _Packer(own)
+        F = self._all_to_all(pk.pack_f(own, order), send_counts, recv_counts)
+        I = self._all_to_all(pk.pack_i(own, order), send_counts, recv_counts)
+        self.stats["migrated"] += own.n - send_counts[self.rank]
+        return pk.unpack(F, I, own.t)
+
+    def _build_plan(self, own: ParticleState) -> None:
+        w2 = self.halo_width**2
+        idx, send_counts = [], []
+        for r in range(self.world):
+            if r == self.rank or own.n == 0:
+                sel = torch.zeros(0, dtype=torch.int64, device=own.device)
+            else:
+                sel = torch.nonzero(self.box_distance2(own.x, r) <= w2).flatten()
+            idx.append(sel)
+            send_counts.append(int(sel.numel()))
+        recv_counts = self._counts(send_counts, own.device)
+        self._plan = (torch.cat(idx), send_counts, recv_counts)
+        self.n_owned = own.n
+        self.n_ghost = int(sum(recv_counts))
+        self.canon = None
+        self._inv = None
+        self._x_ref = own.x.clone()
+
+    def exchange(self, state: ParticleState) -> ParticleState:
+        """Owned particles (canonical order) -> owned + ghost particles in the order the
+        neighbour list expects. Migrates and re-plans the halo when particles have moved
+        more than skin/2 since the last rebuild (a collective decision)."""
+        if self.single:
+            return state
+        self.stats["exchanges"] += 1
+        own = state
+        pk = _Packer(own)
+        rebuilt = self._needs_rebuild(own)
+        if rebuilt:
+            own = self._migrate(own)
+            self._build_plan(own)
+            self._packer = pk
+            self.stats["rebuilds"] += 1
+            if self.neighbours is not None:
+                self.neighbours.nl = None  # the local particle set changed: rebuild the list
+        idx, sc, rc = self._plan
+        F = self._all_to_all(pk.pack_f(own, idx), sc, rc)
+        if rebuilt or self._ghost_i is None or pk.key != self._packer.key or pk.i[2:]:
+            self._ghost_i = self._all_to_all(pk.pack_i(own, idx), sc, rc)
+            self._packer = pk
+            self.stats["halo_bytes"] += self._ghost_i.numel() * 8
+        self.stats["halo_bytes"] += F.numel() * F.element_size()
+        self.stats["messages"] += sum(1 for r, c in enumerate(rc) if c and r != self.rank)
+        local = _cat_states(own, pk.unpack(F, self._ghost_i, own.t))
+        if self.canon is not None:
+            local = local.permute(self.canon)
+        return local
+
+    def _inverse(self) -> torch.Tensor:
+        if self._inv is None:
+            if self.canon is None:
+                self._inv = None
+                return None
+            inv = torch.empty_like(self.canon)
+            inv[self.canon] = torch.arange(self.canon.numel(), device=self.canon.device)
+            self._inv = inv
+        return self._inv
+
+    def strip(self, state: ParticleState) -> ParticleState:
+        """Owned particles of a local (owned + ghost) state, in canonical order."""
+        if self.single:
+            return state
+        if state.n != self.n_local:
+            raise RuntimeError(
+                f"Domain.strip: state has {state.n} rows, the local layout {self.n_local}"
+            )
+        inv = self._inverse()
+        if inv is None:
+            return state.select(torch.arange(self.n_owned, device=state.device))
+        return state.permute(inv[: self.n_owned])
+
+    def owned_mask(self) -> torch.Tensor | None:
+        """(n_local,) bool: owned rows of the local layout in its current order."""
+        if self.single:
+            return None
+        dev = self._x_ref.device if self._x_ref is not None else None
+        if self.canon is None:
+            m = torch.zeros(self.n_local, dtype=torch.bool, device=dev)
+            m[: self.n_owned] = True
+            return m
+        return self.canon < self.n_owned
+
+    def halo_update(self, field: torch.Tensor) -> torch.Tensor:
+        """``field`` (n_local, ...) in the current local order with its ghost rows replaced by
+        the owners' values (one all-to-all). Returns a new tensor; owned rows are unchanged."""
+        if self.single:
+            return field
+        idx, sc, rc = self._plan
+        inv = self._inverse()
+        if inv is None:
+            send_rows, ghost_rows = idx, None
+        else:
+            send_rows = inv[idx]
+            ghost_rows = inv[self.n_owned :]
+        send = field[send_rows]
+        tail = send.shape[1:]
+        recv = self._all_to_all(send.reshape(send.shape[0], -1), sc, rc).reshape(-1, *tail)
+        self.stats["halo_bytes"] += recv.numel() * recv.element_size()
+        out = field.clone()
+        if ghost_rows is None:
+            out[self.n_owned :] = recv
+        else:
+            out[ghost_rows] = recv
+        return out
+
+    # ------------------------------------------------------------------ gather
+    def gather(self, state: ParticleState, dst: int = 0, extra_fields: dict | None = None):
+        """All owned particles on rank ``dst`` sorted by global id (None elsewhere); with
+        ``extra_fields`` ({name: (n, ...)}) returns (state, fields)."""
+        if self.single:
+            return state if extra_fields is None else (state, extra_fields)
+        s = state
+        if extra_fields:
+            s = state.with_extra(**{f"__frame__{k}": v for k, v in extra_fields.items()})
+        pk = _Packer(s)
+        F, I = pk.pack_f(s), pk.pack_i(s)
+        n = torch.tensor([s.n], dtype=torch.int64, device=s.device)
+        ns = [torch.zeros_like(n) for _ in range(self.world)]
+        t0 = time.perf_counter()
+        dist.all_gather(ns, n, group=self.group)
+        ns = [int(v) for v in ns]
+        m = max(ns)
+        out = []
+        for buf in (F, I):
+            pad = buf.new_zeros((m, buf.shape[1]))
+            pad[: buf.shape[0]] = buf
+            lst = [torch.zeros_like(pad) for _ in range(self.world)] if self.rank == dst else None
+            dist.gather(pad, lst, dst=dst, group=self.group)
+            out.append(lst)
+        self.stats["comm_seconds"] += time.perf_counter() - t0
+        if self.rank != dst:
+            return None if extra_fields is None else (None, None)
+        F = torch.cat([b[:k] for b, k in zip(out[0], ns)])
+        I = torch.cat([b[:k] for b, k in zip(out[1], ns)])
+        full = pk.unpack(F, I, s.t).sorted_by_id()
+        if not extra_fields:
+            return full
+        fields = {k[9:]: full.extra.pop(k) for k in list(full.extra) if k.startswith("__frame__")}
+        return full, fields
+
+
+def make_domain(search, *, support: float, depth: int = 4, method: str = "rcb", **kw):
+    """A :class:`Domain` when a multi-rank process group is active, else ``None`` (no-op)."""
+    if not is_distributed():
+        return None
+    depth = float(os.environ.get("TORCHSPH_HALO_DEPTH", depth))  # expert override
+    method = os.environ.get("TORCHSPH_DECOMPOSITION", method)
+    width = depth * float(support) + 2.0 * float(search.skin)
+    return Domain(search, halo_width=width, method=method, **kw)
