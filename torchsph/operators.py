@@ -270,6 +270,7 @@ class Neighbourhood:
         self.n_builds = 0
         self.build_seconds = 0.0  # wall time spent in builds (synchronised on CUDA)
         self.version = 0  # bumped on every rebuild (caches keyed on it)
+        self._last = None  # (x, version, pairs) of the last update
 
     def rebuild(self, state):
         """Build a new list from ``state.x``; returns the state in the list's order."""
@@ -285,12 +286,21 @@ class Neighbourhood:
         return state.replace(x=x)
 
     def update(self, state, *, force: bool = False):
-        """Rebuild if needed; return (state, pairs) with pairs at ``state.x``."""
+        """Rebuild if needed; return (state, pairs) with pairs at ``state.x``.
+
+        The pair geometry of the last call is reused when ``state.x`` is the very tensor it
+        was computed from (a scheme asking again at unchanged positions costs nothing).
+        """
+        last = self._last
+        if not force and last is not None and last[0] is state.x and last[1] == self.version:
+            return state, last[2]
         if force or self.nl is None or self.search.needs_rebuild(self.nl, state.x):
             state = self.rebuild(state)
         elif any(self.search.periodic):
             state = state.replace(x=self.search.wrap(state.x))
-        return state, pair_geometry(state.x, self.nl, self.kernel, self.search)
+        pairs = pair_geometry(state.x, self.nl, self.kernel, self.search)
+        self._last = (state.x, self.version, pairs)
+        return state, pairs
 
     def restore(self, x_ref: torch.Tensor) -> None:
         """Rebuild the list exactly as it was from its build positions (restart)."""

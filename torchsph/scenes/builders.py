@@ -295,7 +295,10 @@ def build_scene(name: str, *, support: float, device=None, dtype=torch.float64, 
         raise ValueError(f"scene.name = {name!r}: allowed {sorted(SCENES)}") from None
     snapped = {}
     dx = kwargs.get("dx")
-    for key in SNAP_KEYS & set(kwargs):
+    keys = SNAP_KEYS & set(kwargs)
+    if kwargs.get("dim", 2) == 2:
+        keys.discard("width")  # the 3D tank width only
+    for key in sorted(keys):
         asked = float(kwargs[key])
         used = dx * max(1, round(asked / dx))
         if abs(used - asked) > 1e-9 * max(asked, dx):
