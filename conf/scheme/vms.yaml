@@ -1,0 +1,18 @@
+# Velocity-pressure monolithic implicit SPH with VMS stabilisation (the report's scheme).
+# The linear solver comes from the solver group (solver=mg_fgmres recommended; method cg
+# is run as flexible GMRES, since the block system is not symmetric).
+name: vms              # scheme name (fixed for this file)
+tau_dyn: 1.0           # tau = [tau_dyn rho/dt + c1 mu/h_e^2 + c2 rho|a|/h_e]^-1 (report: 1.0)
+c1: 4.0                # viscous constant of tau (report: 4.0)
+c2: 2.0                # convective constant of tau (report: 2.0; |a| = 0 for a Lagrangian scheme)
+h_e: null              # element length [m]; null = diameter of the circle/sphere with one cell's area/volume
+dt: null               # fixed time step [s]; null = adaptive (advective CFL and body-force limit, no viscous limit)
+cfl: 0.25              # advective CFL number of the adaptive step: dt <= cfl h / |v|max
+dt_max: null           # largest adaptive step [s]; null = no cap
+correction: false      # true: Bonet-Lok corrected pair (D = -G^T kept; poor at free surfaces); false: plain pair
+no_slip: true          # true: no-slip walls (Adami ghost velocity); false: free slip
+fs_method: divergence  # free-surface detection: divergence | number_density (Dirichlet p = 0)
+fs_threshold: null     # detection threshold; null = torchsph.free_surface default per method/dim
+fs_offset: 0.5         # surface lies fs_offset*dx beyond marked particles: p_s = rho max(0,-g.n) fs_offset dx (0: p_s = 0)
+velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
+cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse

@@ -1,0 +1,146 @@
+"""VMS monolithic scheme: operator pairing, dense oracle, block solve, validation cases."""
+
+
+import pytest
+import torch
+
+from torchsph.cli import compose
+from torchsph.linalg.krylov import gmres
+from torchsph.operators import correction_matrix, morris_weights
+from torchsph.schemes.vms import (
+    BlockPreconditioner,
+    difference_divergence,
+    element_length,
+    stabilisation_beta,
+    sum_gradient,
+)
+from torchsph.simulation import Simulation
+
+
+def make(overrides):
+    return Simulation.from_config(compose(["scheme=vms", "solver=mg_fgmres", *overrides]))
+
+
+def dense_of(fn, n_in, shape_in):
+    """Dense matrix of a linear map by columns (test oracle, tiny problems only)."""
+    eye = torch.eye(n_in, dtype=torch.float64)
+    return torch.stack([fn(eye[k].view(shape_in)).reshape(-1) for k in range(n_in)], dim=1)
+
+
+# ---------------------------------------------------------------- constants
+def test_element_length_and_beta():
+    assert element_length([1.0, 1.0], 2) == pytest.approx(1.1283791670955126)
+    assert element_length([1.0, 1.0, 1.0], 3) == pytest.approx(1.2407009817988)
+    # Lobovsky numbers (NUMERICS 5.3): r_c = 6 mm -> h_e = 6.77 mm, beta = 1 - 9e-6
+    he = element_length([0.006, 0.006], 2)
+    assert he == pytest.approx(6.77e-3, rel=1e-3)
+    b = stabilisation_beta(dt=1e-4, nu=1e-6, h_e=he)
+    assert 1 - b == pytest.approx(8.7e-6, rel=0.02)
+    assert stabilisation_beta(dt=1.0, nu=1.0, h_e=1.0) == pytest.approx(0.2)
+
+
+# ---------------------------------------------------------------- D = -G^T
+@pytest.mark.parametrize("corrected", [False, True])
+def test_divergence_is_minus_gradient_transpose(corrected):
+    """sum_i V_i q_i (D u)_i = -sum_i V_i u_i . (G q)_i on a disordered cloud with walls."""
+    sim = make(["scene=hydrostatic", "scene.dx=0.06", "scene.disorder=0.2"])
+    s, pairs = sim.neighbours.update(sim.initial_state())
+    n, d = s.n, s.dim
+    V = s.m / s.rho * (1 + 0.1 * torch.rand(n, dtype=torch.float64))  # unequal volumes
+    L = correction_matrix(V, pairs)[0] if corrected else None
+    G = dense_of(lambda p: sum_gradient(p, V, pairs, L), n, (n,))  # (n d, n)
+    D = dense_of(lambda u: difference_divergence(u, V, pairs, L), n * d, (n, d))  # (n, n d)
+    Vd = V.repeat_interleave(d)
+    lhs = V[:, None] * D
+    rhs = -(Vd[:, None] * G).T
+    assert torch.allclose(lhs, rhs, atol=1e-12 * lhs.abs().max())
+
+
+def test_block_operator_pairs_A21_with_A12():
+    """Periodic box (no walls): A21 = -(1 - beta) V^-1 A12^T V on the pressure unknowns."""
+    sim = make(["scene=taylor_green", "scene.dx=0.1", "scene.Re=1"])
+    s, pairs = sim.neighbours.update(sim.initial_state())
+    sysm = sim.scheme.system(s, pairs, dt=0.05)
+    nf, d = sysm.nf, sysm.d
+    A = sysm.to_dense().view(nf, d + 1, nf, d + 1)
+    A12 = A[:, :d, :, d].reshape(nf * d, nf)
+    A21 = A[:, d, :, :d].reshape(nf, nf * d)
+    V = sysm.V[sysm.fidx]
+    keep = ~sysm.dir_f  # the gauge row is the identity
+    Vd = V.repeat_interleave(d)
+    lhs = (V[:, None] * A21)[keep]
+    rhs = (-(1 - sysm.beta) * (Vd[:, None] * A12).T)[keep]
+    assert 0 < sysm.beta < 1
+    assert torch.allclose(lhs, rhs, atol=1e-12 * rhs.abs().max())
+
+
+# ---------------------------------------------------------------- dense oracle
+def _oracle(sysm, pairs, kind):
+    """The scaled block matrix assembled densely from the formulas (independent of the
+    matrix-free code path): G, D, L over all particles, Adami closures as a matrix E."""
+    N, d = pairs.n, pairs.dim
+    V = sysm.V
+    i, j = pairs.i, pairs.j
+    inside = pairs.r_ij < 2.0 * pairs.h  # the kernel support
+    i, j = i[inside], j[inside]
+    gW = pairs.gradW_ij[inside]
+    a = morris_weights(V, pairs)[inside]
+    Gm = torch.zeros(N, d, N, dtype=V.dtype)
+    for k in range(d):  # loops over d only
+        Gm[:, k, :].index_put_((i, i), V[j] * gW[:, k], accumulate=True)
+        Gm[:, k, :].index_put_((i, j), V[j] * gW[:, k], accumulate=True)
+    Dm = torch.zeros(N, N, d, dtype=V.dtype)
+    for k in range(d):
+        Dm[:, :, k].index_put_((i, j), V[j] * gW[:, k], accumulate=True)
+        Dm[:, :, k].index_put_((i, i), -V[j] * gW[:, k], accumulate=True)
+    Lm = torch.zeros(N, N, dtype=V.dtype)
+    Lm.index_put_((i, i), a, accumulate=True)
+    Lm.index_put_((i, j), -a, accumulate=True)
+    fluid = kind == 0
+    wall = ~fluid
+    E = torch.zeros(N, N, dtype=V.dtype)
+    wf = wall[pairs.i] & fluid[pairs.j]
+    E.index_put_((pairs.i[wf], pairs.j[wf]), pairs.w_ij[wf], accumulate=True)
+    S = E.sum(1, keepdim=True)
+    E = torch.where(S > 0, E / torch.where(S > 0, S, torch.ones_like(S)), E)
+    F = torch.zeros(N, sysm.nf, dtype=V.dtype)
+    F[sysm.fidx, torch.arange(sysm.nf)] = 1.0
+    unk = torch.diag((~sysm.dir_f).to(V.dtype))
+    Pmap = (F + E @ F) @ unk  # pressure unknowns -> full pressure (linear part)
+    Uv = F - E @ F  # no-slip ghost (linear part)
+    Ud = F
+    rows = sysm.fidx
+    nf = sysm.nf
+    b, dt, rho, nu, h = sysm.beta, sysm.dt, sysm.rho, sysm.nu, sysm.h
+    ps = rho * h / dt
+    A = torch.zeros(nf, d + 1, nf, d + 1, dtype=V.dtype)
+    Lv = Lm[rows] @ Uv  # (nf, nf)
+    for k in range(d):
+        A[:, k, :, k] = torch.eye(nf, dtype=V.dtype) - (1 - b) * dt * nu * Lv
+        A[:, k, :, d] = (dt / rho) * (Gm[rows, k, :] @ Pmap) * ps
+        Dk = Dm[rows][:, :, k] @ Ud
+        A[:, d, :, k] = (h / rho) * (1 - b) * rho * Dk
+    A[:, d, :, d] = (h / rho) * (-b * dt * Lm[rows] @ Pmap) * ps
+    dr = sysm.dir_f
+    A[dr, d, :, :] = 0.0
+    A[dr, d, dr, d] = 1.0
+    return A.view(nf * (d + 1), nf * (d + 1))
+
+
+@pytest.mark.parametrize("nu", [1e-6, 1.0])
+def test_matrix_free_operator_matches_dense_oracle_and_solve(nu):
+    """Tiny tank (4 x 4 fluid + walls + free surface) at beta ~ 1 and beta ~ 0.2."""
+    sim = make(["scene=hydrostatic", "scene.dx=0.075", f"scene.nu={nu}", "scene.disorder=0.1"])
+    s, pairs = sim.neighbours.update(sim.initial_state())
+    sysm = sim.scheme.system(s, pairs, dt=0.01)
+    A_mf = sysm.to_dense()
+    A_or = _oracle(sysm, pairs, s.kind)
+    assert torch.allclose(A_mf, A_or, atol=1e-12 * A_or.abs().max()), (A_mf - A_or).abs().max()
+    b = sysm.rhs(s.v)
+    x_ref = torch.linalg.solve(A_or, b.reshape(-1)).view_as(b)
+    M = BlockPreconditioner(
+        sysm, pairs, sim.neighbours.nl.grid, s.x, schur="multigrid", velocity="multigrid"
+    )
+    res = gmres(sysm, b, M=M, rtol=1e-11, maxiter=200)
+    assert res.converged
+    assert torch.allclose(res.x, x_ref, atol=1e-8 * x_ref.abs().max())

@@ -1,0 +1,713 @@
+"""Velocity-pressure monolithic implicit scheme with VMS stabilisation (the report's method).
+
+Per step (positions frozen at x^n, implicit Euler; report eq. (6), NUMERICS §5.3), with
+beta := tau rho / dt and tau = [tau_dyn rho/dt + c1 mu/h_e^2 + c2 rho |a|/h_e]^-1:
+
+    [ I - (1-beta) dt nu L_v ] u + (dt/rho) G p       = u^n + beta dt nu L_v u^n + dt g
+    (1-beta) rho D u         - beta dt L_p p          = -beta rho D u^n
+
+then x^{n+1} = x^n + dt u^{n+1}. The convective velocity in tau is a = 0 (Lagrangian), so
+beta = 1 / (tau_dyn + c1 nu dt / h_e^2) is one number per step; h_e = diameter of the
+circle (2D) / sphere (3D) with the area (volume) of one background (neighbour-search) cell.
+beta -> 1 (water): row 2 is the ISPH pressure Poisson equation; beta -> 0 (very viscous):
+fully implicit viscosity with a PSPG-scaled pressure stabilisation (Stokes).
+
+Discrete operators, all from the per-step pair list (fluid rows i, neighbours j fluid or wall):
+
+    (G p)_i   = sum_j V_j (p_i L_i + p_j L_j) gradW_ij              (corrected sum gradient)
+    (D u)_i   = sum_j V_j (u_j - u_i) . L_i gradW_ij                (corrected difference div.)
+    (L f)_i   = sum_j a_ij (f_i - f_j),  a_ij = 2 V_j (x_ij . gradW_ij) / (r_ij^2 + eta^2)  (Morris)
+
+with L_i the Bonet-Lok correction (identity when ``correction=False``, on walls and where
+ill-conditioned). On the whole particle set D = -G^T in the volume-weighted inner product
+<a, b>_V = sum_i V_i a_i b_i (NUMERICS §5.4; see :func:`sum_gradient`), exact for linear
+fields where L_i is smooth. Walls are Adami et al. (2012) dummy particles closed by affine
+extrapolation from the fluid: p_w = sum_f p_f W_wf / sum_f W_wf + g . sum_f rho x_wf W_wf /
+sum_f W_wf (the hydrostatic Neumann condition n . grad p = rho n . g), the no-slip viscous
+ghost u_w = 2 v_wall - sum_f u_f W_wf / sum_f W_wf, and v_wall in the divergence. Free-surface
+particles (torchsph.free_surface) get the Dirichlet row p = 0; a domain without a free surface
+pins p = 0 at one fluid particle (the gauge).
+
+Solver: the block operator is applied matrix-free (one gather-multiply-``index_add_`` pass
+over the fluid-row pairs per application); unknowns are scaled to velocities,
+q = p dt / (rho h), and row 2 multiplied by h / rho, so every block is O(1):
+
+    [[A11, h G], [(1-beta) h D, -beta h^2 L_p]]  (D = -G^T makes A21 = -(1-beta) A12^T).
+
+Flexible GMRES (or BiCGStab) is right-preconditioned by the upper block-triangular
+P = [[A11^, A12], [0, S^]]: z_q = S^^-1 r_q, then z_u = A11^^-1 (r_u - A12 z_q), with
+Cahouet-Chabard for the Schur complement S = A22 - A21 A11^-1 A12 (NUMERICS §5.6):
+
+    -S^-1 ~ (h^2 (-L_p))^-1 + (1-beta) nu dt / h^2,
+
+the first term one background-cell multigrid V-cycle on the V-weighted Morris Laplacian
+(free surface Dirichlet, walls Neumann by truncation), or Jacobi; A11^^-1 is Jacobi or one
+V-cycle on V + (1-beta) dt nu V (-L_v) (no-slip walls Dirichlet). The solve starts from the
+previous step's (u, p). There is no viscous time-step limit (stable_dt).
+
+Report: shared/seed/report-en.md §3; NUMERICS.md §5. Codina (2001) CMAME 190:2681 (ASGS tau),
+Cahouet & Chabard (1988) IJNMF 8:869 (Schur preconditioner).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+from torch import nn
+
+from ..boundary import WallPairs
+from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
+from ..free_surface import detect
+from ..linalg.krylov import SolverError, bicgstab, gmres
+from ..linalg.multigrid import BackgroundCellMultigrid, _csr, csr_rows
+from ..linalg.poisson import ParticleLaplacian
+from ..operators import Neighbourhood, Pairs, correction_matrix, dot, morris_weights, scatter_sum
+from ..state import FLUID, WALL, ParticleState
+
+
+# ---------------------------------------------------------------------- operator pair
+def sum_gradient(p: torch.Tensor, V: torch.Tensor, pairs: Pairs, L: torch.Tensor | None = None):
+    """Corrected sum-form gradient (G p)_i = sum_j V_j (p_i L_i + p_j L_j) gradW_ij, (N, d).
+
+    The negative V-adjoint of :func:`difference_divergence`: sum_i V_i q_i (D u)_i =
+    -sum_i V_i u_i . (G q)_i for all q, u (gradW_ji = -gradW_ij). With constant L = B^-1
+    it is exact for linear p in a full support.
+    """
+    g = pairs.gradW_ij
+    if L is None:
+        return pairs.sum_i((V[pairs.j] * (p[pairs.i] + p[pairs.j]))[:, None] * g)
+    gi = torch.einsum("pab,pb->pa", L[pairs.i], g)
+    gj = torch.einsum("pab,pb->pa", L[pairs.j], g)
+    Vj = V[pairs.j][:, None]
+    return pairs.sum_i(Vj * (p[pairs.i][:, None] * gi + p[pairs.j][:, None] * gj))
+
+
+def difference_divergence(
+    u: torch.Tensor, V: torch.Tensor, pairs: Pairs, L: torch.Tensor | None = None
+):
+    """Corrected difference divergence (D u)_i = sum_j V_j (u_j - u_i) . L_i gradW_ij, (N,)."""
+    g = pairs.gradW_ij if L is None else torch.einsum("pab,pb->pa", L[pairs.i], pairs.gradW_ij)
+    return pairs.sum_i(V[pairs.j] * dot(u[pairs.j] - u[pairs.i], g))
+
+
+def element_length(cell_size, dim: int) -> float:
+    """h_e = diameter of the circle (2D) / sphere (3D) with one background cell's area/volume:
+    2 sqrt(A/pi) = 1.1284 r_c (2D), (6 V / pi)^(1/3) = 1.2407 r_c (3D) [m]."""
+    vol = math.prod(float(c) for c in cell_size)
+    if dim == 2:
+        return 2.0 * math.sqrt(vol / math.pi)
+    return (6.0 * vol / math.pi) ** (1.0 / 3.0)
+
+
+def stabilisation_beta(
+    *, dt: float, nu: float, h_e: float, tau_dyn=1.0, c1=4.0, c2=2.0, a=0.0
+) -> float:
+    """beta = tau rho / dt with tau = [tau_dyn rho/dt + c1 mu/h_e^2 + c2 rho |a|/h_e]^-1
+    (rho cancels): beta = 1 / (tau_dyn + c1 nu dt / h_e^2 + c2 |a| dt / h_e)."""
+    return 1.0 / (tau_dyn + c1 * nu * dt / h_e**2 + c2 * abs(a) * dt / h_e)
+
+
+# ---------------------------------------------------------------------- per-step system
+class _Shifted:
+    """CSR operator s_i + c A (A a ParticleLaplacian's V-weighted -Laplacian) for the
+    multigrid: the velocity block V + c V (-L_v)."""
+
+    def __init__(self, lap: ParticleLaplacian, shift: torch.Tensor, c: float):
+        A = lap.to_csr()
+        rows = csr_rows(A)
+        cols = A.col_indices().to(torch.int64)
+        vals = c * A.values()
+        vals = vals + torch.where(rows == cols, shift[rows], torch.zeros_like(vals))
+        self._A = _csr(A.crow_indices(), cols, vals, tuple(A.shape))
+        self._diag = shift + c * lap.diagonal()
+        self.index = lap.index
+
+    def to_csr(self):
+        return self._A
+
+    def diagonal(self):
+        return self._diag
+
+
+class BlockSystem:
+    """The scaled VMS block system of one step, applied matrix-free.
+
+    Unknowns X (n_f, d + 1): columns 0..d-1 the fluid velocities u [m/s], column d the scaled
+    pressure q = p dt / (rho h) [m/s]. ``apply(X)`` is the linear operator; ``rhs`` the
+    right-hand side (wall and hydrostatic constants moved there).
+
+    Args:
+        pairs: geometry at x^n. V: (N,) volumes. kind: (N,) kinds. dirichlet: (N,) bool
+            (free surface / gauge: p = 0). v_wall: (N, d) wall velocities or None.
+        rho, nu, dt, beta, gravity (d,), h: constants. correction: use Bonet-Lok L_i.
+        no_slip: no-slip (ghost velocity) or free-slip walls.
+    """
+
+    def __init__(
+        self,
+        pairs: Pairs,
+        V: torch.Tensor,
+        kind: torch.Tensor,
+        dirichlet: torch.Tensor,
+        *,
+        rho: float,
+        nu: float,
+        dt: float,
+        beta: float,
+        gravity: torch.Tensor,
+        h: float,
+        support: float,
+        correction: bool = True,
+        no_slip: bool = True,
+        v_wall: torch.Tensor | None = None,
+        wall_pairs: WallPairs | None = None,
+        p_dirichlet: torch.Tensor | None = None,
+    ):
+        N, d = pairs.n, pairs.dim
+        dev, dtype = V.device, V.dtype
+        self.N, self.d = N, d
+        self.rho, self.nu, self.dt, self.beta, self.h = rho, nu, dt, beta, h
+        self.g = gravity.to(device=dev, dtype=dtype)
+        self.fluid = kind == FLUID
+        self.wall = kind == WALL
+        self.fidx = torch.nonzero(self.fluid).flatten()
+        nf = self.nf = int(self.fidx.numel())
+        self.pos = torch.full((N,), -1, device=dev, dtype=torch.int64)
+        self.pos[self.fidx] = torch.arange(nf, device=dev)
+        self.dirichlet = dirichlet & self.fluid
+        self.dir_f = self.dirichlet[self.fidx]  # (n_f,) Dirichlet rows
+        self.unk_f = (~self.dir_f).to(dtype)
+        pd = torch.zeros(N, device=dev, dtype=dtype) if p_dirichlet is None else p_dirichlet
+        self.p_dir = torch.where(self.dirichlet, pd, torch.zeros_like(pd))  # (N,) [Pa]
+        self.V = V
+        self.no_slip = no_slip
+        self.v_wall = v_wall
+        self.pairs_all = pairs
+        # ---- correction matrices (fluid rows; walls identity)
+        self.L = None
+        if correction:
+            L, _ = correction_matrix(V, pairs)
+            eye = torch.eye(d, device=dev, dtype=dtype).expand(N, d, d)
+            self.L = torch.where(self.fluid[:, None, None], L, eye)
+        # ---- fluid-row pairs inside the support
+        sel = torch.nonzero(self.fluid[pairs.i] & (pairs.r_ij < support)).flatten()
+        i, j = pairs.i[sel], pairs.j[sel]
+        self.i, self.j, self.row = i, j, self.pos[i]
+        gW = pairs.gradW_ij[sel]
+        if self.L is not None:
+            self.gi = torch.einsum("pab,pb->pa", self.L[i], gW)
+            self.gj = torch.einsum("pab,pb->pa", self.L[j], gW)
+        else:
+            self.gi = self.gj = gW
+        self.Vj = V[j]
+        a_all = morris_weights(V, pairs)
+        self.a = a_all[sel]
+        # viscous pair weight: free slip drops the fluid-wall pairs
+        self.a_v = self.a if no_slip else self.a * self.fluid[j].to(dtype)
+        self.a_all = a_all
+        # ---- wall closures (wall rows of the full arrays)
+        self.wp = wall_pairs
+        if wall_pairs is not None and wall_pairs.i.numel():
+            w = pairs.w_ij[wall_pairs.index]
+            S = scatter_sum(w, wall_pairs.i, N)
+            has = S > 0
+            self._wS = torch.where(has, 1.0 / torch.where(has, S, torch.ones_like(S)), 0 * S)
+            self._ww = w
+            rx = scatter_sum((rho * w)[:, None] * pairs.x_ij[wall_pairs.index], wall_pairs.i, N)
+            self.p_hydro = torch.where(self.wall, (rx @ self.g) * self._wS, 0 * S)
+            self.has_walls = True
+        else:
+            self.has_walls = False
+        # ---- scaled coefficients
+        self.cv = (1.0 - beta) * dt * nu  # implicit viscous weight [m^2]
+        self.p_scale = rho * h / dt  # p = p_scale q
+        self.diag_L = scatter_sum(-self.a, self.row, nf)  # sum_j |a_ij| per fluid row
+        self.diag_Lv = scatter_sum(-self.a_v, self.row, nf)
+
+    # ------------------------------------------------------------------ closures
+    def _extrap(self, f: torch.Tensor) -> torch.Tensor:
+        """Shepard extrapolation onto wall rows: sum_f f_f W_wf / sum_f W_wf, (N, ...)."""
+        wp = self.wp
+        w = self._ww if f.dim() == 1 else self._ww[:, None]
+        s = scatter_sum(f[wp.j] * w, wp.i, self.N)
+        return s * (self._wS if f.dim() == 1 else self._wS[:, None])
+
+    def _full(self, U: torch.Tensor, P: torch.Tensor, const: bool):
+        """Full (N,) arrays: viscous velocity, divergence velocity, pressure."""
+        N, d = self.N, self.d
+        Uf = U.new_zeros((N, d)).index_copy_(0, self.fidx, U)
+        Pf = P.new_zeros(N).index_copy_(0, self.fidx, P * self.unk_f)
+        if const:
+            Pf = Pf + self.p_dir
+        Uv, Ud = Uf, Uf
+        if self.has_walls:
+            wall = self.wall[:, None]
+            vw = self.v_wall if (const and self.v_wall is not None) else None
+            Pw = self._extrap(Pf)
+            if const:
+                Pw = Pw + self.p_hydro
+            Pf = torch.where(self.wall, Pw, Pf)
+            if self.no_slip:
+                ghost = -self._extrap(Uf)
+                if vw is not None:
+                    ghost = ghost + 2.0 * vw
+                Uv = torch.where(wall, ghost, Uf)
+            else:
+                Uv = torch.where(wall, torch.zeros_like(Uf), Uf)
+            Ud = torch.where(wall, vw if vw is not None else torch.zeros_like(Uf), Uf)
+        return Uv, Ud, Pf
+
+    def terms(self, U: torch.Tensor, P: torch.Tensor, const: bool):
+        """Per fluid row: L_v u (n_f, d), G p (n_f, d), D u (n_f,), L_p p (n_f,) (physical)."""
+        Uv, Ud, Pf = self._full(U, P, const)
+        i, j = self.i, self.j
+        d = self.d
+        lap_u = self.a_v[:, None] * (Uv[i] - Uv[j])
+        grad = self.Vj[:, None] * (Pf[i][:, None] * self.gi + Pf[j][:, None] * self.gj)
+        div = self.Vj * dot(Ud[j] - Ud[i], self.gi)
+        lap_p = self.a * (Pf[i] - Pf[j])
+        per = torch.cat([lap_u, grad, div[:, None], lap_p[:, None]], dim=1)
+        out = scatter_sum(per, self.row, self.nf)
+        return out[:, :d], out[:, d : 2 * d], out[:, 2 * d], out[:, 2 * d + 1]
+
+    def _rows(self, U, q, const):
+        P = self.p_scale * q
+        lap_u, grad, div, lap_p = self.terms(U, P, const)
+        b = self.beta
+        r1 = U - self.cv * lap_u + (self.dt / self.rho) * grad
+        r2 = (self.h / self.rho) * ((1.0 - b) * self.rho * div - b * self.dt * lap_p)
+        r2 = torch.where(self.dir_f, q, r2)
+        return torch.cat([r1, r2[:, None]], dim=1)
+
+    def apply(self, X: torch.Tensor) -> torch.Tensor:
+        """The linear block operator on X (n_f, d + 1)."""
+        return self._rows(X[:, : self.d], X[:, self.d], const=False)
+
+    __call__ = apply
+
+    def gradient_q(self, q: torch.Tensor) -> torch.Tensor:
+        """A12 q = h G~ q (n_f, d) with the linear wall closure (preconditioner)."""
+        P = self.p_scale * q
+        Pf = P.new_zeros(self.N).index_copy_(0, self.fidx, P * self.unk_f)
+        if self.has_walls:
+            Pf = torch.where(self.wall, self._extrap(Pf), Pf)
+        i, j = self.i, self.j
+        grad = self.Vj[:, None] * (Pf[i][:, None] * self.gi + Pf[j][:, None] * self.gj)
+        return (self.dt / self.rho) * scatter_sum(grad, self.row, self.nf)
+
+    def rhs(self, u_n: torch.Tensor) -> torch.Tensor:
+        """b - A(0) for the state velocity u_n (N, d): wall and hydrostatic constants."""
+        Un = u_n[self.fidx]
+        zq = Un.new_zeros(self.nf)
+        lap_un, _, div_n, _ = self.terms(Un, zq, const=True)
+        b = self.beta
+        b1 = Un + b * self.dt * self.nu * lap_un + self.dt * self.g
+        b2 = (self.h / self.rho) * (-b * self.rho * div_n)
+        b2 = torch.where(self.dir_f, self.p_dir[self.fidx] / self.p_scale, b2)
+        c0 = self._rows(Un.new_zeros(Un.shape), zq, const=True)
+        return torch.cat([b1, b2[:, None]], dim=1) - c0
+
+    def pack(self, v: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """Initial guess X from full (N, d) velocity and (N,) pressure fields."""
+        q = torch.where(self.dir_f, self.p_dir[self.fidx], p[self.fidx]) / self.p_scale
+        return torch.cat([v[self.fidx], q[:, None]], dim=1)
+
+    def pressure(self, q: torch.Tensor) -> torch.Tensor:
+        """Full (N,) pressure: fluid p = p_scale q (Dirichlet values on Dirichlet rows),
+        walls extrapolated."""
+        _, _, Pf = self._full(q.new_zeros((self.nf, self.d)), self.p_scale * q, const=True)
+        return Pf
+
+    def to_dense(self) -> torch.Tensor:
+        """Dense matrix of :meth:`apply` by columns (TEST ORACLE ONLY, tiny problems)."""
+        n = self.nf * (self.d + 1)
+        eye = torch.eye(n, dtype=self.V.dtype, device=self.V.device)
+        cols = [self.apply(eye[k].view(self.nf, self.d + 1)).reshape(-1) for k in range(n)]
+        return torch.stack(cols, dim=1)
+
+
+class BlockPreconditioner:
+    """Upper block-triangular preconditioner for :class:`BlockSystem` (right-preconditioning).
+
+    z_q = -[ M_p(V r_q) / h^2 + (1-beta) nu dt / h^2 r_q ]  (Cahouet-Chabard; M_p ~ (-V L_p)^-1)
+    z_u = M_u(r_u - A12 z_q),  M_u ~ A11^-1 (Jacobi, or a V-cycle on V + c V (-L_v)).
+
+    Args:
+        system: the step's block system. pairs, grid, x: for the multigrid hierarchies.
+        schur: 'multigrid' | 'jacobi' | 'none'. velocity: 'multigrid' | 'jacobi'.
+        cahouet_chabard: add the (1-beta) nu dt / h^2 mass term to the Schur inverse.
+        mg_options: BackgroundCellMultigrid keyword arguments.
+    """
+
+    def __init__(
+        self,
+        system: BlockSystem,
+        pairs: Pairs,
+        grid,
+        x: torch.Tensor,
+        *,
+        schur: str = "multigrid",
+        velocity: str = "jacobi",
+        cahouet_chabard: bool = True,
+        mg_options: dict | None = None,
+    ):
+        t0 = time.perf_counter()
+        s = system
+        self.s = s
+        self.d = s.d
+        mg = dict(mg_options or {})
+        h2 = s.h**2
+        b = s.beta
+        self.cc = (1.0 - b) * s.nu * s.dt / h2 if cahouet_chabard else 0.0
+        self.schur = schur
+        self.velocity = velocity
+        V = s.V
+        fluid = s.fluid
+        # ---- pressure: V-weighted -L_p, free surface Dirichlet, walls Neumann (inactive)
+        if schur == "multigrid":
+            lap = ParticleLaplacian.from_pairs(
+                pairs, V, dirichlet=s.dirichlet, active=fluid, isolated="pin"
+            )
+            self.p_index = s.pos[lap.index]  # unknown -> fluid row
+            self.p_vol = V[lap.index]
+            self.Mp = BackgroundCellMultigrid(lap, grid, x, **mg)
+        elif schur == "jacobi":
+            dl = s.diag_L
+            c = s.cv
+            diag = h2 * dl * (b + (1.0 - b) / (1.0 + c * dl))
+            self.p_dinv = torch.where(diag > 0, 1.0 / diag.clamp(min=1e-300), 0 * diag)
+        # ---- velocity block
+        if velocity == "multigrid" and s.cv > 0:
+            vel_dir = s.wall if s.no_slip else None
+            act = fluid | s.wall if s.no_slip else fluid
+            lapv = ParticleLaplacian.from_pairs(
+                pairs, V, dirichlet=vel_dir, active=act, isolated="ignore"
+            )
+            self.u_vol = V[lapv.index]
+            self.u_index = s.pos[lapv.index]
+            self.Mu = BackgroundCellMultigrid(_Shifted(lapv, self.u_vol, s.cv), grid, x, **mg)
+        else:
+            self.velocity = "jacobi"
+            self.u_dinv = 1.0 / (1.0 + s.cv * s.diag_Lv)
+        self.setup_seconds = time.perf_counter() - t0
+
+    def _schur_inv(self, rq: torch.Tensor) -> torch.Tensor:
+        s = self.s
+        if self.schur == "multigrid":
+            z = torch.zeros_like(rq)
+            zz = self.Mp(self.p_vol * rq[self.p_index]) / s.h**2
+            z = z.index_copy(0, self.p_index, zz)
+        elif self.schur == "jacobi":
+            z = self.p_dinv * rq
+        else:
+            z = rq.clone()
+        z = -(z + self.cc * rq)
+        return torch.where(s.dir_f, rq, z)
+
+    def __call__(self, r: torch.Tensor) -> torch.Tensor:
+        d = self.d
+        ru, rq = r[:, :d], r[:, d]
+        zq = self._schur_inv(rq)
+        ru = ru - self.s.gradient_q(zq)
+        if self.velocity == "multigrid":
+            zu = torch.zeros_like(ru)
+            zu = zu.index_copy(0, self.u_index, self.Mu(self.u_vol[:, None] * ru[self.u_index]))
+        else:
+            zu = self.u_dinv[:, None] * ru
+        return torch.cat([zu, zq[:, None]], dim=1)
+
+
+# ---------------------------------------------------------------------- the scheme
+class VMS(nn.Module):
+    """Monolithic velocity-pressure implicit SPH with VMS stabilisation (see module doc).
+
+    Args:
+        neighbours: the :class:`Neighbourhood`. rho0 [kg/m^3], nu [m^2/s], gravity (d,).
+        free_surface: whether the scene has one (Dirichlet p = 0 on detected particles).
+        tau_dyn, c1, c2: stabilisation constants (report: 1, 4, 2). h_e: element length [m]
+            or None = the background-cell rule.
+        dt: fixed step [s] or None (adaptive: cfl h / |v|max and the body-force limit, no
+            viscous limit). cfl: advective CFL number. dt_max: largest adaptive step [s].
+        correction: Bonet-Lok corrected operator pair. no_slip: no-slip or free-slip walls.
+        fs_method, fs_threshold: free-surface detection (torchsph.free_surface.detect).
+        fs_offset: the free surface lies fs_offset dx beyond the marked particles: their
+            Dirichlet value is p_s = rho max(0, -g . n_s) fs_offset dx_s (n_s = -grad S / |grad S|,
+            S the kernel sum; 0 = the classic p = 0 on the particles, an O(dx) pressure shift).
+        velocity_block: 'auto' | 'multigrid' | 'jacobi' (auto: multigrid when the implicit
+            viscous weight (1-beta) nu dt sum|a| exceeds 1). cahouet_chabard: Schur mass term.
+        solver: the validated solver group (method cg is run as gmres; preconditioner
+            multigrid | jacobi | none chooses the Schur block; rtol, atol, maxiter, restart,
+            divergence_factor, raise_on_fail and the multigrid options are used).
+    """
+
+    name = "vms"
+
+    def __init__(
+        self,
+        *,
+        neighbours: Neighbourhood,
+        rho0: float,
+        nu: float,
+        gravity,
+        free_surface: bool,
+        tau_dyn: float = 1.0,
+        c1: float = 4.0,
+        c2: float = 2.0,
+        h_e: float | None = None,
+        dt: float | None = None,
+        cfl: float = 0.25,
+        dt_max: float | None = None,
+        correction: bool = False,
+        no_slip: bool = True,
+        fs_method: str = "divergence",
+        fs_threshold: float | None = None,
+        fs_offset: float = 0.5,
+        velocity_block: str = "auto",
+        cahouet_chabard: bool = True,
+        solver: dict | None = None,
+    ):
+        super().__init__()
+        self.neighbours = neighbours
+        self.rho0, self.nu = float(rho0), float(nu)
+        self.register_buffer("gravity", torch.as_tensor(gravity, dtype=torch.float64))
+        self.free_surface = bool(free_surface)
+        self.tau_dyn, self.c1, self.c2 = float(tau_dyn), float(c1), float(c2)
+        self.h_e_fixed = h_e
+        self.dt_fixed, self.cfl, self.dt_max = dt, float(cfl), dt_max
+        self.correction, self.no_slip = bool(correction), bool(no_slip)
+        self.fs_method, self.fs_threshold = fs_method, fs_threshold
+        self.fs_offset = float(fs_offset)
+        if velocity_block not in ("auto", "multigrid", "jacobi"):
+            raise ValueError(f"scheme.velocity_block = {velocity_block!r}")
+        self.velocity_block = velocity_block
+        self.cahouet_chabard = bool(cahouet_chabard)
+        from ..linalg.poisson import _MG_KEYS, DEFAULTS, validate_config
+
+        sol = validate_config(dict(solver or {k: v for k, v in DEFAULTS.items() if k != "name"}))
+        self.solver_cfg = sol
+        self.method = "bicgstab" if sol["method"] == "bicgstab" else "gmres"
+        self.mg_options = {k: sol[k] for k in _MG_KEYS}
+        self._wall_cache = (None, None)
+        self.last_stats: dict = {}
+
+    @property
+    def h(self) -> float:
+        return self.neighbours.kernel.h
+
+    def element_length(self) -> float:
+        if self.h_e_fixed is not None:
+            return float(self.h_e_fixed)
+        nl = self.neighbours.nl
+        if nl is not None:
+            return element_length(nl.grid.cell_size.tolist(), nl.grid.dim)
+        s = self.neighbours.search
+        return element_length(s.cell_size, s.dim)
+
+    def beta(self, dt: float) -> float:
+        return stabilisation_beta(
+            dt=dt,
+            nu=self.nu,
+            h_e=self.element_length(),
+            tau_dyn=self.tau_dyn,
+            c1=self.c1,
+            c2=self.c2,
+        )
+
+    # ------------------------------------------------------------------ time step
+    def stable_dt(self, state: ParticleState) -> float:
+        """dt = min(cfl h / |v|max, 0.25 sqrt(h / |g|), dt_max): no viscous limit [s]."""
+        if self.dt_fixed is not None:
+            return float(self.dt_fixed)
+        h = self.h
+        vmax = float(state.v.abs().amax()) * math.sqrt(state.dim) if state.n else 0.0
+        dt = math.inf if vmax == 0 else self.cfl * h / vmax
+        g = float(torch.linalg.vector_norm(self.gravity))
+        if g > 0:
+            dt = min(dt, 0.25 * math.sqrt(h / g))
+        if self.dt_max is not None:
+            dt = min(dt, float(self.dt_max))
+        if not math.isfinite(dt):
+            dt = 0.1 * h * h / max(self.nu, 1e-300) if self.nu > 0 else 1e-3
+        return dt
+
+    # ------------------------------------------------------------------ pieces
+    def _wall_pairs(self, state, pairs):
+        version, wp = self._wall_cache
+        if version == self.neighbours.version and wp is not None:
+            return wp
+        wall = state.kind == WALL
+        wp = WallPairs.from_pairs(pairs, wall, state.kind == FLUID) if bool(wall.any()) else None
+        self._wall_cache = (self.neighbours.version, wp)
+        return wp
+
+    def dirichlet_mask(self, state: ParticleState, pairs: Pairs) -> torch.Tensor:
+        """Free-surface particles (p = 0), or the gauge particle without a free surface."""
+        V = state.m / state.rho
+        fluid = state.kind == FLUID
+        if self.free_surface:
+            w0 = float(self.neighbours.kernel.w0())
+            return detect(
+                V, state.kind, pairs, method=self.fs_method, threshold=self.fs_threshold, w0=w0
+            )
+        ids = torch.where(fluid, state.id, torch.full_like(state.id, 2**62))
+        out = torch.zeros_like(fluid)
+        out[torch.argmin(ids)] = True
+        return out
+
+    def surface_pressure(self, state: ParticleState, pairs: Pairs) -> torch.Tensor:
+        """Dirichlet value p_s = rho max(0, -g . n) fs_offset dx on free-surface particles (N,):
+        the hydrostatic pressure half a spacing below the surface (n the outward normal from
+        the kernel-sum gradient, dx = V^(1/d))."""
+        V = state.m / state.rho
+        if self.fs_offset == 0 or not self.free_surface:
+            return torch.zeros_like(V)
+        gS = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)
+        n = -gS / torch.linalg.vector_norm(gS, dim=-1, keepdim=True).clamp(min=1e-300)
+        g = self.gravity.to(V.dtype)
+        dxs = V ** (1.0 / state.dim)
+        return self.rho0 * (-(n @ g)).clamp(min=0.0) * self.fs_offset * dxs
+
+    def system(self, state: ParticleState, pairs: Pairs, dt: float) -> BlockSystem:
+        """The step's :class:`BlockSystem` at the state (positions x^n)."""
+        V = state.m / state.rho
+        return BlockSystem(
+            pairs,
+            V,
+            state.kind,
+            self.dirichlet_mask(state, pairs),
+            p_dirichlet=self.surface_pressure(state, pairs),
+            rho=self.rho0,
+            nu=self.nu,
+            dt=dt,
+            beta=self.beta(dt),
+            gravity=self.gravity,
+            h=self.h,
+            support=self.neighbours.kernel.support,
+            correction=self.correction,
+            no_slip=self.no_slip,
+            v_wall=state.extra.get("v_wall"),
+            wall_pairs=self._wall_pairs(state, pairs),
+        )
+
+    def preconditioner(self, sysm: BlockSystem, pairs: Pairs, state: ParticleState):
+        pc = self.solver_cfg["preconditioner"]
+        vel = self.velocity_block
+        if vel == "auto":
+            big = float(sysm.cv * sysm.diag_Lv.max()) if sysm.nf else 0.0
+            vel = "multigrid" if (pc == "multigrid" and big > 1.0) else "jacobi"
+        return BlockPreconditioner(
+            sysm,
+            pairs,
+            self.neighbours.nl.grid,
+            state.x,
+            schur=pc,
+            velocity=vel,
+            cahouet_chabard=self.cahouet_chabard,
+            mg_options=self.mg_options,
+        )
+
+    def solve(self, state: ParticleState, pairs: Pairs, dt: float):
+        """Assemble (matrix-free) and solve the step's block system; returns (system, X)."""
+        t0 = time.perf_counter()
+        sysm = self.system(state, pairs, dt)
+        M = self.preconditioner(sysm, pairs, state)
+        b = sysm.rhs(state.v)
+        x0 = sysm.pack(state.v, state.p)
+        c = self.solver_cfg
+        kw = dict(
+            x0=x0,
+            M=M,
+            rtol=c["rtol"],
+            atol=c["atol"],
+            maxiter=c["maxiter"],
+            divergence_factor=c["divergence_factor"],
+            raise_on_fail=c["raise_on_fail"],
+        )
+        if self.method == "gmres":
+            res = gmres(sysm, b, restart=c["restart"], **kw)
+        else:
+            res = bicgstab(sysm, b, **kw)
+        self.last_stats = {
+            "iterations": res.iterations,
+            "residual": res.relative_residual,
+            "converged": res.converged,
+            "seconds": time.perf_counter() - t0,
+            "solve_seconds": res.seconds,
+            "setup_seconds": M.setup_seconds,
+            "beta": sysm.beta,
+            "velocity_block": M.velocity,
+            "n_dirichlet": int(sysm.dir_f.sum()),
+        }
+        if not res.converged and not bool(torch.isfinite(res.x).all()):
+            raise SolverError(f"vms: block solve failed ({res.reason})", res)
+        return sysm, res.x
+
+    # ------------------------------------------------------------------ step
+    def initialise(self, state: ParticleState) -> ParticleState:
+        """Build the neighbour list (state in its order); the scene's pressure is the guess."""
+        state, _ = self.neighbours.update(state)
+        return state
+
+    def step(self, state: ParticleState, dt: float) -> ParticleState:
+        """One implicit step: solve the block system at x^n, then x^{n+1} = x^n + dt u^{n+1}."""
+        state, pairs = self.neighbours.update(state)
+        sysm, X = self.solve(state, pairs, dt)
+        d = state.dim
+        fluid = state.kind == FLUID
+        v_new = state.v.clone()
+        v_new[sysm.fidx] = X[:, :d]
+        vw = state.extra.get("v_wall")
+        v_new = torch.where(fluid[:, None], v_new, vw if vw is not None else 0 * v_new)
+        p_new = sysm.pressure(X[:, d])
+        x_new = state.x + dt * v_new
+        return state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
+
+    def forward(self, state: ParticleState, dt: float) -> ParticleState:
+        return self.step(state, dt)
+
+
+# ---------------------------------------------------------------- configuration
+CONFIG_KEYS = {
+    "name": _str({"vms"}),
+    "tau_dyn": _num(*POS),
+    "c1": _num(*NONNEG),
+    "c2": _num(*NONNEG),
+    "h_e": _num(*POS, nullable=True),
+    "dt": _num(*POS, nullable=True),
+    "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "dt_max": _num(*POS, nullable=True),
+    "correction": _bool(),
+    "no_slip": _bool(),
+    "fs_method": _str({"divergence", "number_density"}),
+    "fs_threshold": _num(*POS, nullable=True),
+    "fs_offset": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
+    "velocity_block": _str({"auto", "multigrid", "jacobi"}),
+    "cahouet_chabard": _bool(),
+}
+
+
+def cross_check(cfg: dict) -> None:
+    """Combinations the scheme cannot run (raises ConfigError)."""
+    sol = cfg.get("solver") or {}
+    if sol.get("method") not in (None, "cg", "gmres", "bicgstab"):
+        raise ConfigError(f"solver.method = {sol.get('method')!r}: vms runs gmres or bicgstab")
+    if cfg["scheme"]["velocity_block"] == "multigrid" and sol.get("preconditioner") == "none":
+        raise ConfigError(
+            "scheme.velocity_block = multigrid needs solver.preconditioner = multigrid or jacobi"
+        )
+    _ = has_free_surface(cfg["scene"])
+
+
+def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
+    """VMS from the validated scheme group (without ``name``) and the solver group."""
+    return VMS(
+        neighbours=neighbours,
+        rho0=scene.rho0,
+        nu=scene.nu,
+        gravity=scene.gravity,
+        free_surface=scene.free_surface,
+        solver=solver,
+        **dict(cfg),
+    )
