@@ -1,0 +1,16 @@
+# Projection incompressible SPH (Cummins & Rudman 1999; Shao & Lo 2003): predictor, pressure
+# Poisson equation (solved with the `solver` group, default multigrid-PCG), correction.
+name: isph                 # scheme name (fixed for this file)
+alpha: 0.0                 # density-invariance relaxation (Asai et al. 2012) in [0, 1]; 0 = divergence-free source only
+density: continuity        # continuity (accumulated discrete compression) | summation (kernel sum, Asai's form)
+kernel_correction: true    # Bonet-Lok corrected gradient and divergence (exact for linear fields)
+viscosity: explicit        # explicit (dt <= 0.125 h^2/nu) | implicit (backward Euler, no viscous dt limit)
+no_slip: true              # true: no-slip walls; false: free slip
+cfl: 0.25                  # advective CFL number: dt <= cfl h / |u|max
+dt: null                   # fixed time step [s]; null = adaptive (CFL, viscous, body-force limits)
+u_floor: 0.1               # CFL velocity floor as a fraction of the scene velocity scale
+surface_method: divergence # free-surface detection: divergence (position divergence) | number_density
+surface_threshold: null    # detection threshold; null = the method's default for the dimension
+surface_offset: 0.5        # surface Dirichlet p = rho0 |g.n| offset*dx (surface half a spacing above the particle); 0 = p = 0
+shifting: null             # particle shifting coefficient A (0 = off); null = 0 (off)
+surface_extrapolation: lagged  # pressure gradient for the air ghosts / surface value: lagged (previous step) | gravity (rho0 (g + nu lap u)) | none (truncated support, p_s from g)

@@ -1,0 +1,492 @@
+"""Projection (velocity-pressure split) incompressible SPH, the ISPH baseline (NUMERICS §4).
+
+Cummins & Rudman 1999 (J. Comput. Phys. 152:584), Shao & Lo 2003 (Adv. Water Resour.
+26:787), with the relaxed density-invariance source of Asai, Aly, Sonoda & Sakai 2012
+(J. Appl. Math. 2012:139583). One step of length dt, positions frozen during the step:
+
+    1. f_i  = g + nu <lap u>_i                       body + viscous acceleration (explicit)
+       u*_i = u^n_i + dt f_i                         (or implicit: (I - dt nu L_v) u* = u^n + dt g)
+    2. <lap p>_i = (rho0/dt) <div u*>_i + alpha (rho0 - rho_i)/dt^2
+       p = p_s on free-surface particles (Dirichlet), consistent Neumann at walls (below)
+    3. u^{n+1}_i = u*_i - (dt/rho0) <grad p>_i,      x^{n+1}_i = x^n_i + dt u^{n+1}_i
+       rho^{n+1}_i = rho^n_i - dt rho^n_i <div u^{n+1}>_i   (continuity; or summation)
+    4. optional particle shifting (Lind et al. 2012; Sun et al. 2017 form).
+
+Operators (NUMERICS §3): the Poisson matrix is the V-weighted Morris Laplacian over the
+fluid (:class:`~torchsph.linalg.ParticleLaplacian`, SPD with Dirichlet rows), solved by the
+configured :class:`~torchsph.linalg.PoissonSolver` (default multigrid-PCG on the
+neighbour-search cells), warm-started from the previous pressure. Divergence and gradient
+are the difference forms <div u>_i = sum_j V_j (u_j - u_i) . L_i gradW_ij and
+<grad p>_i = L_i sum_j V_j (p_j - p_i) gradW_ij, with the Bonet-Lok correction L_i when
+``kernel_correction`` (exact for linear fields: a hydrostatic pressure gives exactly rho0 g).
+Volumes are V = m / rho0 (incompressible).
+
+Walls (dummy particles, Adami et al. 2012 geometry) carry the **consistent Neumann
+condition** of NUMERICS §5.4: at a wall n . grad p = rho0 n . (g + nu lap u - a_wall). Each
+wall particle w gets the extrapolated acceleration f_w = sum_f f_f W_wf / sum_f W_wf - a_w
+and, seen from fluid particle i, the mirrored pressure and predicted velocity
+
+    p_w - p_i = rho0 f_w . (x_w - x_i),        u*_w = u_wall + dt f_w
+
+(the pair-wise form of Adami's extrapolation with g -> f_w; "fixed wall ghost particles"
+with mirrored pressure). The wall-pair part of the Laplacian then is a known flux
+q_i = sum_w a_iw rho0 f_w . x_iw that moves to the right-hand side: the matrix stays the
+symmetric fluid-only operator. With these, a resting tank (f = g, u* = dt g everywhere) is
+an exact discrete equilibrium: <div u*> = 0 and the linear hydrostatic pressure solves the
+system; the plain dp/dn = 0 (walls at u* = 0) instead gives a spurious source
+-rho0 g . sum_w V_w gradW_iw in the first wall layers.
+
+Free surface: :func:`torchsph.free_surface.detect` marks particles (``surface_method``,
+``surface_threshold``); they are Dirichlet with p_s = rho0 delta max(0, -g . n_i), the
+hydrostatic pressure at delta = ``surface_offset`` dx below the surface (the particle sits
+half a spacing inside the fluid it represents; n_i the outward normal -grad(sum_j V_j W_ij)
+normalised). ``surface_offset = 0`` is the classic p = 0. Without a free surface (periodic
+boxes, closed channels) the pressure is fixed up to a constant: the source is made
+compatible (zero V-weighted mean) and one particle per component is pinned to 0.
+
+Per-step solver statistics are on ``scheme.last_stats`` (iterations, residual, seconds,
+setup_seconds, converged, fallback, unknowns, dirichlet, preconditioner); the run loop may
+copy them into the HDF5 series and the progress bar.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from .. import free_surface
+from ..boundary import WallPairs, extrapolate_wall
+from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
+from ..linalg import JacobiPreconditioner, ParticleLaplacian, cg, make_solver
+from ..operators import (
+    Neighbourhood,
+    Pairs,
+    correction_matrix,
+    density_summation,
+    dot,
+    morris_weights,
+    scatter_sum,
+    viscous_morris,
+)
+from ..state import FLUID, WALL, ParticleState
+
+
+class ISPH(nn.Module):
+    """Projection ISPH. Holds constants only; ``step(state, dt)`` returns a new state.
+
+    Args:
+        neighbours: the :class:`Neighbourhood` (search + kernel + list life cycle).
+        solver: a :class:`~torchsph.linalg.PoissonSolver` (``make_solver(cfg)``).
+        rho0 [kg/m^3]; gravity (d,) [m/s^2]; nu [m^2/s]; dx particle spacing [m].
+        free_surface: whether to detect a free surface (Dirichlet rows).
+        alpha: density-invariance relaxation (Asai et al. 2012), fraction of the density
+            error removed per step, in [0, 1] (0 = divergence-free source only).
+        density: 'continuity' (rho^{n+1} = rho^n - dt rho^n <div u^{n+1}>, the accumulated
+            discrete compression; no free-surface deficiency) | 'summation'
+            (rho_i = sum_j m_j W_ij over fluid and walls, Asai's number-density form).
+        kernel_correction: Bonet-Lok corrected gradient and divergence.
+        viscosity: 'explicit' (dt limited by 0.125 h^2 / nu) | 'implicit' (backward Euler,
+            walls at their velocity, Jacobi-PCG; no viscous dt limit).
+        no_slip: no-slip (True) or free-slip walls (viscous sum over fluid pairs only).
+        cfl: advective CFL number, dt <= cfl h / |u|max; force limit 0.25 sqrt(h / |g|).
+        dt: fixed step [s] or None (adaptive).
+        u_floor: velocity floor [m/s] of the CFL rule (the scene's velocity scale times a
+            factor; keeps the first steps of a flow starting from rest short).
+        surface_method, surface_threshold: free-surface detection (None = default).
+        surface_offset: delta / dx of the surface Dirichlet value (see module docstring).
+        shifting: shifting coefficient A (0 = off): dr_i = -A h u_ref dt grad C_i with
+            grad C_i = sum_j V_j [1 + 0.2 (W_ij / W(dx))^4] gradW_ij; at free-surface
+            particles only the tangential part is kept (Lind et al. 2012).
+        u_ref: velocity scale [m/s] (shifting).
+    """
+
+    name = "isph"
+
+    def __init__(
+        self,
+        *,
+        neighbours: Neighbourhood,
+        solver,
+        rho0: float,
+        gravity,
+        dx: float,
+        nu: float = 0.0,
+        free_surface: bool = True,
+        alpha: float = 0.0,
+        density: str = "continuity",
+        kernel_correction: bool = True,
+        viscosity: str = "explicit",
+        no_slip: bool = True,
+        cfl: float = 0.25,
+        dt: float | None = None,
+        u_floor: float = 0.0,
+        surface_method: str = "divergence",
+        surface_threshold: float | None = None,
+        surface_offset: float = 0.5,
+        surface_extrapolation: str = "lagged",
+        shifting: float = 0.0,
+        u_ref: float = 1.0,
+    ):
+        super().__init__()
+        if density not in ("continuity", "summation"):
+            raise ValueError(f"scheme.density = {density!r}: allowed 'continuity', 'summation'")
+        if viscosity not in ("explicit", "implicit"):
+            raise ValueError(f"scheme.viscosity = {viscosity!r}: allowed 'explicit', 'implicit'")
+        self.neighbours = neighbours
+        self.solver = solver
+        self.rho0, self.nu, self.dx = float(rho0), float(nu), float(dx)
+        self.register_buffer("gravity", torch.as_tensor(gravity, dtype=torch.float64))
+        self.free_surface = bool(free_surface)
+        self.alpha, self.density = float(alpha), density
+        self.kernel_correction = bool(kernel_correction)
+        self.viscosity, self.no_slip = viscosity, bool(no_slip)
+        self.cfl, self.dt_fixed, self.u_floor = float(cfl), dt, float(u_floor)
+        self.surface_method, self.surface_threshold = surface_method, surface_threshold
+        self.surface_offset = float(surface_offset)
+        if surface_extrapolation not in ("none", "gravity", "lagged"):
+            raise ValueError(
+                f"scheme.surface_extrapolation = {surface_extrapolation!r}: allowed 'none', "
+                "'gravity', 'lagged'"
+            )
+        self.surface_extrapolation = surface_extrapolation
+        self.shifting, self.u_ref = float(shifting), float(u_ref)
+        self.last_stats: dict = {}
+        self._initialised = False
+        self._wall_cache = (None, None)
+
+    @property
+    def h(self) -> float:
+        return self.neighbours.kernel.h
+
+    # ------------------------------------------------------------------ time step
+    def stable_dt(self, state: ParticleState) -> float:
+        """dt = min(cfl h / max(|u|max, u_floor), 0.125 h^2 / nu [explicit], 0.25 sqrt(h/|g|))."""
+        if self.dt_fixed is not None:
+            return float(self.dt_fixed)
+        h = self.h
+        fluid = state.kind == FLUID
+        vmax = float(torch.where(fluid[:, None], state.v, 0.0).abs().amax()) * math.sqrt(state.dim)
+        dt = self.cfl * h / max(vmax, self.u_floor, 1e-12)
+        if self.nu > 0 and self.viscosity == "explicit":
+            dt = min(dt, 0.125 * h * h / self.nu)
+        g = float(torch.linalg.vector_norm(self.gravity))
+        if g > 0:
+            dt = min(dt, 0.25 * math.sqrt(h / g))
+        return dt
+
+    # ------------------------------------------------------------------ pieces
+    def _wall_pairs(self, state: ParticleState, pairs: Pairs) -> WallPairs | None:
+        version, wp = self._wall_cache
+        if version == self.neighbours.version and wp is not None:
+            return wp
+        wall = state.kind == WALL
+        wp = WallPairs.from_pairs(pairs, wall, state.kind == FLUID) if bool(wall.any()) else None
+        self._wall_cache = (self.neighbours.version, wp)
+        return wp
+
+    def _shepard_to_walls(self, f: torch.Tensor, pairs: Pairs, wp: WallPairs, n: int):
+        """Kernel average of the fluid field f (N, d) onto the wall particles (N, d)."""
+        w = pairs.w_ij[wp.index]
+        S = scatter_sum(w, wp.i, n)
+        fs = scatter_sum(f[wp.j] * w[:, None], wp.i, n)
+        return fs / torch.where(S > 0, S, torch.ones_like(S))[:, None], S > 0
+
+    def viscous(self, state: ParticleState, pairs: Pairs, wp, v: torch.Tensor) -> torch.Tensor:
+        """nu <lap u>_i (N, d) [m/s^2] (Morris et al. 1997), walls by Adami's no-slip ghost."""
+        fluid = state.kind == FLUID
+        rho = torch.full_like(state.m, self.rho0)
+        mu = self.nu * self.rho0
+        g = self.gravity.to(state.dtype)
+        if wp is None:
+            return viscous_morris(v, state.m, rho, mu, pairs)
+        _, v_visc = extrapolate_wall(
+            p=torch.zeros_like(state.m),
+            rho=rho,
+            v=v,
+            pairs=pairs,
+            wp=wp,
+            wall=state.kind == WALL,
+            gravity=g,
+            v_wall=state.extra.get("v_wall"),
+            no_slip=self.no_slip,
+        )
+        mask = None
+        if not self.no_slip:
+            mask = (fluid[pairs.i] & fluid[pairs.j]).to(v.dtype)
+        return viscous_morris(v_visc, state.m, rho, mu, pairs, pair_mask=mask)
+
+    def implicit_viscous(self, state, pairs, V, u_rhs, v_wall):
+        """u* from (I - dt nu L_v) u* = u_rhs, walls Dirichlet at their velocity (Jacobi-PCG).
+
+        Matrix V_i u_i + dt nu V_i sum_j |a_ij| (u_i - u_j) (Morris weights, SPD), one solve
+        per component.
+        """
+        fluid = state.kind == FLUID
+        wall = state.kind == WALL
+        A = ParticleLaplacian.from_pairs(
+            pairs, V, dirichlet=wall, active=fluid | wall, isolated="ignore"
+        )
+        c = self._dt * self.nu
+        Vu = A.volume
+
+        class Op:
+            shape = A.shape
+            dtype = A.dtype
+            device = A.device
+
+            def __call__(self, x):
+                return Vu * x + c * A.apply(x)
+
+            apply = __call__
+
+        diag = Vu + c * A.diagonal()
+        out = u_rhs.clone()
+        its = 0
+        for k in range(state.dim):
+            b = Vu * A.gather(u_rhs[:, k]) + c * A.lift(v_wall[:, k])
+            res = cg(Op(), b, x0=A.gather(u_rhs[:, k]), M=JacobiPreconditioner(diag), rtol=1e-10)
+            its += res.iterations
+            out[:, k] = A.scatter(res.x, g=v_wall[:, k])
+        self.last_stats["viscous_iterations"] = its
+        return torch.where(fluid[:, None], out, u_rhs)
+
+    def _surface_gradient(self, state: ParticleState, f: torch.Tensor):
+        """Pressure-gradient estimate grad p* (N, d) for the air ghosts and p_s, or None."""
+        if self.surface_extrapolation == "gravity":
+            return self.rho0 * f
+        if self.surface_extrapolation == "lagged":
+            gp = state.extra.get("grad_p")
+            return self.rho0 * f if gp is None else gp
+        return None
+
+    def _grad_diff(self, dq: torch.Tensor, V: torch.Tensor, pairs: Pairs, L) -> torch.Tensor:
+        """L_i sum_j V_j dq_ij gradW_ij for per-pair differences dq_ij (P,) -> (N, d)."""
+        g = pairs.sum_i((V[pairs.j] * dq)[:, None] * pairs.gradW_ij)
+        return g if L is None else torch.einsum("nab,nb->na", L, g)
+
+    def _div(self, u: torch.Tensor, V: torch.Tensor, pairs: Pairs, L) -> torch.Tensor:
+        """<div u>_i = sum_j V_j (u_j - u_i) . (L_i gradW_ij) over all neighbours (N,)."""
+        du = u[pairs.j] - u[pairs.i]
+        if L is None:
+            return pairs.sum_i(V[pairs.j] * dot(du, pairs.gradW_ij))
+        g = pairs.sum_i((V[pairs.j])[:, None, None] * du[:, :, None] * pairs.gradW_ij[:, None, :])
+        return torch.einsum("nab,nab->n", L, g)
+
+    def shift(self, state, pairs, V, dt, surface, normal) -> torch.Tensor:
+        """Particle shifting displacement (N, d) [m] (fluid only; tangential at the surface)."""
+        fluid = state.kind == FLUID
+        w_dx = self.neighbours.kernel.w(torch.as_tensor(self.dx, dtype=V.dtype))
+        f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
+        gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
+        dr = -self.shifting * self.h * self.u_ref * dt * gradC
+        if surface is not None:
+            dr_t = dr - dot(dr, normal)[:, None] * normal
+            dr = torch.where(surface[:, None], dr_t, dr)
+        return torch.where(fluid[:, None], dr, torch.zeros_like(dr))
+
+    # ------------------------------------------------------------------ step
+    def initialise(self, state: ParticleState) -> ParticleState:
+        """Density rho0 on the fluid (incompressible), wall pressure extrapolated."""
+        fluid = state.kind == FLUID
+        rho = torch.where(fluid, torch.full_like(state.rho, self.rho0), state.rho)
+        state = state.replace(rho=rho, m=state.m * rho / state.rho)
+        self._initialised = True
+        return state
+
+    def step(self, state: ParticleState, dt: float) -> ParticleState:
+        """One projection step of length dt [s] (module docstring, steps 1-4)."""
+        if not self._initialised:
+            state = self.initialise(state)
+        self._dt = dt
+        state, pairs = self.neighbours.update(state)
+        n, dtype = state.n, state.dtype
+        fluid = state.kind == FLUID
+        wall = state.kind == WALL
+        fl = fluid[:, None]
+        rho0 = self.rho0
+        g = self.gravity.to(dtype)
+        V = state.m / rho0
+        wp = self._wall_pairs(state, pairs)
+        v_wall = state.extra.get("v_wall")
+        if v_wall is None:
+            v_wall = torch.zeros_like(state.v)
+        self.last_stats = {}
+
+        # 1. predictor
+        if self.nu > 0 and self.viscosity == "explicit":
+            f = g + self.viscous(state, pairs, wp, state.v)
+            u_star = state.v + dt * f
+        elif self.nu > 0:
+            u_star = self.implicit_viscous(state, pairs, V, state.v + dt * g, v_wall)
+            f = (u_star - state.v) / dt
+        else:
+            f = g.expand_as(state.v)
+            u_star = state.v + dt * f
+        f = torch.where(fl, f, g.expand_as(f))
+        u_star = torch.where(fl, u_star, v_wall)
+        if wp is not None:  # wall acceleration (consistent Neumann) and mirrored u*
+            a_wall = state.extra.get("a_wall")
+            fw, has = self._shepard_to_walls(f, pairs, wp, n)
+            fw = torch.where(has[:, None], fw, g.expand_as(fw))
+            if a_wall is not None:
+                fw = fw - a_wall
+            f = torch.where(wall[:, None], fw, f)
+            u_star = torch.where(wall[:, None], v_wall + dt * fw, u_star)
+
+        # 2. pressure Poisson equation
+        L = correction_matrix(V, pairs)[0] if self.kernel_correction else None
+        s = (rho0 / dt) * self._div(u_star, V, pairs, L)
+        if self.alpha > 0:
+            rho = state.rho
+            if self.density == "summation":
+                rho = density_summation(state.m, pairs)
+            s = s + self.alpha * (rho0 - rho) / (dt * dt)
+        a = morris_weights(V, pairs)
+        wj = wall[pairs.j]
+        x_wi = -pairs.x_ij  # x_j - x_i
+        dp_wall = rho0 * dot(f[pairs.j], x_wi)  # p_w - p_i for wall neighbours j
+        q = pairs.sum_i(torch.where(wj, -a * dp_wall, torch.zeros_like(a)))
+        rhs_f = torch.where(fluid, q - s, torch.zeros_like(s))  # -lap_fluid p = q - s
+        surface = normal = None
+        if self.free_surface:
+            surface = free_surface.detect(
+                V,
+                state.kind,
+                pairs,
+                method=self.surface_method,
+                threshold=self.surface_threshold,
+                w0=float(pairs.w0),
+            )
+            gC = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)  # grad sum_j V_j W_ij
+            normal = -gC / torch.linalg.vector_norm(gC, dim=-1, keepdim=True).clamp(min=1e-30)
+            gp_star = self._surface_gradient(state, f)
+            if gp_star is not None:
+                # missing (air) part of the support as ghosts p_i + grad p* . x_gi:
+                # sum_missing a_ig (p_i - p_g) = -2 grad p* . gC_i  ->  rhs
+                rhs_f = rhs_f - torch.where(fluid, 2.0 * dot(gp_star, gC), 0.0 * rhs_f)
+                # p = 0 on the surface -> grad p is normal to it: p_s = delta |grad p*|,
+                # ramped to 0 where grad p* is not inward (cos < 0.5 to the inward normal)
+                gmag = torch.linalg.vector_norm(gp_star, dim=-1)
+                cos = -dot(normal, gp_star) / gmag.clamp(min=1e-30)
+                p_s = self.surface_offset * self.dx * gmag * (2.0 * cos).clamp(0.0, 1.0)
+            else:
+                p_s = rho0 * self.surface_offset * self.dx * (-(normal @ g))
+            p_s = torch.where(surface, p_s.clamp(min=0.0), torch.zeros_like(p_s))
+        else:
+            p_s = None
+            Vf = torch.where(fluid, V, torch.zeros_like(V))
+            rhs_f = rhs_f - (Vf * rhs_f).sum() / Vf.sum()
+            rhs_f = torch.where(fluid, rhs_f, torch.zeros_like(rhs_f))
+        A = ParticleLaplacian(
+            pairs.i, pairs.j, a, V, dirichlet=surface, active=fluid, isolated="pin"
+        )
+        b = A.rhs(rhs_f, p_s)
+        res = self.solver.solve(A, b, x0=A.gather(state.p), grid=self.neighbours.nl.grid, x=state.x)
+        p = A.scatter(res.x, g=p_s)
+        self.last_stats.update(
+            iterations=int(res.iterations),
+            residual=float(res.relative_residual),
+            seconds=float(res.seconds),
+            setup_seconds=float(res.info.get("setup_seconds", 0.0)),
+            converged=bool(res.converged),
+            fallback=bool(res.info.get("fallback", False)),
+            unknowns=int(A.n),
+            dirichlet=int(A.dirichlet.sum()),
+            isolated=int(A.n_isolated),
+            preconditioner=str(res.info.get("preconditioner", "")),
+        )
+
+        # 3. correction and update
+        dp = torch.where(wj, dp_wall, p[pairs.j] - p[pairs.i])
+        grad_p = self._grad_diff(dp, V, pairs, L)
+        grad_p = torch.where(fl, grad_p, torch.zeros_like(grad_p))
+        u_new = torch.where(fl, u_star - (dt / rho0) * grad_p, v_wall)
+        x_new = state.x + dt * torch.where(fl, u_new, torch.zeros_like(u_new))
+        if self.density == "continuity":
+            u_div = torch.where(fl, u_new, v_wall)
+            rho_new = state.rho - dt * state.rho * self._div(u_div, V, pairs, L)
+            rho_new = torch.where(fluid, rho_new, state.rho)
+        else:
+            rho_new = torch.where(fluid, density_summation(state.m, pairs), state.rho)
+        if self.shifting > 0:
+            x_new = x_new + self.shift(state, pairs, V, dt, surface, normal)
+        if wp is not None:  # wall pressure for output / probes: Adami average of the mirrors
+            p, _ = extrapolate_wall(
+                p=p,
+                rho=torch.full_like(p, rho0),
+                v=state.v,
+                pairs=pairs,
+                wp=wp,
+                wall=wall,
+                gravity=f,
+                no_slip=False,
+            )
+        out = state.replace(x=x_new, v=u_new, p=p, rho=rho_new, t=state.t + dt)
+        if self.surface_extrapolation == "lagged":
+            out = out.with_extra(grad_p=grad_p)
+        return out
+
+    def forward(self, state: ParticleState, dt: float) -> ParticleState:
+        return self.step(state, dt)
+
+
+# ---------------------------------------------------------------- configuration
+CONFIG_KEYS = {
+    "name": _str({"isph"}),
+    "alpha": _num(lambda v: 0 <= v <= 1, "a number in [0, 1]"),
+    "density": _str({"continuity", "summation"}),
+    "kernel_correction": _bool(),
+    "viscosity": _str({"explicit", "implicit"}),
+    "no_slip": _bool(),
+    "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "dt": _num(*POS, nullable=True),
+    "u_floor": _num(*NONNEG),
+    "surface_method": _str(set(free_surface.METHODS)),
+    "surface_threshold": _num(*POS, nullable=True),
+    "surface_offset": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
+    "surface_extrapolation": _str({"none", "gravity", "lagged"}),
+    "shifting": _num(
+        lambda v: 0 <= v <= 10, "a number in [0, 10] or null (scene default)", nullable=True
+    ),
+}
+
+
+def cross_check(cfg: dict) -> None:
+    """Combinations the scheme cannot run (raises ConfigError)."""
+    if cfg.get("solver") is None:
+        raise ConfigError("scheme = isph needs a solver group (e.g. solver=mgcg)")
+    if cfg["solver"].get("method", "cg") == "cg" and cfg["solver"].get("preconditioner") not in (
+        None,
+        "none",
+        "jacobi",
+        "multigrid",
+    ):  # pragma: no cover - validated by linalg
+        raise ConfigError(f"solver.preconditioner = {cfg['solver']['preconditioner']!r}")
+    sk = cfg["scheme"]
+    if has_free_surface(cfg["scene"]) and sk["density"] == "summation" and sk["alpha"] > 0.05:
+        raise ConfigError(
+            f"scheme.alpha = {sk['alpha']} with density = summation and a free surface: the "
+            "deficient kernel sum near the surface acts as a spurious source; use alpha <= 0.05 "
+            "or density = continuity"
+        )
+
+
+def from_config(cfg: dict, *, neighbours, scene, solver=None) -> ISPH:
+    """ISPH from the validated scheme group (without ``name``) and the solver group."""
+    kw = dict(cfg)
+    if kw.get("shifting") is None:
+        kw["shifting"] = 0.0
+    return ISPH(
+        neighbours=neighbours,
+        solver=make_solver(solver),
+        rho0=scene.rho0,
+        gravity=scene.gravity,
+        nu=scene.nu,
+        dx=scene.dx,
+        free_surface=scene.free_surface,
+        u_ref=scene.u_ref,
+        **{k: v for k, v in kw.items() if k != "u_floor"},
+        u_floor=kw.get("u_floor", 0.0) * scene.u_ref,
+    )
