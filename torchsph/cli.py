@@ -33,9 +33,15 @@ def run_from_config(cfg, run_dir: Path) -> Path:
 
     c = validate(cfg)
     _setup_runtime(c["runtime"])
+    rank0 = _rank() == 0  # distributed: rank 0 writes, every rank computes
+    if c["runtime"]["device"] == "cuda" and _world() > 1:  # one GPU per rank
+        from .distributed.comm import local_rank
+
+        c["runtime"]["device"] = f"cuda:{local_rank() % torch.cuda.device_count()}"
     run_dir.mkdir(parents=True, exist_ok=True)
     resolved = OmegaConf.to_yaml(OmegaConf.create(c))
-    (run_dir / "config_resolved.yaml").write_text(resolved)
+    if rank0:
+        (run_dir / "config_resolved.yaml").write_text(resolved)
     sim = Simulation.from_config(c)
     out = c["output"]
     stem = out["name"] or c["scene"]["name"]
@@ -57,18 +63,25 @@ def run_from_config(cfg, run_dir: Path) -> Path:
         "scheme": c["scheme"]["name"],
         "dim": state.dim,
         "dx": c["scene"]["dx"],
-        "n_particles": state.n,
+        "n_particles": _global_count(sim, state.n),
+        **({"ranks": sim.domain.world} if sim.domain is not None else {}),
         "device": str(state.device),
         "dtype": c["runtime"]["dtype"],
         "kernel": c["kernel"]["name"],
         "h": sim.neighbours.kernel.h,
     }
-    if c["restart"] and h5.exists():
+    if not rank0:
+        writer = None
+    elif c["restart"] and h5.exists():
         writer = RunWriter.open_existing(
             h5, t_restart=state.t, config_yaml=resolved, metadata=meta, fields=state_fields
         )
     else:
         writer = RunWriter(h5, config_yaml=resolved, metadata=meta, fields=state_fields)
+    if sim.domain is not None:
+        from .distributed.output import GatheringWriter
+
+        writer = GatheringWriter(sim.domain, writer)
     writer.requested_extra = tuple(f for f in out["fields"] if f not in state_fields)
     try:
         state, info = sim.run(
@@ -79,7 +92,7 @@ def run_from_config(cfg, run_dir: Path) -> Path:
             every=out["every"],
             checkpoint_path=ckpt,
             checkpoint_every=out["checkpoint_every"],
-            progress=out["progress"] and not os.environ.get("TORCHSPH_NO_PROGRESS"),
+            progress=out["progress"] and not os.environ.get("TORCHSPH_NO_PROGRESS") and rank0,
             step0=step0,
             schedule=schedule,
         )
@@ -87,13 +100,64 @@ def run_from_config(cfg, run_dir: Path) -> Path:
         writer.flush()
         raise
     path = writer.close(consolidate=True)
-    print(
-        f"{c['scene']['name']}/{c['scheme']['name']}: {state.n} particles, {info.steps} steps to "
-        f"t = {state.t:.6g} s in {info.seconds:.1f} s "
-        f"({info.seconds / max(info.steps, 1) / max(state.n, 1) * 1e6:.2f} us/particle-step), "
-        f"{info.neighbour_builds} neighbour builds; checkpoint: {ckpt}"
-    )
+    n_total = meta["n_particles"] if sim.domain is None else _global_count(sim, state.n)
+    if rank0:
+        print(
+            f"{c['scene']['name']}/{c['scheme']['name']}: {n_total} particles, {info.steps} steps "
+            f"to t = {state.t:.6g} s in {info.seconds:.1f} s "
+            f"({info.seconds / max(info.steps, 1) / max(n_total, 1) * 1e6:.2f} us/particle-step), "
+            f"{info.neighbour_builds} neighbour builds; checkpoint: {ckpt}"
+            + (f"; {sim.domain.world} ranks" if sim.domain is not None else "")
+        )
     return path
+
+
+def _rank() -> int:
+    """This process's rank (0 without torch.distributed)."""
+    import torch.distributed as dist
+
+    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+
+
+def _world() -> int:
+    import torch.distributed as dist
+
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+
+def _global_count(sim, n: int) -> int:
+    if sim.domain is None:
+        return n
+    import torch
+
+    return int(sim.domain.allreduce(torch.tensor([n], dtype=torch.int64), "sum")[0])
+
+
+def _distributed_argv(argv: list[str]) -> list[str]:
+    """Under torchrun/mpirun: start the process group before Hydra runs and give every rank
+    rank 0's run folder (the config's ``hydra.run.dir`` with rank 0's ``${now:...}``)."""
+    import re
+    import time
+    from datetime import datetime
+
+    from .distributed import comm
+
+    if not comm.init():
+        return argv
+    if not any(a.startswith(("hydra.run.dir=", "++hydra.run.dir=")) for a in argv):
+        from importlib.resources import files
+
+        from omegaconf import OmegaConf
+
+        raw = OmegaConf.to_container(OmegaConf.load(files("torchsph.conf") / "config.yaml"))
+        pattern = raw.get("hydra", {}).get("run", {}).get("dir")
+        if pattern:
+            ts = datetime.fromtimestamp(comm.broadcast_object(time.time()))
+            run_dir = re.sub(r"\$\{now:([^}]*)\}", lambda m: ts.strftime(m.group(1)), pattern)
+            argv = [*argv, f"hydra.run.dir={run_dir}"]
+    if comm.rank() != 0 and not any(a.startswith("hydra.output_subdir=") for a in argv):
+        argv = [*argv, "hydra.output_subdir=null"]  # rank 0 writes the .hydra/ record
+    return argv
 
 
 def compose(overrides=()):
@@ -135,7 +199,8 @@ def _hydra_main(argv: list[str]) -> int:
             print(f"torchsph: simulation failed: {exc}", file=sys.stderr)
             result["rc"] = 3
             raise SystemExit(3) from None
-        print(f"output: {path}", flush=True)
+        if _rank() == 0:
+            print(f"output: {path}", flush=True)
 
     saved = sys.argv
     sys.argv = [saved[0], *argv]
@@ -155,7 +220,16 @@ def main(argv: list[str] | None = None) -> int:
         from . import viz
 
         return viz.main(argv)
-    return _hydra_main(argv)
+    from .distributed.launch import launcher
+
+    if launcher() is None:
+        return _hydra_main(argv)
+    from .distributed import comm
+
+    try:  # torchrun / mpirun: a failing rank exits non-zero and the launcher stops the rest
+        return _hydra_main(_distributed_argv(argv))
+    finally:
+        comm.shutdown()
 
 
 def entry() -> None:  # pragma: no cover

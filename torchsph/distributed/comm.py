@@ -24,31 +24,7 @@ import torch
 import torch.distributed as dist
 
 from ..linalg.reduce import Reducer
-
-_MPI_RANK_VARS = ("PMI_RANK", "OMPI_COMM_WORLD_RANK", "PMIX_RANK", "MV2_COMM_WORLD_RANK")
-_MPI_SIZE_VARS = ("PMI_SIZE", "OMPI_COMM_WORLD_SIZE", "MV2_COMM_WORLD_SIZE")
-
-
-def _env_int(names, default=None):
-    for n in names:
-        v = os.environ.get(n)
-        if v not in (None, ""):
-            try:
-                return int(v)
-            except ValueError:
-                pass
-    return default
-
-
-def launcher() -> str | None:
-    """'torchrun', 'mpi' or None (plain single process), from the environment."""
-    if _env_int(("WORLD_SIZE",), 1) > 1 and "MASTER_ADDR" in os.environ:
-        return "torchrun"
-    if _env_int(_MPI_SIZE_VARS, 1) > 1:
-        return "mpi"
-    if _env_int(("SLURM_NTASKS",), 1) > 1 and "SLURM_PROCID" in os.environ:
-        return "mpi"
-    return None
+from .launch import MPI_SIZE_VARS, env_int, launcher  # noqa: F401  (re-exported)
 
 
 def is_distributed() -> bool:
@@ -65,7 +41,7 @@ def world_size() -> int:
 
 
 def local_rank() -> int:
-    v = _env_int(("LOCAL_RANK", "MPI_LOCALRANKID", "OMPI_COMM_WORLD_LOCAL_RANK", "SLURM_LOCALID"))
+    v = env_int(("LOCAL_RANK", "MPI_LOCALRANKID", "OMPI_COMM_WORLD_LOCAL_RANK", "SLURM_LOCALID"))
     return rank() if v is None else v
 
 

@@ -486,11 +486,20 @@ class Domain:
             return m
         return self.canon < self.n_owned
 
-    def halo_update(self, field: torch.Tensor) -> torch.Tensor:
+    def halo_update(self, field: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``field`` (n_local, ...) in the current local order with its ghost rows replaced by
-        the owners' values (one all-to-all). Returns a new tensor; owned rows are unchanged."""
+        the owners' values (one all-to-all). Returns a new tensor; owned rows are unchanged.
+
+        ``rows``: the field is compressed to these local rows (e.g. the unknowns ``A.index`` of
+        a Poisson matrix, whose selection must be a pointwise rule so that owner and ghost
+        copies agree); ghost rows outside ``rows`` are ignored.
+        """
         if self.single:
             return field
+        if rows is not None:
+            full = field.new_zeros((self.n_local, *field.shape[1:]))
+            full[rows] = field
+            return self.halo_update(full)[rows]
         idx, sc, rc = self._plan
         inv = self._inverse()
         if inv is None:

@@ -1,0 +1,331 @@
+"""Distributed runs (Gloo on CPU): N ranks equal the serial run to round-off.
+
+Ranks are spawned with ``torch.multiprocessing`` (one spawn per rank count runs every case, to
+pay the process start-up once); each case's rank 0 writes the gathered result (sorted by global
+id) to a file and the test compares it with the serial run computed in the test process.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+pytestmark = pytest.mark.distributed
+
+REPO = Path(__file__).resolve().parents[1]
+RTOL = 1e-12  # float64 round-off (sums taken in another order)
+
+# (name, overrides, steps)
+DAM = ("dam2d", ["scene.dx=0.02"], 20)
+TG = ("tg_periodic", ["scene=taylor_green", "scene.dx=0.04", "scheme.shifting=0"], 40)
+POIS3D = (
+    "poiseuille3d",
+    ["scene=poiseuille", "scene.dim=3", "scene.dx=1e-4", "scheme.shifting=0"],
+    4,
+)
+COMMON = ["output.progress=false", "runtime.threads=1"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _sim(overrides):
+    from torchsph.cli import compose
+    from torchsph.simulation import Simulation
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return Simulation.from_config(compose([*overrides, *COMMON]))
+
+
+def _run(overrides, steps, state=None, sim=None):
+    sim = sim or _sim(overrides)
+    state = sim.initial_state() if state is None else state
+    state, _ = sim.run(state, n_steps=steps, check_every=0)
+    return sim, state
+
+
+# ---------------------------------------------------------------------- rank workers
+def _case_steps(tmp, rank, case):
+    from torchsph.io.checkpoint import state_to_dict
+
+    name, ov, steps = case
+    sim, state = _run(ov, steps)
+    full = sim.domain.gather(state)
+    if rank == 0:
+        torch.save(
+            {"state": state_to_dict(full), "stats": dict(sim.domain.stats)}, tmp / f"{name}.pt"
+        )
+
+
+def _case_halo(tmp, rank):
+    """Fields evaluated on owned + ghost particles (density sum, corrected gradient)."""
+    from torchsph.operators import correction_matrix, density_summation, gradient
+
+    sim = _sim(DAM[1])
+    d = sim.domain
+    local = d.exchange(sim.initial_state())
+    local, pairs = sim.neighbours.update(local)
+    V = local.m / local.rho
+    L, _ = correction_matrix(V, pairs)
+    f = torch.sin(3.0 * local.x[:, 0]) * local.x[:, 1]
+    out = local.with_extra(rho_sum=density_summation(local.m, pairs), grad=gradient(f, V, pairs, L))
+    full = d.gather(d.strip(out))
+    if rank == 0:
+        torch.save(
+            {k: full.extra[k] for k in ("rho_sum", "grad")} | {"id": full.id}, tmp / "halo.pt"
+        )
+
+
+def _poisson(sim, local, pairs, reducer=None, halo=None):
+    """-lap p = f on the fluid of a hydrostatic tank, p = 0 on its top rows; Jacobi-PCG."""
+    from torchsph.linalg import JacobiPreconditioner, ParticleLaplacian, cg
+
+    fluid = local.kind == 0
+    top = local.x[:, -1] > 0.3 - 1.5 * sim.scene.dx
+    V = local.m / local.rho
+    A = ParticleLaplacian.from_pairs(
+        pairs, V, dirichlet=fluid & top, active=fluid, isolated="ignore"
+    )
+    f = torch.cos(4.0 * local.x[:, 0]) + local.x[:, 1]
+    b = A.rhs(f)
+    op = A if halo is None else (lambda p: A.apply(halo(p, A.index)))
+    res = cg(
+        op,
+        b,
+        M=JacobiPreconditioner(A.diagonal()),
+        rtol=1e-11,
+        maxiter=2000,
+        reducer=reducer(A) if reducer else None,
+    )
+    assert res.converged, res.summary()
+    p = A.scatter(res.x if halo is None else halo(res.x, A.index))
+    return p, res.iterations
+
+
+POISSON = ["scene=hydrostatic", "scene.dx=0.02"]
+
+
+def _case_poisson(tmp, rank):
+    sim = _sim(POISSON)
+    d = sim.domain
+    local = d.exchange(sim.initial_state())
+    local, pairs = sim.neighbours.update(local)
+    owned = d.owned_mask()
+    p, its = _poisson(
+        sim,
+        local,
+        pairs,
+        reducer=lambda A: d.reducer(owned[A.index]),
+        halo=lambda v, rows: d.halo_update(v, rows),
+    )
+    full = d.gather(d.strip(local.replace(p=p)))
+    if rank == 0:
+        torch.save({"p": full.p, "id": full.id, "iterations": its}, tmp / "poisson.pt")
+
+
+def _case_checkpoint(tmp, rank):
+    """A checkpoint of a run after half of DAM's steps (to restart with 1 rank)."""
+    from torchsph.io.checkpoint import save_checkpoint
+
+    sim, state = _run(DAM[1], DAM[2] // 2)
+    payload = sim.checkpoint_payload(state, step=DAM[2] // 2, schedule={})
+    if rank == 0:
+        save_checkpoint(tmp / "half.pt", payload)
+
+
+def _worker(rank, world, port, tmp, cases):
+    import torch.distributed as dist
+
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world)
+    )
+    torch.set_num_threads(1)
+    dist.init_process_group(
+        "gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=120)
+    )
+    try:
+        tmp = Path(tmp)
+        for case in cases:
+            if isinstance(case, str):
+                globals()[f"_case_{case}"](tmp, rank)
+            else:
+                _case_steps(tmp, rank, case)
+            dist.barrier()
+    finally:
+        dist.destroy_process_group()
+
+
+def _spawn(world, tmp, cases):
+    import torch.multiprocessing as mp
+
+    mp.start_processes(
+        _worker,
+        args=(world, _free_port(), str(tmp), cases),
+        nprocs=world,
+        join=True,
+        start_method="spawn",
+    )
+
+
+@pytest.fixture(scope="module")
+def two_ranks(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("dist2")
+    _spawn(2, tmp, [DAM, TG, POIS3D, "halo", "poisson", "checkpoint"])
+    return tmp
+
+
+@pytest.fixture(scope="module")
+def four_ranks(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("dist4")
+    _spawn(4, tmp, [DAM, TG])
+    return tmp
+
+
+def _assert_close(serial, dist_state, fields=("x", "v", "p", "rho")):
+    s = serial.sorted_by_id()
+    assert torch.equal(s.id, dist_state["id"]), "particle sets differ"
+    for k in fields:
+        a, b = getattr(s, k), dist_state[k]
+        err = float((a - b).abs().max() / a.abs().max().clamp(min=1e-300))
+        assert err <= RTOL, f"{k}: relative difference {err:.3e}"
+
+
+_SERIAL: dict = {}
+
+
+def _serial(case):
+    name, ov, steps = case
+    if name not in _SERIAL:
+        _SERIAL[name] = _run(ov, steps)[1]
+    return _SERIAL[name]
+
+
+@pytest.mark.parametrize("case", [DAM, TG, POIS3D], ids=lambda c: c[0])
+def test_two_ranks_equal_serial(two_ranks, case):
+    out = torch.load(two_ranks / f"{case[0]}.pt")
+    st = out["state"]
+    serial = _serial(case)
+    assert st["t"] == pytest.approx(serial.t, rel=1e-14)
+    _assert_close(serial, st)
+    assert out["stats"]["halo_bytes"] > 0
+
+
+@pytest.mark.parametrize("case", [DAM, TG], ids=lambda c: c[0])
+def test_four_ranks_equal_serial(four_ranks, case):
+    out = torch.load(four_ranks / f"{case[0]}.pt")
+    _assert_close(_serial(case), out["state"])
+    if case is TG:  # the vortex carries particles across the cuts
+        assert out["stats"]["migrated"] > 0
+
+
+def test_halo_fields_equal_serial(two_ranks):
+    from torchsph.operators import correction_matrix, density_summation, gradient
+
+    out = torch.load(two_ranks / "halo.pt")
+    sim = _sim(DAM[1])
+    st, pairs = sim.neighbours.update(sim.initial_state())
+    V = st.m / st.rho
+    L, _ = correction_matrix(V, pairs)
+    f = torch.sin(3.0 * st.x[:, 0]) * st.x[:, 1]
+    order = torch.argsort(st.id)
+    assert torch.equal(st.id[order], out["id"])
+    for name, ref in (
+        ("rho_sum", density_summation(st.m, pairs)),
+        ("grad", gradient(f, V, pairs, L)),
+    ):
+        ref = ref[order]
+        err = float((ref - out[name]).abs().max() / ref.abs().max())
+        assert err <= RTOL, f"{name}: {err:.3e}"
+
+
+def test_poisson_cg_equals_serial(two_ranks):
+    out = torch.load(two_ranks / "poisson.pt")
+    sim = _sim(POISSON)
+    st, pairs = sim.neighbours.update(sim.initial_state())
+    p, its = _poisson(sim, st, pairs)
+    order = torch.argsort(st.id)
+    assert torch.equal(st.id[order], out["id"])
+    ref = p[order]
+    err = float((ref - out["p"]).abs().max() / ref.abs().max())
+    assert err <= 1e-10, err
+    assert abs(out["iterations"] - its) <= 1
+
+
+def test_restart_two_rank_checkpoint_with_one_rank(two_ranks):
+    from torchsph.io.checkpoint import load_checkpoint, state_to_dict
+
+    sim = _sim(DAM[1])
+    state, step, _ = sim.restore(load_checkpoint(two_ranks / "half.pt"))
+    assert step == DAM[2] // 2
+    _, state = _run(DAM[1], DAM[2] - step, state=state, sim=sim)
+    _assert_close(_serial(DAM), state_to_dict(state.sorted_by_id()))
+
+
+def test_single_process_has_no_domain():
+    sim = _sim(DAM[1])
+    assert sim.domain is None
+
+
+# ---------------------------------------------------------------------- launchers
+def _env():
+    env = dict(os.environ, OMP_NUM_THREADS="1", TORCHSPH_NO_PROGRESS="1")
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _check_run_file(path: Path, n_expected: int):
+    import h5py
+
+    with h5py.File(path) as f:
+        frames = sorted(f["frames"])
+        assert len(frames) >= 2
+        last = f["frames"][frames[-1]]
+        ids = last["id"][()]
+        assert len(ids) == n_expected and len(set(ids.tolist())) == n_expected
+        for k in ("x", "v", "p", "rho", "kind"):
+            assert last[k].shape[0] == n_expected
+        assert "diagnostics" in f
+
+
+CLI_ARGS = ["scene.dx=0.02", "output.max_steps=6", "output.every=0.0005", "runtime.threads=1"]
+
+
+def _cli(launcher: list[str], tmp: Path, name: str) -> Path:
+    args = [*launcher, "-m", "torchsph", *CLI_ARGS, f"hydra.run.dir={tmp / name}"]
+    r = subprocess.run(args, cwd=tmp, env=_env(), capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    outs = [ln for ln in r.stdout.splitlines() if ln.startswith("output: ")]
+    assert len(outs) == 1, r.stdout  # rank 0 only
+    return Path(outs[0].split("output: ", 1)[1])
+
+
+def test_torchrun_cli_writes_one_run_file(tmp_path):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    h5 = _cli([str(torchrun), "--nproc_per_node=2"], tmp_path, "tr")
+    sim = _sim(CLI_ARGS[:1])
+    _check_run_file(h5, sim.scene.state.n)
+    assert not list((tmp_path / "tr").glob("*.rank*"))
+
+
+@pytest.mark.skipif(
+    shutil.which("mpiexec", path=str(Path(sys.executable).parent)) is None,
+    reason="mpich/mpi4py not installed in the environment (pip install 'torchsph[mpi]')",
+)
+def test_mpirun_cli_writes_one_run_file(tmp_path):
+    mpiexec = shutil.which("mpiexec", path=str(Path(sys.executable).parent))
+    h5 = _cli([mpiexec, "-n", "2", sys.executable], tmp_path, "mpi")
+    sim = _sim(CLI_ARGS[:1])
+    _check_run_file(h5, sim.scene.state.n)
