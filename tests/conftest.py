@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-torch.set_num_threads(int(os.environ.get("TORCHSPH_TEST_THREADS", "2")))
+# one thread: the test problems are small, and OpenMP barriers cost more than they give
+torch.set_num_threads(int(os.environ.get("TORCHSPH_TEST_THREADS", "1")))
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("TORCHSPH_SHARED_DATA", REPO.parent / "shared" / "data"))
