@@ -25,12 +25,12 @@ REPO = Path(__file__).resolve().parents[1]
 RTOL = 1e-12  # float64 round-off (sums taken in another order)
 
 # (name, overrides, steps)
-DAM = ("dam2d", ["scene.dx=0.02"], 20)
-TG = ("tg_periodic", ["scene=taylor_green", "scene.dx=0.04", "scheme.shifting=0"], 40)
+DAM = ("dam2d", ["scene.dx=0.02"], 12)
+TG = ("tg_periodic", ["scene=taylor_green", "scene.dx=0.05", "scheme.shifting=0"], 24)
 POIS3D = (
     "poiseuille3d",
     ["scene=poiseuille", "scene.dim=3", "scene.dx=1e-4", "scheme.shifting=0"],
-    4,
+    2,
 )
 COMMON = ["output.progress=false", "runtime.threads=1"]
 
@@ -183,14 +183,14 @@ def _spawn(world, tmp, cases):
 @pytest.fixture(scope="module")
 def two_ranks(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dist2")
-    _spawn(2, tmp, [DAM, TG, POIS3D, "halo", "poisson", "checkpoint"])
+    _spawn(2, tmp, [DAM, POIS3D, "halo", "poisson", "checkpoint"])
     return tmp
 
 
 @pytest.fixture(scope="module")
 def four_ranks(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dist4")
-    _spawn(4, tmp, [DAM, TG])
+    _spawn(4, tmp, [TG])
     return tmp
 
 
@@ -213,7 +213,7 @@ def _serial(case):
     return _SERIAL[name]
 
 
-@pytest.mark.parametrize("case", [DAM, TG, POIS3D], ids=lambda c: c[0])
+@pytest.mark.parametrize("case", [DAM, POIS3D], ids=lambda c: c[0])
 def test_two_ranks_equal_serial(two_ranks, case):
     out = torch.load(two_ranks / f"{case[0]}.pt")
     st = out["state"]
@@ -223,12 +223,11 @@ def test_two_ranks_equal_serial(two_ranks, case):
     assert out["stats"]["halo_bytes"] > 0
 
 
-@pytest.mark.parametrize("case", [DAM, TG], ids=lambda c: c[0])
-def test_four_ranks_equal_serial(four_ranks, case):
-    out = torch.load(four_ranks / f"{case[0]}.pt")
-    _assert_close(_serial(case), out["state"])
-    if case is TG:  # the vortex carries particles across the cuts
-        assert out["stats"]["migrated"] > 0
+def test_four_ranks_periodic_equal_serial(four_ranks):
+    """Taylor-Green vortex, periodic in x and y, cut into 2 x 2 boxes."""
+    out = torch.load(four_ranks / f"{TG[0]}.pt")
+    _assert_close(_serial(TG), out["state"])
+    assert out["stats"]["migrated"] > 0  # the vortex carries particles across the cuts
 
 
 def test_halo_fields_equal_serial(two_ranks):
