@@ -101,6 +101,16 @@ class Simulation(nn.Module):
         domain = make_domain(
             search, support=kernel.support, depth=getattr(scheme, "halo_depth", 4)
         )  # None unless torch.distributed runs with > 1 rank
+        if domain is not None:  # schemes run on owned + ghost particles (see distributed/)
+            if getattr(scheme, "domain_aware", False):
+                scheme.domain = domain  # it exchanges halos inside its solves itself
+            elif getattr(scheme, "name", "") != "wcsph":
+                from .config import ConfigError
+
+                raise ConfigError(
+                    f"scheme.name = {scheme.name}: not yet runnable on {domain.world} ranks "
+                    "(needs halo_update/DistributedReducer in its solves); run it on 1 rank"
+                )
         sim = cls(scene=scene, scheme=scheme, neighbours=neighbours, domain=domain)
         sim.config = c
         return sim
