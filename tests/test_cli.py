@@ -107,3 +107,31 @@ def test_restart_is_bit_identical(tmp_path):
     for k in ("x", "v", "p", "rho"):
         assert np.array_equal(a[k][order_a], b[k][order_b]), k
     assert torch.get_default_dtype() == torch.float32  # the run did not leak global state
+
+
+@pytest.mark.parametrize("policy", ["remove", "error"])
+def test_particle_leaving_the_domain(policy):
+    """A fluid particle thrown out of the tank is removed (and counted) or stops the run."""
+    import warnings
+
+    from torchsph.cli import compose
+    from torchsph.simulation import Simulation, SimulationError
+
+    sim = Simulation.from_config(
+        compose([*BASE, f"neighbours.out_of_domain={policy}", "neighbours.max_lost=0.05"])
+    )
+    s = sim.initial_state()
+    k = int(torch.nonzero(s.kind == 0)[0, 0])
+    v = s.v.clone()
+    v[k, 0] = -60.0  # through the left wall within a few steps
+    s = s.replace(v=v)
+    if policy == "error":
+        with pytest.raises(SimulationError, match="(left|outside) the domain"):
+            sim.run(s, n_steps=40, check_every=5)
+        return
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        out, info = sim.run(s, n_steps=40, check_every=5)
+    assert out.n == s.n - 1 and sim.n_lost == 1
+    assert int(s.id[k]) not in set(out.id.tolist())
+    assert any("removed 1 fluid particle" in str(x.message) for x in w)

@@ -61,6 +61,8 @@ NEIGHBOUR_KEYS = {
     "skin": _num(lambda v: 0 <= v <= 1, "a fraction of the support in [0, 1]"),
     "sort": _bool(),
     "max_candidates": _int(lambda v: v >= 1000, "an integer >= 1000"),
+    "out_of_domain": _str({"remove", "error"}),
+    "max_lost": _num(lambda v: 0 <= v <= 1, "a fraction in [0, 1]"),
 }
 
 RUNTIME_KEYS = {
@@ -98,7 +100,7 @@ SCENE_POSITIVE = {
 SCENE_NONNEG = {"nu", "g", "F", "disorder"}
 
 
-FREE_SURFACE_SCENES = ("dam_break", "hydrostatic")
+FREE_SURFACE_SCENES = ("dam_break", "hydrostatic", "step_tank", "viscous_gravity_current")
 
 
 def has_free_surface(scene_cfg: Mapping) -> bool:

@@ -129,6 +129,8 @@ class NeighbourSearch:
         open_hi: per-axis flags for an open upper face (a free surface with no lid): particles
             beyond it are counted in the last cell layer. Pairs stay exact (the clamp is
             monotone and cells are at least a cutoff wide); only that layer gets crowded.
+        clamp_outside: treat every non-periodic face so: a particle that left the domain is
+            still searched exactly (the caller finds it with ``overflow`` and decides).
     """
 
     def __init__(
@@ -141,6 +143,7 @@ class NeighbourSearch:
         skin: float = 0.0,
         max_candidates: int = 2_000_000,
         open_hi=None,
+        clamp_outside: bool = False,
     ):
         self.lo = [float(a) for a in lo]
         self.hi = [float(b) for b in hi]
@@ -157,6 +160,7 @@ class NeighbourSearch:
         self.open_hi = tuple(bool(o) for o in (open_hi or [False] * d))
         if len(self.open_hi) != d or any(o and p for o, p in zip(self.open_hi, self.periodic)):
             raise ValueError(f"open_hi must have {d} entries, none on a periodic axis: {open_hi}")
+        self.clamp_outside = bool(clamp_outside)
         self.support = float(support)
         self.skin = float(skin)
         self.cutoff = self.support + self.skin
@@ -222,7 +226,11 @@ class NeighbourSearch:
         shape = torch.tensor(self.shape, device=x.device, dtype=torch.int64)
         per = torch.tensor(self.periodic, device=x.device)
         c = torch.where(per, torch.remainder(c, shape), c)
-        if any(self.open_hi):
+        if self.clamp_outside:
+            if not bool(torch.isfinite(x).all()):
+                raise NeighbourOverflow("non-finite particle positions")
+            c = torch.where(per, c, c.clamp(min=0).minimum(shape - 1))
+        elif any(self.open_hi):
             top = torch.tensor(self.open_hi, device=x.device)
             c = torch.where(top & (c >= shape), shape - 1, c)
         bad = ((c < 0) | (c >= shape)).any(-1)

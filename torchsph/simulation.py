@@ -90,6 +90,7 @@ class Simulation(nn.Module):
             skin=nb_cfg["skin"] * kernel.support,
             max_candidates=nb_cfg["max_candidates"],
             open_hi=scene.open_hi,
+            clamp_outside=nb_cfg["out_of_domain"] == "remove",
         )
         neighbours = Neighbourhood(search, kernel, sort=nb_cfg["sort"])
         sk = dict(c["scheme"])
@@ -112,6 +113,7 @@ class Simulation(nn.Module):
                     "(needs halo_update/DistributedReducer in its solves); run it on 1 rank"
                 )
         sim = cls(scene=scene, scheme=scheme, neighbours=neighbours, domain=domain)
+        sim.out_of_domain, sim.max_lost = nb_cfg["out_of_domain"], nb_cfg["max_lost"]
         sim.config = c
         return sim
 
@@ -136,6 +138,41 @@ class Simulation(nn.Module):
         if self.domain is None:
             return self.scheme.stable_dt(state)
         return self.domain.min(self.scheme.stable_dt(state) if state.n else math.inf)
+
+    # fluid particles that left the domain: "remove" them (counted; DualSPHysics calls them
+    # excluded particles) up to a fraction max_lost of the fluid, or stop the run ("error")
+    out_of_domain = "error"
+    max_lost = 0.0
+    n_lost = 0
+
+    def remove_lost(self, state: ParticleState, step: int) -> ParticleState:
+        """Drop fluid particles outside the domain (policy ``out_of_domain = remove``).
+
+        Wall particles outside, or more than ``max_lost`` of the fluid lost, stop the run.
+        The neighbour list is rebuilt at the next update.
+        """
+        if self.out_of_domain != "remove":
+            return state
+        out = self.neighbours.search.overflow(state.x)
+        if not bool(out.any()):
+            return state
+        fluid = state.kind == FLUID
+        if bool((out & ~fluid).any()):
+            return state  # check() reports it
+        n_fluid = int(fluid.sum()) + self.n_lost
+        lost = int(out.sum())
+        if self.n_lost + lost > self.max_lost * n_fluid:
+            return state  # check() reports it
+        self.n_lost += lost
+        import warnings
+
+        warnings.warn(
+            f"step {step}, t = {state.t:.6g} s: removed {lost} fluid particle(s) that left the "
+            f"domain (ids {state.id[out][:5].tolist()}); {self.n_lost} removed in all",
+            stacklevel=2,
+        )
+        self.neighbours.nl = None  # rebuild for the new particle set
+        return state.select(~out)
 
     def check(self, state: ParticleState, step: int) -> None:
         """Raise SimulationError naming the field, step, time and first particle ids on
@@ -229,9 +266,11 @@ class Simulation(nn.Module):
                 if writer is not None and stats:
                     writer.write_series("solver", {"t": state.t, "step": step, **stats})
                 if check_every and step % check_every == 0:
+                    state = self.remove_lost(state, step)
                     self.check(state, step)
                     last_good = state
                 if writer is not None and state.t >= next_frame - eps:
+                    state = self.remove_lost(state, step)
                     self.check(state, step)
                     writer.write_frame(state, extra_fields=self._frame_extras(state, writer))
                     writer.write_series("diagnostics", self.diagnostics(state, step=step, dt=dt))
@@ -262,7 +301,9 @@ class Simulation(nn.Module):
                 else:
                     save_checkpoint(fail, payload(last_good, step))
                 raise SimulationError(f"{exc}\nlast good state saved to {fail}") from exc
-            raise
+            if isinstance(exc, SimulationError):
+                raise
+            raise SimulationError(f"step {step}, t = {state.t:.6g} s: {exc}") from exc
         finally:
             if bar is not None:
                 bar.close()
@@ -303,6 +344,7 @@ class Simulation(nn.Module):
             "kinetic_energy": ke,
             "mass": mass,
             "max_speed": vmax,
+            "n_lost": self.n_lost,
         }
 
     def _frame_extras(self, state, writer):
