@@ -1,6 +1,5 @@
 """VMS monolithic scheme: operator pairing, dense oracle, block solve, validation cases."""
 
-
 import pytest
 import torch
 
@@ -58,7 +57,7 @@ def test_divergence_is_minus_gradient_transpose(corrected):
 
 def test_block_operator_pairs_A21_with_A12():
     """Periodic box (no walls): A21 = -(1 - beta) V^-1 A12^T V on the pressure unknowns."""
-    sim = make(["scene=taylor_green", "scene.dx=0.1", "scene.Re=1"])
+    sim = make(["scene=taylor_green", "scene.dx=0.1", "scene.Re=1", "scheme.pairing=adjoint"])
     s, pairs = sim.neighbours.update(sim.initial_state())
     sysm = sim.scheme.system(s, pairs, dt=0.05)
     nf, d = sysm.nf, sysm.d
@@ -84,15 +83,24 @@ def _oracle(sysm, pairs, kind):
     inside = pairs.r_ij < 2.0 * pairs.h  # the kernel support
     i, j = i[inside], j[inside]
     gW = pairs.gradW_ij[inside]
+    if sysm.L is not None:  # Bonet-Lok matrices (torchsph.operators.correction_matrix)
+        gi = torch.einsum("pab,pb->pa", sysm.L[i], gW)
+        gj = torch.einsum("pab,pb->pa", sysm.L[j], gW)
+    else:
+        gi = gj = gW
     a = morris_weights(V, pairs)[inside]
     Gm = torch.zeros(N, d, N, dtype=V.dtype)
     for k in range(d):  # loops over d only
-        Gm[:, k, :].index_put_((i, i), V[j] * gW[:, k], accumulate=True)
-        Gm[:, k, :].index_put_((i, j), V[j] * gW[:, k], accumulate=True)
+        if sysm.pairing == "adjoint":  # V_j (p_i L_i + p_j L_j) gradW_ij
+            Gm[:, k, :].index_put_((i, i), V[j] * gi[:, k], accumulate=True)
+            Gm[:, k, :].index_put_((i, j), V[j] * gj[:, k], accumulate=True)
+        else:  # V_j (p_j - p_i) L_i gradW_ij
+            Gm[:, k, :].index_put_((i, i), -V[j] * gi[:, k], accumulate=True)
+            Gm[:, k, :].index_put_((i, j), V[j] * gi[:, k], accumulate=True)
     Dm = torch.zeros(N, N, d, dtype=V.dtype)
     for k in range(d):
-        Dm[:, :, k].index_put_((i, j), V[j] * gW[:, k], accumulate=True)
-        Dm[:, :, k].index_put_((i, i), -V[j] * gW[:, k], accumulate=True)
+        Dm[:, :, k].index_put_((i, j), V[j] * gi[:, k], accumulate=True)
+        Dm[:, :, k].index_put_((i, i), -V[j] * gi[:, k], accumulate=True)
     Lm = torch.zeros(N, N, dtype=V.dtype)
     Lm.index_put_((i, i), a, accumulate=True)
     Lm.index_put_((i, j), -a, accumulate=True)
@@ -127,10 +135,22 @@ def _oracle(sysm, pairs, kind):
     return A.view(nf * (d + 1), nf * (d + 1))
 
 
-@pytest.mark.parametrize("nu", [1e-6, 1.0])
-def test_matrix_free_operator_matches_dense_oracle_and_solve(nu):
+@pytest.mark.parametrize(
+    "nu, pairing, corr",
+    [(1e-6, "consistent", True), (1.0, "consistent", True), (1.0, "adjoint", False)],
+)
+def test_matrix_free_operator_matches_dense_oracle_and_solve(nu, pairing, corr):
     """Tiny tank (4 x 4 fluid + walls + free surface) at beta ~ 1 and beta ~ 0.2."""
-    sim = make(["scene=hydrostatic", "scene.dx=0.075", f"scene.nu={nu}", "scene.disorder=0.1"])
+    sim = make(
+        [
+            "scene=hydrostatic",
+            "scene.dx=0.075",
+            f"scene.nu={nu}",
+            "scene.disorder=0.1",
+            f"scheme.pairing={pairing}",
+            f"scheme.correction={str(corr).lower()}",
+        ]
+    )
     s, pairs = sim.neighbours.update(sim.initial_state())
     sysm = sim.scheme.system(s, pairs, dt=0.01)
     A_mf = sysm.to_dense()

@@ -9,10 +9,12 @@ h_e: null              # element length [m]; null = diameter of the circle/spher
 dt: null               # fixed time step [s]; null = adaptive (advective CFL and body-force limit, no viscous limit)
 cfl: 0.25              # advective CFL number of the adaptive step: dt <= cfl h / |v|max
 dt_max: null           # largest adaptive step [s]; null = no cap
-correction: false      # true: Bonet-Lok corrected pair (D = -G^T kept; poor at free surfaces); false: plain pair
+correction: true       # Bonet-Lok correction L_i in G and D (false: plain kernel gradients)
 no_slip: true          # true: no-slip walls (Adami ghost velocity); false: free slip
 fs_method: divergence  # free-surface detection: divergence | number_density (Dirichlet p = 0)
 fs_threshold: null     # detection threshold; null = torchsph.free_surface default per method/dim
 fs_offset: 0.5         # surface lies fs_offset*dx beyond marked particles: p_s = rho max(0,-g.n) fs_offset dx (0: p_s = 0)
+pairing: consistent    # adjoint: sum gradient with D = -G^T (V-weighted); consistent: difference gradient (exact for linear p)
+dry_walls: false       # true: walls whose extrapolated pressure is < 0 (above the free surface) get p_w = 0 for the step
 velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse

@@ -318,3 +318,7 @@ def build_scene(name: str, *, support: float, device=None, dtype=torch.float64, 
 
 # geometry lengths that the particle lattice must fill exactly (snapped to multiples of dx)
 SNAP_KEYS = {"H", "W", "L", "tank_length", "tank_height", "width"}
+
+from .viscous import SCENES as _VISCOUS_SCENES  # noqa: E402  (couette, narrow_channel, step_tank, viscous_gravity_current)
+
+SCENES.update(_VISCOUS_SCENES)

@@ -24,7 +24,9 @@ ill-conditioned). On the whole particle set D = -G^T in the volume-weighted inne
 fields where L_i is smooth. Walls are Adami et al. (2012) dummy particles closed by affine
 extrapolation from the fluid: p_w = sum_f p_f W_wf / sum_f W_wf + g . sum_f rho x_wf W_wf /
 sum_f W_wf (the hydrostatic Neumann condition n . grad p = rho n . g), the no-slip viscous
-ghost u_w = 2 v_wall - sum_f u_f W_wf / sum_f W_wf, and v_wall in the divergence. Free-surface
+ghost u_w = 2 v_wall - sum_f u_f W_wf / sum_f W_wf, and v_wall in the divergence. Wall
+particles whose extrapolated previous pressure is negative (above a free surface) get
+p_w = 0 for the step (an active set fixed per step, so the operator stays linear). Free-surface
 particles (torchsph.free_surface) get the Dirichlet row p = 0; a domain without a free surface
 pins p = 0 at one fluid particle (the gauge).
 
@@ -164,6 +166,9 @@ class BlockSystem:
         v_wall: torch.Tensor | None = None,
         wall_pairs: WallPairs | None = None,
         p_dirichlet: torch.Tensor | None = None,
+        p_prev: torch.Tensor | None = None,
+        pairing: str = "adjoint",
+        dry_walls: bool = True,
     ):
         N, d = pairs.n, pairs.dim
         dev, dtype = V.device, V.dtype
@@ -182,6 +187,9 @@ class BlockSystem:
         pd = torch.zeros(N, device=dev, dtype=dtype) if p_dirichlet is None else p_dirichlet
         self.p_dir = torch.where(self.dirichlet, pd, torch.zeros_like(pd))  # (N,) [Pa]
         self.V = V
+        if pairing not in ("adjoint", "consistent"):
+            raise ValueError(f"pairing = {pairing!r}: allowed 'adjoint', 'consistent'")
+        self.pairing = pairing
         self.no_slip = no_slip
         self.v_wall = v_wall
         self.pairs_all = pairs
@@ -217,6 +225,18 @@ class BlockSystem:
             self._ww = w
             rx = scatter_sum((rho * w)[:, None] * pairs.x_ij[wall_pairs.index], wall_pairs.i, N)
             self.p_hydro = torch.where(self.wall, (rx @ self.g) * self._wS, 0 * S)
+            self._wSv = self._wS  # velocity ghost weights (all walls)
+            self.n_dry = 0
+            if p_prev is not None and dry_walls:
+                # dry walls: the extrapolation of the previous pressure is negative (a wall
+                # particle above the free surface): p_w = 0 there for this step (active set)
+                pf = torch.where(self.fluid, p_prev, torch.zeros_like(p_prev))
+                w_ = self._ww
+                pw0 = scatter_sum(pf[wall_pairs.j] * w_, wall_pairs.i, N) * self._wS
+                dry = self.wall & (pw0 + self.p_hydro < 0)
+                self.n_dry = int(dry.sum())
+                self._wS = torch.where(dry, torch.zeros_like(self._wS), self._wS)
+                self.p_hydro = torch.where(dry, torch.zeros_like(self.p_hydro), self.p_hydro)
             self.has_walls = True
         else:
             self.has_walls = False
@@ -228,11 +248,12 @@ class BlockSystem:
 
     # ------------------------------------------------------------------ closures
     def _extrap(self, f: torch.Tensor) -> torch.Tensor:
-        """Shepard extrapolation onto wall rows: sum_f f_f W_wf / sum_f W_wf, (N, ...)."""
+        """Shepard extrapolation onto wall rows: sum_f f_f W_wf / sum_f W_wf, (N, ...)
+        (pressure: dry walls get 0; velocity (N, d): all walls)."""
         wp = self.wp
         w = self._ww if f.dim() == 1 else self._ww[:, None]
         s = scatter_sum(f[wp.j] * w, wp.i, self.N)
-        return s * (self._wS if f.dim() == 1 else self._wS[:, None])
+        return s * (self._wS if f.dim() == 1 else self._wSv[:, None])
 
     def _full(self, U: torch.Tensor, P: torch.Tensor, const: bool):
         """Full (N,) arrays: viscous velocity, divergence velocity, pressure."""
@@ -265,7 +286,7 @@ class BlockSystem:
         i, j = self.i, self.j
         d = self.d
         lap_u = self.a_v[:, None] * (Uv[i] - Uv[j])
-        grad = self.Vj[:, None] * (Pf[i][:, None] * self.gi + Pf[j][:, None] * self.gj)
+        grad = self._grad_pairs(Pf)
         div = self.Vj * dot(Ud[j] - Ud[i], self.gi)
         lap_p = self.a * (Pf[i] - Pf[j])
         per = torch.cat([lap_u, grad, div[:, None], lap_p[:, None]], dim=1)
@@ -293,9 +314,16 @@ class BlockSystem:
         Pf = P.new_zeros(self.N).index_copy_(0, self.fidx, P * self.unk_f)
         if self.has_walls:
             Pf = torch.where(self.wall, self._extrap(Pf), Pf)
-        i, j = self.i, self.j
-        grad = self.Vj[:, None] * (Pf[i][:, None] * self.gi + Pf[j][:, None] * self.gj)
+        grad = self._grad_pairs(Pf)
         return (self.dt / self.rho) * scatter_sum(grad, self.row, self.nf)
+
+    def _grad_pairs(self, Pf: torch.Tensor) -> torch.Tensor:
+        """Per-pair gradient terms: adjoint V_j (p_i L_i + p_j L_j) gradW_ij, or consistent
+        V_j (p_j - p_i) L_i gradW_ij (P, d)."""
+        i, j = self.i, self.j
+        if self.pairing == "consistent":
+            return (self.Vj * (Pf[j] - Pf[i]))[:, None] * self.gi
+        return self.Vj[:, None] * (Pf[i][:, None] * self.gi + Pf[j][:, None] * self.gj)
 
     def rhs(self, u_n: torch.Tensor) -> torch.Tensor:
         """b - A(0) for the state velocity u_n (N, d): wall and hydrostatic constants."""
@@ -459,11 +487,13 @@ class VMS(nn.Module):
         dt: float | None = None,
         cfl: float = 0.25,
         dt_max: float | None = None,
-        correction: bool = False,
+        correction: bool = True,
         no_slip: bool = True,
         fs_method: str = "divergence",
         fs_threshold: float | None = None,
         fs_offset: float = 0.5,
+        pairing: str = "consistent",
+        dry_walls: bool = False,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
         solver: dict | None = None,
@@ -479,6 +509,7 @@ class VMS(nn.Module):
         self.correction, self.no_slip = bool(correction), bool(no_slip)
         self.fs_method, self.fs_threshold = fs_method, fs_threshold
         self.fs_offset = float(fs_offset)
+        self.pairing, self.dry_walls = pairing, bool(dry_walls)
         if velocity_block not in ("auto", "multigrid", "jacobi"):
             raise ValueError(f"scheme.velocity_block = {velocity_block!r}")
         self.velocity_block = velocity_block
@@ -578,6 +609,9 @@ class VMS(nn.Module):
             state.kind,
             self.dirichlet_mask(state, pairs),
             p_dirichlet=self.surface_pressure(state, pairs),
+            p_prev=state.p if self.free_surface else None,
+            pairing=self.pairing,
+            dry_walls=self.dry_walls,
             rho=self.rho0,
             nu=self.nu,
             dt=dt,
@@ -683,6 +717,8 @@ CONFIG_KEYS = {
     "fs_method": _str({"divergence", "number_density"}),
     "fs_threshold": _num(*POS, nullable=True),
     "fs_offset": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
+    "pairing": _str({"adjoint", "consistent"}),
+    "dry_walls": _bool(),
     "velocity_block": _str({"auto", "multigrid", "jacobi"}),
     "cahouet_chabard": _bool(),
 }
