@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -100,6 +100,27 @@ class NeighbourList:
     cutoff: float
     support: float
     skin: float
+    cache: dict = field(default_factory=dict, repr=False)  # per-list derived tensors
+
+    def summation_matrix(self, dtype: torch.dtype) -> torch.Tensor | None:
+        """The (n x P) CSR matrix of ones with S[i, p] = 1 for the pairs p of row i, int32
+        indices, cached per dtype: ``S @ per_pair`` is the row sum, 3-5x faster than
+        ``index_add_`` on this CPU (1 thread, 45e3 particles x 28 pairs). None when P does
+        not fit int32."""
+        key = ("sum", dtype)
+        if key not in self.cache:
+            P = self.n_pairs
+            if P >= 2**31 - 1:
+                self.cache[key] = None
+            else:
+                dev = self.i.device
+                self.cache[key] = torch.sparse_csr_tensor(
+                    self.row_ptr.to(torch.int32),
+                    torch.arange(P, device=dev, dtype=torch.int32),
+                    torch.ones(P, device=dev, dtype=dtype),
+                    (self.n, P),
+                )
+        return self.cache[key]
 
     @property
     def n(self) -> int:

@@ -56,14 +56,26 @@ class Pairs:
     gradW_ij: torch.Tensor
     w0: float
     h: float
+    nl: NeighbourList | None = None  # the list the pairs come from (CSR row sums)
 
     @property
     def dim(self) -> int:
         return int(self.x_ij.shape[1])
 
     def sum_i(self, per_pair: torch.Tensor) -> torch.Tensor:
-        """Scatter a per-pair quantity onto particle i: (P, ...) -> (n, ...)."""
-        return scatter_sum(per_pair, self.i, self.n)
+        """Scatter a per-pair quantity onto particle i: (P, ...) -> (n, ...).
+
+        One sparse CSR matmul with the list's summation matrix (pairs are sorted by i);
+        ``index_add_`` where no list is attached or the dtype is not floating.
+        """
+        S = None
+        if self.nl is not None and per_pair.is_floating_point() and per_pair.dim() >= 1:
+            S = self.nl.summation_matrix(per_pair.dtype)
+        if S is None or per_pair.shape[0] != S.shape[1]:
+            return scatter_sum(per_pair, self.i, self.n)
+        tail = per_pair.shape[1:]
+        out = S @ per_pair.reshape(per_pair.shape[0], -1)
+        return out.reshape((self.n, *tail))
 
 
 def pair_geometry(
@@ -92,6 +104,7 @@ def pair_geometry(
         gradW_ij=gradW_ij,
         w0=kernel.w0(),
         h=kernel.h,
+        nl=nl,
     )
 
 
@@ -157,8 +170,7 @@ def correction_matrix(
     """Kernel-gradient correction L_i = [sum_j V_j gradW_ij (x) (x_j - x_i)]^-1 (Bonet-Lok).
 
     Rows whose moment matrix is ill-conditioned (truncated support near a free surface:
-    smallest singular value below ``rcond`` times the full-support value 1) fall back to the
-    identity. ``mask`` (N,) bool limits which particles j contribute (e.g. fluid only).
+    |det B_i| below ``rcond``, the full-support value being 1) fall back to the identity. ``mask`` (N,) bool limits which particles j contribute (e.g. fluid only).
 
     Returns (L (N, d, d), fallback (N,) bool).
     """
@@ -166,9 +178,17 @@ def correction_matrix(
     w = V[pairs.j] if mask is None else V[pairs.j] * mask[pairs.j].to(V.dtype)
     outer = (-pairs.x_ij)[:, None, :] * pairs.gradW_ij[:, :, None]  # gradW (x) x_ji
     B = pairs.sum_i(w[:, None, None] * outer)  # (N, d, d)
-    smin = torch.linalg.svdvals(B)[:, -1] if B.shape[0] else B.new_zeros(0)
-    bad = ~(smin > rcond) | ~torch.isfinite(smin)
     eye = torch.eye(d, device=B.device, dtype=B.dtype).expand_as(B)
+    if d == 2:  # closed form: no batched LAPACK call
+        a, b, c, e = B[:, 0, 0], B[:, 0, 1], B[:, 1, 0], B[:, 1, 1]
+        det = a * e - b * c
+        bad = ~(det.abs() > rcond) | ~torch.isfinite(det)
+        det = torch.where(bad, torch.ones_like(det), det)
+        Linv = torch.stack([torch.stack([e, -b], -1), torch.stack([-c, a], -1)], -2)
+        Linv = Linv / det[:, None, None]
+        return torch.where(bad[:, None, None], eye, Linv), bad
+    det = torch.linalg.det(B) if B.shape[0] else B.new_zeros(0)
+    bad = ~(det.abs() > rcond) | ~torch.isfinite(det)
     B = torch.where(bad[:, None, None], eye, B)
     return torch.linalg.inv(B), bad
 
