@@ -135,3 +135,17 @@ def test_particle_leaving_the_domain(policy):
     assert out.n == s.n - 1 and sim.n_lost == 1
     assert int(s.id[k]) not in set(out.id.tolist())
     assert any("removed 1 fluid particle" in str(x.message) for x in w)
+
+
+def test_periodic_box_too_small_is_a_config_error(tmp_path, capsys):
+    rc = main(
+        [
+            "scene=taylor_green",
+            "scene.dx=0.125",
+            "kernel.h_factor=1.5",
+            "output.progress=false",
+            f"hydra.run.dir={tmp_path}",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and "scene.dx" in err and "periodic axis" in err, err

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .config import validate
+from .config import ConfigError, validate
 from .kernels import make_kernel
 from .neighbours import NeighbourSearch
 from .operators import Neighbourhood
@@ -35,6 +35,19 @@ def make_scheme(
     from .schemes import scheme_module
 
     return scheme_module(name).from_config(kw, neighbours=neighbours, scene=scene, solver=solver)
+
+
+def _search(scene: Scene, kernel, nb_cfg: dict) -> NeighbourSearch:
+    return NeighbourSearch(
+        support=kernel.support,
+        lo=scene.lo,
+        hi=scene.hi,
+        periodic=scene.periodic,
+        skin=nb_cfg["skin"] * kernel.support,
+        max_candidates=nb_cfg["max_candidates"],
+        open_hi=scene.open_hi,
+        clamp_outside=nb_cfg["out_of_domain"] == "remove",
+    )
 
 
 @dataclass
@@ -82,16 +95,13 @@ class Simulation(nn.Module):
         kernel = make_kernel(c["kernel"]["name"], dim, h)
         scene = build_scene(name, support=kernel.support, device=device, dtype=dtype, **sc)
         nb_cfg = c["neighbours"]
-        search = NeighbourSearch(
-            support=kernel.support,
-            lo=scene.lo,
-            hi=scene.hi,
-            periodic=scene.periodic,
-            skin=nb_cfg["skin"] * kernel.support,
-            max_candidates=nb_cfg["max_candidates"],
-            open_hi=scene.open_hi,
-            clamp_outside=nb_cfg["out_of_domain"] == "remove",
-        )
+        try:
+            search = _search(scene, kernel, nb_cfg)
+        except ValueError as exc:  # geometry the grid cannot hold: a configuration problem
+            raise ConfigError(
+                f"scene.dx = {c['scene']['dx']} with kernel.h_factor = "
+                f"{c['kernel']['h_factor']}: {exc}"
+            ) from None
         neighbours = Neighbourhood(search, kernel, sort=nb_cfg["sort"])
         sk = dict(c["scheme"])
         scheme = make_scheme(
@@ -106,8 +116,6 @@ class Simulation(nn.Module):
             if getattr(scheme, "domain_aware", False):
                 scheme.domain = domain  # it exchanges halos inside its solves itself
             elif getattr(scheme, "name", "") != "wcsph":
-                from .config import ConfigError
-
                 raise ConfigError(
                     f"scheme.name = {scheme.name}: not yet runnable on {domain.world} ranks "
                     "(needs halo_update/DistributedReducer in its solves); run it on 1 rank"
