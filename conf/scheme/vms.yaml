@@ -8,13 +8,16 @@ c2: 2.0                # convective constant of tau (report: 2.0; |a| = 0 for a 
 h_e: null              # element length [m]; null = diameter of the circle/sphere with one cell's area/volume
 dt: null               # fixed time step [s]; null = adaptive (advective CFL and body-force limit, no viscous limit)
 cfl: 0.25              # advective CFL number of the adaptive step: dt <= cfl h / |v|max
+force_factor: 0.1      # body-force step limit dt <= force_factor sqrt(h/|g|) (0.25 was unstable at beta ~ 1)
 dt_max: null           # largest adaptive step [s]; null = no cap
 correction: true       # Bonet-Lok correction L_i in G and D (false: plain kernel gradients)
 no_slip: true          # true: no-slip walls (Adami ghost velocity); false: free slip
 fs_method: divergence  # free-surface detection: divergence | number_density (Dirichlet p = 0)
 fs_threshold: null     # detection threshold; null = torchsph.free_surface default per method/dim
-fs_offset: 0.5         # surface lies fs_offset*dx beyond marked particles: p_s = rho max(0,-g.n) fs_offset dx (0: p_s = 0)
+fs_offset: 0.5         # surface lies fs_offset*dx beyond marked particles: p_s = fs_offset dx |grad p*| (0: p_s = 0)
 pairing: consistent    # adjoint: sum gradient with D = -G^T (V-weighted); consistent: difference gradient (exact for linear p)
 dry_walls: false       # true: walls whose extrapolated pressure is < 0 (above the free surface) get p_w = 0 for the step
+alpha: 0.0             # relaxed density invariance (Asai 2012): row-2 source rho alpha max(S/S_ref - 1, 0)/dt
+air_ghosts: true       # free surface: the missing support holds ghosts p_i + grad p*.x (lagged grad p) in L_p
 velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse

@@ -169,6 +169,7 @@ class BlockSystem:
         p_prev: torch.Tensor | None = None,
         pairing: str = "adjoint",
         dry_walls: bool = True,
+        grad_p_air: torch.Tensor | None = None,
     ):
         N, d = pairs.n, pairs.dim
         dev, dtype = V.device, V.dtype
@@ -244,6 +245,12 @@ class BlockSystem:
         self.cv = (1.0 - beta) * dt * nu  # implicit viscous weight [m^2]
         self.p_scale = rho * h / dt  # p = p_scale q
         self.diag_L = scatter_sum(-self.a, self.row, nf)  # sum_j |a_ij| per fluid row
+        # air ghosts: the missing part of a truncated support carries p_i + grad p* . x_gi,
+        # so sum_missing a_ig (p_i - p_g) = -2 grad p* . sum_j V_j gradW_ij (a constant)
+        self.air = None
+        if grad_p_air is not None:
+            gC = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)
+            self.air = -2.0 * dot(grad_p_air, gC)[self.fidx]
         self.diag_Lv = scatter_sum(-self.a_v, self.row, nf)
 
     # ------------------------------------------------------------------ closures
@@ -291,7 +298,10 @@ class BlockSystem:
         lap_p = self.a * (Pf[i] - Pf[j])
         per = torch.cat([lap_u, grad, div[:, None], lap_p[:, None]], dim=1)
         out = scatter_sum(per, self.row, self.nf)
-        return out[:, :d], out[:, d : 2 * d], out[:, 2 * d], out[:, 2 * d + 1]
+        lp = out[:, 2 * d + 1]
+        if const and self.air is not None:
+            lp = lp + self.air
+        return out[:, :d], out[:, d : 2 * d], out[:, 2 * d], lp
 
     def _rows(self, U, q, const):
         P = self.p_scale * q
@@ -325,14 +335,21 @@ class BlockSystem:
             return (self.Vj * (Pf[j] - Pf[i]))[:, None] * self.gi
         return self.Vj[:, None] * (Pf[i][:, None] * self.gi + Pf[j][:, None] * self.gj)
 
-    def rhs(self, u_n: torch.Tensor) -> torch.Tensor:
-        """b - A(0) for the state velocity u_n (N, d): wall and hydrostatic constants."""
+    def rhs(self, u_n: torch.Tensor, compression: torch.Tensor | None = None) -> torch.Tensor:
+        """b - A(0) for the state velocity u_n (N, d): wall and hydrostatic constants.
+
+        ``compression`` (n_f,): alpha max(S_i / S_ref - 1, 0), the relaxed density-invariance
+        source (Asai et al. 2012) added to row 2 as + rho compression / dt.
+        """
         Un = u_n[self.fidx]
         zq = Un.new_zeros(self.nf)
         lap_un, _, div_n, _ = self.terms(Un, zq, const=True)
         b = self.beta
         b1 = Un + b * self.dt * self.nu * lap_un + self.dt * self.g
-        b2 = (self.h / self.rho) * (-b * self.rho * div_n)
+        src = -b * self.rho * div_n
+        if compression is not None:
+            src = src + self.rho * compression / self.dt
+        b2 = (self.h / self.rho) * src
         b2 = torch.where(self.dir_f, self.p_dir[self.fidx] / self.p_scale, b2)
         c0 = self._rows(Un.new_zeros(Un.shape), zq, const=True)
         return torch.cat([b1, b2[:, None]], dim=1) - c0
@@ -410,8 +427,12 @@ class BlockPreconditioner:
         if velocity == "multigrid" and s.cv > 0:
             vel_dir = s.wall if s.no_slip else None
             act = fluid | s.wall if s.no_slip else fluid
-            lapv = ParticleLaplacian.from_pairs(
-                pairs, V, dirichlet=vel_dir, active=act, isolated="ignore"
+            a = s.a_all
+            if s.no_slip and s.has_walls:
+                # the ghost u_w ~ -u_i doubles the fluid-wall coupling: a_iw (u_i - u_w) ~ 2 a_iw u_i
+                a = torch.where(s.wall[pairs.j], 2.0 * a, a)
+            lapv = ParticleLaplacian(
+                pairs.i, pairs.j, a, V, dirichlet=vel_dir, active=act, isolated="ignore"
             )
             self.u_vol = V[lapv.index]
             self.u_index = s.pos[lapv.index]
@@ -457,7 +478,8 @@ class VMS(nn.Module):
         tau_dyn, c1, c2: stabilisation constants (report: 1, 4, 2). h_e: element length [m]
             or None = the background-cell rule.
         dt: fixed step [s] or None (adaptive: cfl h / |v|max and the body-force limit, no
-            viscous limit). cfl: advective CFL number. dt_max: largest adaptive step [s].
+            viscous limit). cfl: advective CFL number. force_factor: body-force limit
+            dt <= force_factor sqrt(h/|g|). dt_max: largest adaptive step [s].
         correction: Bonet-Lok corrected operator pair. no_slip: no-slip or free-slip walls.
         fs_method, fs_threshold: free-surface detection (torchsph.free_surface.detect).
         fs_offset: the free surface lies fs_offset dx beyond the marked particles: their
@@ -486,6 +508,7 @@ class VMS(nn.Module):
         h_e: float | None = None,
         dt: float | None = None,
         cfl: float = 0.25,
+        force_factor: float = 0.1,
         dt_max: float | None = None,
         correction: bool = True,
         no_slip: bool = True,
@@ -494,6 +517,8 @@ class VMS(nn.Module):
         fs_offset: float = 0.5,
         pairing: str = "consistent",
         dry_walls: bool = False,
+        alpha: float = 0.0,
+        air_ghosts: bool = True,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
         solver: dict | None = None,
@@ -506,10 +531,14 @@ class VMS(nn.Module):
         self.tau_dyn, self.c1, self.c2 = float(tau_dyn), float(c1), float(c2)
         self.h_e_fixed = h_e
         self.dt_fixed, self.cfl, self.dt_max = dt, float(cfl), dt_max
+        self.force_factor = float(force_factor)
         self.correction, self.no_slip = bool(correction), bool(no_slip)
         self.fs_method, self.fs_threshold = fs_method, fs_threshold
         self.fs_offset = float(fs_offset)
         self.pairing, self.dry_walls = pairing, bool(dry_walls)
+        self.alpha = float(alpha)
+        self.air_ghosts = bool(air_ghosts)
+        self._S_ref = None
         if velocity_block not in ("auto", "multigrid", "jacobi"):
             raise ValueError(f"scheme.velocity_block = {velocity_block!r}")
         self.velocity_block = velocity_block
@@ -548,7 +577,11 @@ class VMS(nn.Module):
 
     # ------------------------------------------------------------------ time step
     def stable_dt(self, state: ParticleState) -> float:
-        """dt = min(cfl h / |v|max, 0.25 sqrt(h / |g|), dt_max): no viscous limit [s]."""
+        """dt = min(cfl h / |v|max, force_factor sqrt(h / |g|), dt_max): no viscous limit [s].
+
+        The body-force limit: at beta ~ 1 the pressure answers the divergence of u^n only, and
+        a resting tank (dx = 0.02 m) was unstable at 0.25 sqrt(h/g), stable at 0.1.
+        """
         if self.dt_fixed is not None:
             return float(self.dt_fixed)
         h = self.h
@@ -556,7 +589,7 @@ class VMS(nn.Module):
         dt = math.inf if vmax == 0 else self.cfl * h / vmax
         g = float(torch.linalg.vector_norm(self.gravity))
         if g > 0:
-            dt = min(dt, 0.25 * math.sqrt(h / g))
+            dt = min(dt, self.force_factor * math.sqrt(h / g))
         if self.dt_max is not None:
             dt = min(dt, float(self.dt_max))
         if not math.isfinite(dt):
@@ -587,28 +620,52 @@ class VMS(nn.Module):
         out[torch.argmin(ids)] = True
         return out
 
-    def surface_pressure(self, state: ParticleState, pairs: Pairs) -> torch.Tensor:
-        """Dirichlet value p_s = rho max(0, -g . n) fs_offset dx on free-surface particles (N,):
-        the hydrostatic pressure half a spacing below the surface (n the outward normal from
-        the kernel-sum gradient, dx = V^(1/d))."""
+    def compression(self, state: ParticleState, pairs: Pairs) -> torch.Tensor | None:
+        """alpha max(S_i / S_ref - 1, 0) (N,): the compression of the particle arrangement,
+        S_i = V_i W(0) + sum_j V_j W_ij (walls included), S_ref the median over the fluid of
+        the first call (the lattice value). None when alpha = 0."""
+        if self.alpha <= 0:
+            return None
+        V = state.m / state.rho
+        S = V * float(self.neighbours.kernel.w0()) + pairs.sum_i(V[pairs.j] * pairs.w_ij)
+        if self._S_ref is None:
+            self._S_ref = float(S[state.kind == FLUID].median())
+        return self.alpha * (S / self._S_ref - 1.0).clamp(min=0.0)
+
+    def grad_p_star(self, state: ParticleState) -> torch.Tensor:
+        """Pressure-gradient estimate grad p* (N, d) at x^n: the previous step's G p
+        (``state.extra['grad_p']``), rho g on the first step."""
+        gp = state.extra.get("grad_p")
+        if gp is None:
+            return (self.rho0 * self.gravity.to(state.dtype)).expand_as(state.v)
+        return gp
+
+    def surface_pressure(self, state: ParticleState, pairs: Pairs, gp: torch.Tensor):
+        """Dirichlet value on free-surface particles (N,): p_s = fs_offset dx |grad p*|,
+        ramped to 0 where grad p* is not inward (cos < 0.5 to the inward normal): the
+        pressure half a spacing below the surface (n the outward normal from the kernel-sum
+        gradient, dx = V^(1/d)); the ISPH scheme's rule."""
         V = state.m / state.rho
         if self.fs_offset == 0 or not self.free_surface:
             return torch.zeros_like(V)
         gS = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)
         n = -gS / torch.linalg.vector_norm(gS, dim=-1, keepdim=True).clamp(min=1e-300)
-        g = self.gravity.to(V.dtype)
+        gmag = torch.linalg.vector_norm(gp, dim=-1)
+        cos = -dot(n, gp) / gmag.clamp(min=1e-300)
         dxs = V ** (1.0 / state.dim)
-        return self.rho0 * (-(n @ g)).clamp(min=0.0) * self.fs_offset * dxs
+        return (self.fs_offset * dxs * gmag * (2.0 * cos).clamp(0.0, 1.0)).clamp(min=0.0)
 
     def system(self, state: ParticleState, pairs: Pairs, dt: float) -> BlockSystem:
         """The step's :class:`BlockSystem` at the state (positions x^n)."""
         V = state.m / state.rho
+        gp = self.grad_p_star(state) if self.free_surface else None
         return BlockSystem(
             pairs,
             V,
             state.kind,
             self.dirichlet_mask(state, pairs),
-            p_dirichlet=self.surface_pressure(state, pairs),
+            p_dirichlet=self.surface_pressure(state, pairs, gp) if gp is not None else None,
+            grad_p_air=gp if (gp is not None and self.air_ghosts) else None,
             p_prev=state.p if self.free_surface else None,
             pairing=self.pairing,
             dry_walls=self.dry_walls,
@@ -647,7 +704,8 @@ class VMS(nn.Module):
         t0 = time.perf_counter()
         sysm = self.system(state, pairs, dt)
         M = self.preconditioner(sysm, pairs, state)
-        b = sysm.rhs(state.v)
+        comp = self.compression(state, pairs)
+        b = sysm.rhs(state.v, None if comp is None else comp[sysm.fidx])
         x0 = sysm.pack(state.v, state.p)
         c = self.solver_cfg
         kw = dict(
@@ -696,7 +754,13 @@ class VMS(nn.Module):
         v_new = torch.where(fluid[:, None], v_new, vw if vw is not None else 0 * v_new)
         p_new = sysm.pressure(X[:, d])
         x_new = state.x + dt * v_new
-        return state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
+        out = state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
+        if self.free_surface:
+            zu = X.new_zeros((sysm.nf, d))
+            gp = sysm.terms(zu, sysm.p_scale * X[:, d], const=True)[1]
+            gp_full = torch.zeros_like(state.v).index_copy_(0, sysm.fidx, gp)
+            out = out.with_extra(grad_p=gp_full)
+        return out
 
     def forward(self, state: ParticleState, dt: float) -> ParticleState:
         return self.step(state, dt)
@@ -711,6 +775,7 @@ CONFIG_KEYS = {
     "h_e": _num(*POS, nullable=True),
     "dt": _num(*POS, nullable=True),
     "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "force_factor": _num(*POS),
     "dt_max": _num(*POS, nullable=True),
     "correction": _bool(),
     "no_slip": _bool(),
@@ -719,6 +784,8 @@ CONFIG_KEYS = {
     "fs_offset": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
     "pairing": _str({"adjoint", "consistent"}),
     "dry_walls": _bool(),
+    "alpha": _num(lambda v: 0 <= v <= 1, "a number in [0, 1]"),
+    "air_ghosts": _bool(),
     "velocity_block": _str({"auto", "multigrid", "jacobi"}),
     "cahouet_chabard": _bool(),
 }
