@@ -1,0 +1,231 @@
+"""Strong and weak scaling of a distributed run on CPU ranks (Gloo), one thread per rank.
+
+    .venv/bin/python benchmarks/scaling.py                 # 1 and 2 ranks, strong + weak
+    .venv/bin/python benchmarks/scaling.py --ranks 1 2 4 --steps 40 --dx 0.005
+
+Each configuration is a fresh process group started with ``torchrun`` (1 rank: a plain process,
+the serial code path). Every rank runs ``--warmup`` steps, then ``--steps`` timed steps of the
+dam break; rank 0 records ``scheme, ranks, n_particles, seconds_per_step,
+comm_seconds_per_step, halo_bytes_per_step`` (plus ghosts and owned particles per rank) in
+``runs/bench/scaling.json``, draws ``runs/bench/scaling.png`` and prints a table.
+
+Strong scaling: the same ``--dx`` on every rank count. Weak scaling: dx shrinks with the rank
+count so that particles per rank stay fixed (dx_P = dx / P^(1/d)).
+
+The scheme is WCSPH: the implicit schemes (ISPH, VMS) do not run distributed yet (they need
+``Domain.halo_update`` and a ``DistributedReducer`` inside their solves).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def worker(args) -> None:
+    import torch
+
+    sys.path.insert(0, str(REPO))
+    torch.set_num_threads(1)
+    from torchsph.cli import compose
+    from torchsph.distributed import comm
+    from torchsph.simulation import Simulation
+
+    comm.init()
+    ov = [
+        f"scene={args.scene}",
+        f"scene.dx={args.dx}",
+        f"scheme={args.scheme}",
+        "output.progress=false",
+        "runtime.threads=1",
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = Simulation.from_config(compose(ov))
+    state = sim.initial_state()
+    state, _ = sim.run(state, n_steps=args.warmup, check_every=0)
+    d = sim.domain
+    if d is not None:
+        for k in d.stats:
+            d.stats[k] = 0 * d.stats[k]
+        d.allreduce(torch.zeros(1))  # line the ranks up before timing
+    t0 = time.perf_counter()
+    state, _ = sim.run(state, n_steps=args.steps, check_every=0)
+    seconds = time.perf_counter() - t0
+    n_local = torch.tensor([float(state.n), float(d.n_ghost if d else 0)], dtype=torch.float64)
+    rec = {
+        "scheme": args.scheme,
+        "scene": args.scene,
+        "dx": args.dx,
+        "ranks": comm.world_size(),
+        "steps": args.steps,
+    }
+    if d is None:
+        rec.update(
+            n_particles=state.n,
+            seconds_per_step=seconds / args.steps,
+            comm_seconds_per_step=0.0,
+            halo_bytes_per_step=0.0,
+            messages_per_step=0.0,
+            owned_per_rank_max=state.n,
+            ghosts_per_rank_mean=0.0,
+            domain_rebuilds=0,
+        )
+    else:
+        tot = d.allreduce(n_local, "sum")
+        mx = d.allreduce(n_local, "max")
+        sec = d.allreduce(torch.tensor([seconds], dtype=torch.float64), "max")
+        st = d.stats
+        agg = d.allreduce(
+            torch.tensor(
+                [st["comm_seconds"], st["halo_bytes"], st["messages"]], dtype=torch.float64
+            ),
+            "sum",
+        )
+        P = d.world
+        rec.update(
+            n_particles=int(tot[0]),
+            seconds_per_step=float(sec[0]) / args.steps,
+            comm_seconds_per_step=float(agg[0]) / P / args.steps,  # mean over ranks
+            halo_bytes_per_step=float(agg[1]) / args.steps,  # all ranks together
+            messages_per_step=float(agg[2]) / args.steps,
+            owned_per_rank_max=int(mx[0]),
+            ghosts_per_rank_mean=float(tot[1]) / P,
+            domain_rebuilds=int(st["rebuilds"]),
+        )
+    if comm.rank() == 0:
+        Path(args.out).write_text(json.dumps(rec))
+    comm.shutdown()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def launch(ranks: int, dx: float, args, out: Path) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO), TORCHSPH_DIST_TIMEOUT="120")
+    me = [
+        str(Path(__file__).resolve()),
+        "--worker",
+        "--dx",
+        str(dx),
+        "--steps",
+        str(args.steps),
+        "--warmup",
+        str(args.warmup),
+        "--scene",
+        args.scene,
+        "--scheme",
+        args.scheme,
+        "--out",
+        str(out),
+    ]
+    if ranks == 1:
+        cmd = [sys.executable, *me]
+    else:
+        torchrun = str(Path(sys.executable).with_name("torchrun"))
+        cmd = [torchrun, f"--nproc_per_node={ranks}", f"--master_port={_free_port()}", *me]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
+    if r.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}")
+    return json.loads(out.read_text())
+
+
+def plot(records, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(1, 2, figsize=(9, 3.6))
+    for ax, kind in zip(axs, ("strong", "weak")):
+        rs = [r for r in records if r["kind"] == kind]
+        if not rs:
+            continue
+        P = [r["ranks"] for r in rs]
+        ax.plot(P, [r["seconds_per_step"] for r in rs], "o-", label="time / step")
+        ax.plot(P, [r["comm_seconds_per_step"] for r in rs], "s--", label="comm / step")
+        if kind == "strong":
+            t1 = rs[0]["seconds_per_step"] * rs[0]["ranks"]
+            ax.plot(P, [t1 / p for p in P], ":", color="grey", label="ideal")
+        else:
+            ax.axhline(rs[0]["seconds_per_step"], ls=":", color="grey", label="ideal")
+        ax.set_xlabel("ranks (CPU processes, 1 thread each)")
+        ax.set_ylabel("seconds")
+        ax.set_xticks(P)
+        n = ", ".join(f"{r['n_particles']}" for r in rs)
+        ax.set_title(f"{kind} scaling ({n} particles)", fontsize=9)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--dx", type=float, default=0.005, help="strong-scaling / 1-rank spacing [m]")
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--scene", default="dam_break")
+    ap.add_argument("--scheme", default="wcsph")
+    ap.add_argument("--dim", type=int, default=2)
+    ap.add_argument("--timeout", type=float, default=900, help="seconds per configuration")
+    ap.add_argument("--outdir", default=str(REPO / "runs" / "bench"))
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        worker(args)
+        return 0
+    outdir = Path(args.outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    records = []
+    for kind in ("strong", "weak"):
+        for P in args.ranks:
+            dx = args.dx if kind == "strong" else args.dx / P ** (1.0 / args.dim)
+            rec = launch(P, dx, args, outdir / f".scaling_{kind}_{P}.json")
+            rec["kind"] = kind
+            records.append(rec)
+            print(
+                f"{kind:6s} ranks {P}: {rec['n_particles']:7d} particles, "
+                f"{rec['seconds_per_step'] * 1e3:8.1f} ms/step, comm "
+                f"{rec['comm_seconds_per_step'] * 1e3:7.1f} ms/step, halo "
+                f"{rec['halo_bytes_per_step'] / 1e3:8.1f} kB/step",
+                flush=True,
+            )
+    for f in outdir.glob(".scaling_*.json"):
+        f.unlink()
+    (outdir / "scaling.json").write_text(json.dumps(records, indent=1))
+    plot(records, outdir / "scaling.png")
+    hdr = "| kind | ranks | particles | s/step | comm s/step | halo kB/step | msgs/step | ghosts/rank | efficiency |"
+    print("\n" + hdr + "\n|" + "---|" * 9)
+    base = {}
+    for r in records:
+        b = base.setdefault(r["kind"], r)
+        if r["kind"] == "strong":
+            eff = b["seconds_per_step"] * b["ranks"] / (r["seconds_per_step"] * r["ranks"])
+        else:
+            eff = b["seconds_per_step"] / r["seconds_per_step"]
+        print(
+            f"| {r['kind']} | {r['ranks']} | {r['n_particles']} | {r['seconds_per_step']:.4f} | "
+            f"{r['comm_seconds_per_step']:.4f} | {r['halo_bytes_per_step'] / 1e3:.1f} | "
+            f"{r['messages_per_step']:.0f} | {r['ghosts_per_rank_mean']:.0f} | {eff:.2f} |"
+        )
+    print(f"\nwrote {outdir / 'scaling.json'} and {outdir / 'scaling.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
