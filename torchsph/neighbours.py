@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import warnings
 from dataclasses import dataclass, field
 
 import torch
@@ -114,12 +115,15 @@ class NeighbourList:
                 self.cache[key] = None
             else:
                 dev = self.i.device
-                self.cache[key] = torch.sparse_csr_tensor(
-                    self.row_ptr.to(torch.int32),
-                    torch.arange(P, device=dev, dtype=torch.int32),
-                    torch.ones(P, device=dev, dtype=dtype),
-                    (self.n, P),
-                )
+                with warnings.catch_warnings():  # "sparse CSR support is in beta"
+                    warnings.simplefilter("ignore", UserWarning)
+                    self.cache[key] = torch.sparse_csr_tensor(
+                        self.row_ptr.to(torch.int32),
+                        torch.arange(P, device=dev, dtype=torch.int32),
+                        torch.ones(P, device=dev, dtype=dtype),
+                        (self.n, P),
+                        check_invariants=False,
+                    )
         return self.cache[key]
 
     @property
