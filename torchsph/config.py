@@ -79,6 +79,7 @@ OUTPUT_KEYS = {
     "progress": _bool(),
     "name": _str(nullable=True),
     "max_steps": _int(lambda v: v >= 0, "an integer >= 0", nullable=True),
+    "probe_every": _num(*NONNEG),
 }
 
 FRAME_FIELDS = {"x", "v", "p", "rho", "kind", "id", "speed", "m"}

@@ -122,6 +122,13 @@ class Simulation(nn.Module):
                 )
         sim = cls(scene=scene, scheme=scheme, neighbours=neighbours, domain=domain)
         sim.out_of_domain, sim.max_lost = nb_cfg["out_of_domain"], nb_cfg["max_lost"]
+        if scene.info.get("probes"):
+            from .probes import Probes
+
+            sim.probes = Probes(
+                scene.info["probes"], kernel=kernel, dx=scene.dx, device=device, dtype=dtype
+            )
+            sim.probe_every = c["output"]["probe_every"]
         sim.config = c
         return sim
 
@@ -152,6 +159,8 @@ class Simulation(nn.Module):
     out_of_domain = "error"
     max_lost = 0.0
     n_lost = 0
+    probes = None  # torchsph.probes.Probes from the scene (recorded in /probes)
+    probe_every = 0.0
 
     def remove_lost(self, state: ParticleState, step: int) -> ParticleState:
         """Drop fluid particles outside the domain (policy ``out_of_domain = remove``).
@@ -251,6 +260,11 @@ class Simulation(nn.Module):
             )
         if writer is not None and writer.n_frames == 0:
             writer.write_frame(state, extra_fields=self._frame_extras(state, writer))
+        probing = writer is not None and self.probes is not None
+        next_probe = sched.get("next_probe", state.t)
+        if probing and state.t >= next_probe - 1e-15:
+            writer.write_series("probes", self.probes.sample(state))
+            next_probe = state.t + self.probe_every
         last_good = state
         t0 = time.perf_counter()
         eps = 1e-12 * max(1.0, abs(t_end) if math.isfinite(t_end) else 1.0)
@@ -260,7 +274,13 @@ class Simulation(nn.Module):
 
         def payload(s, st):
             return self.checkpoint_payload(
-                s, step=st, schedule={"next_frame": next_frame, "next_checkpoint": next_ckpt}
+                s,
+                step=st,
+                schedule={
+                    "next_frame": next_frame,
+                    "next_checkpoint": next_ckpt,
+                    "next_probe": next_probe,
+                },
             )
 
         try:
@@ -270,6 +290,13 @@ class Simulation(nn.Module):
                     dt = min(dt, t_end - state.t)
                 state = self.forward(state, dt)
                 step += 1
+                if probing and state.t >= next_probe - eps:
+                    writer.write_series("probes", self.probes.sample(state))
+                    if self.probe_every > 0:
+                        while next_probe <= state.t + eps:
+                            next_probe += self.probe_every
+                    else:  # every step
+                        next_probe = state.t
                 stats = getattr(self.scheme, "last_stats", None)  # implicit schemes' solves
                 if writer is not None and stats:
                     writer.write_series("solver", {"t": state.t, "step": step, **stats})

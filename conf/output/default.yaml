@@ -5,3 +5,5 @@ fields: [x, v, p, rho, kind, id]   # per-frame datasets (x, v, p, rho, kind, id 
 progress: true       # show a progress bar
 name: null           # HDF5 file stem; null = the scene name
 max_steps: null      # stop after this many steps (null = run to scene.t_end)
+probe_every: 5.0e-4  # simulated seconds between probe samples (scenes with probes: dam_break
+                     # sensors S1-S4, gauges H1-H4, front); 0 = every step

@@ -275,8 +275,31 @@ def dam_break(
             "sensors_z": dict(LOBOVSKY_SENSORS_Z),
             "gauges_x": dict(LOBOVSKY_GAUGES_X),
             "sensor_x": tank_length,
+            "probes": _lobovsky_probes(dim, H, tank_length, tank_height, width),
         },
     )
+
+
+def _lobovsky_probes(dim, H, tank_length, tank_height, width):
+    """Pressure sensors S1-S4 on the downstream wall (4.2 mm face, centre plane in 3D), wave
+    gauges H1-H4 and the surge front (fluid below 0.1 H)."""
+    mid = [0.5 * width] if dim == 3 else []
+    specs = [
+        {
+            "kind": "pressure",
+            "name": name,
+            "point": [tank_length, *mid, z],
+            "normal": 0,
+            "face": 0.0042,
+        }
+        for name, z in LOBOVSKY_SENSORS_Z.items()
+    ]
+    specs += [
+        {"kind": "level", "name": name, "x": [x, *mid], "top": tank_height}
+        for name, x in LOBOVSKY_GAUGES_X.items()
+    ]
+    specs.append({"kind": "front", "name": "front", "height": 0.1 * H})
+    return specs
 
 
 SCENES = {

@@ -1,0 +1,53 @@
+"""Probes: hydrostatic wall pressure and water level in a resting tank; dam-break series."""
+
+import math
+
+import h5py
+import numpy as np
+import torch
+
+from torchsph.cli import compose, main
+from torchsph.probes import Probes
+from torchsph.simulation import Simulation
+
+
+def test_probes_read_a_resting_tank():
+    sim = Simulation.from_config(compose(["scene=hydrostatic", "scene.dx=0.02", "scene.H=0.3"]))
+    s = sim.scheme.initialise(sim.initial_state())
+    H, W, g, rho = 0.3, sim.scene.info["W"], 9.81, 1000.0
+    specs = [
+        {"kind": "pressure", "name": "wall", "point": [W, 0.1], "normal": 0, "face": 0.0042},
+        {"kind": "level", "name": "level", "x": [0.5 * W], "top": 0.5},
+        {"kind": "front", "name": "front", "height": 0.05},
+    ]
+    pr = Probes(specs, kernel=sim.neighbours.kernel, dx=0.02)
+    r = pr.sample(s)
+    # interpolation at a wall point from one side: within 2 dx of depth of rho g (H - z)
+    assert abs(r["wall"] - rho * g * (H - 0.1)) < rho * g * 2 * 0.02, r
+    assert abs(r["level"] - H) < 0.5 * 0.02, r
+    assert abs(r["front"] - (W - 0.01)) < 1e-9, r
+
+
+def test_dam_break_records_probe_series(tmp_path):
+    rc = main(
+        [
+            "scene=dam_break",
+            "scene.dx=0.02",
+            "scene.t_end=0.02",
+            "output.probe_every=0.002",
+            "output.progress=false",
+            f"hydra.run.dir={tmp_path}",
+        ]
+    )
+    assert rc == 0
+    with h5py.File(tmp_path / "dam_break.h5", "r") as f:
+        grp = f["probes"]
+        names = set(grp.keys())
+        assert {"t", "S1", "S2", "S3", "S4", "H1", "H2", "H3", "H4", "front"} <= names
+        t = grp["t"][()]
+        assert 10 <= len(t) <= 13 and np.all(np.diff(t) > 0)
+        # before the front arrives: no pressure on the downstream wall, H1 inside the column
+        assert np.all(grp["S1"][()] == 0.0)
+        assert abs(grp["H1"][-1] - 0.3) < 0.02
+        assert math.isclose(grp["front"][0], 0.6 - 0.01, rel_tol=1e-9)
+    assert torch.get_default_dtype() == torch.float32

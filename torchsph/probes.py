@@ -1,0 +1,118 @@
+"""Probes: wall pressure sensors, water-level gauges and the surge front, sampled during a run.
+
+- ``pressure``: the fluid pressure at a wall point by Shepard-normalised kernel interpolation
+  p(x) = sum_j p_j V_j W(x - x_j) / sum_j V_j W(x - x_j) over fluid particles j, averaged
+  over sample points spread across the sensor face (``face`` wide, in the wall plane). A
+  sensor reads 0 when no fluid is within the support.
+- ``level``: free-surface height at a horizontal position: the length of the vertical line
+  through the gauge where the fluid kernel sum sum_j V_j W exceeds one half.
+- ``front``: largest horizontal coordinate of fluid particles below ``height`` (the surge
+  front along the floor).
+
+Each probe first selects the particles within a support of its points (one pass over N), then
+evaluates the kernel on that small subset: no pair list is needed. Values are recorded by
+:class:`Probes` into the run file's ``/probes`` at their own interval.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .kernels import Kernel
+from .state import FLUID, ParticleState
+
+KINDS = ("pressure", "level", "front")
+
+
+def _interp_points(state: ParticleState, pts: torch.Tensor, kernel: Kernel, field):
+    """Shepard-normalised fluid interpolation of ``field`` (N,) at points pts (K, d):
+    returns (value (K,), kernel sum (K,)), using only particles near the points."""
+    fluid = state.kind == FLUID
+    lo = pts.min(0).values - kernel.support
+    hi = pts.max(0).values + kernel.support
+    near = fluid & ((state.x >= lo) & (state.x <= hi)).all(-1)
+    idx = torch.nonzero(near).flatten()
+    if idx.numel() == 0:
+        z = pts.new_zeros(pts.shape[0])
+        return z, z
+    xj = state.x[idx]
+    Vj = state.m[idx] / state.rho[idx]
+    r = torch.cdist(pts, xj)
+    W = kernel.w(r) * Vj[None, :]
+    s = W.sum(1)
+    val = (W * field[idx][None, :]).sum(1) / s.clamp(min=1e-300)
+    return torch.where(s > 0, val, torch.zeros_like(val)), s
+
+
+class Probes:
+    """A set of probes from specification dicts (a scene's ``info['probes']``).
+
+    Spec keys: ``kind`` ('pressure' | 'level' | 'front'), ``name``; pressure: ``point`` (d,)
+    [m] on the wall, ``normal`` (axis index of the wall normal), ``face`` [m] (sensor width),
+    ``samples`` (points across the face, default 5); level: ``x`` (horizontal position(s), d-1)
+    and ``top`` [m] (line length); front: ``height`` [m], ``axis`` (default 0).
+
+    Args:
+        specs: the probe specifications. kernel: the run's kernel. dx: particle spacing [m].
+    """
+
+    def __init__(self, specs, *, kernel: Kernel, dx: float, device=None, dtype=torch.float64):
+        self.kernel, self.dx = kernel, float(dx)
+        self.specs = []
+        for s in specs:
+            if s.get("kind") not in KINDS:
+                raise ValueError(f"probe {s.get('name')!r}: kind must be one of {KINDS}")
+            s = dict(s)
+            if s["kind"] == "pressure":
+                s["pts"] = self._face_points(s, device, dtype)
+            elif s["kind"] == "level":
+                s["pts"] = self._line_points(s, device, dtype)
+            self.specs.append(s)
+        self.names = [s["name"] for s in self.specs]
+
+    def _face_points(self, s, device, dtype):
+        p = torch.as_tensor(s["point"], device=device, dtype=dtype)
+        d = p.numel()
+        n = int(s.get("samples", 5))
+        face = float(s.get("face", 0.0))
+        offs = torch.linspace(-0.5 * face, 0.5 * face, n, device=device, dtype=dtype)
+        tang = [a for a in range(d) if a != int(s["normal"])]
+        if d == 2:
+            pts = p.repeat(n, 1)
+            pts[:, tang[0]] += offs
+            return pts
+        g0, g1 = torch.meshgrid(offs, offs, indexing="ij")
+        pts = p.repeat(n * n, 1)
+        pts[:, tang[0]] += g0.reshape(-1)
+        pts[:, tang[1]] += g1.reshape(-1)
+        return pts
+
+    def _line_points(self, s, device, dtype):
+        xs = s["x"] if isinstance(s["x"], (list, tuple)) else [s["x"]]
+        top = float(s["top"])
+        k = max(2, int(round(top / (0.25 * self.dx))))
+        z = (torch.arange(k, device=device, dtype=dtype) + 0.5) * (top / k)
+        pts = torch.zeros(k, len(xs) + 1, device=device, dtype=dtype)
+        for a, xa in enumerate(xs):
+            pts[:, a] = float(xa)
+        pts[:, -1] = z
+        s["dz"] = top / k
+        return pts
+
+    def sample(self, state: ParticleState) -> dict[str, float]:
+        """One reading of every probe (host floats: one synchronisation)."""
+        vals = []
+        for s in self.specs:
+            if s["kind"] == "pressure":
+                v, _ = _interp_points(state, s["pts"], self.kernel, state.p)
+                vals.append(v.mean())
+            elif s["kind"] == "level":
+                _, S = _interp_points(state, s["pts"], self.kernel, state.p)
+                vals.append((S > 0.5).to(state.dtype).sum() * s["dz"])
+            else:
+                ax = int(s.get("axis", 0))
+                f = (state.kind == FLUID) & (state.x[:, -1] < float(s["height"]))
+                xf = state.x[:, ax][f]
+                vals.append(xf.max() if xf.numel() else state.x.new_zeros(()))
+        out = torch.stack(vals).tolist() if vals else []
+        return {"t": state.t, **dict(zip(self.names, out))}
