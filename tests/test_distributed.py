@@ -230,6 +230,18 @@ def test_four_ranks_periodic_equal_serial(four_ranks):
     assert out["stats"]["migrated"] > 0  # the vortex carries particles across the cuts
 
 
+DAM_LONG = ("dam2d_long", ["scene.dx=0.02"], 150)
+
+
+@pytest.mark.slow
+def test_four_ranks_dam_break_long_equal_serial(tmp_path):
+    """150 steps (several domain rebuilds) of the dam break on 4 ranks (RCB 2 x 2)."""
+    _spawn(4, tmp_path, [DAM_LONG])
+    out = torch.load(tmp_path / f"{DAM_LONG[0]}.pt")
+    _assert_close(_serial(DAM_LONG), out["state"])
+    assert out["stats"]["rebuilds"] > 1
+
+
 def test_halo_fields_equal_serial(two_ranks):
     from torchsph.operators import correction_matrix, density_summation, gradient
 
