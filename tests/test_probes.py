@@ -4,6 +4,7 @@ import math
 
 import h5py
 import numpy as np
+import pytest
 import torch
 
 from torchsph.cli import compose, main
@@ -51,3 +52,44 @@ def test_dam_break_records_probe_series(tmp_path):
         assert abs(grp["H1"][-1] - 0.3) < 0.02
         assert math.isclose(grp["front"][0], 0.6 - 0.01, rel_tol=1e-9)
     assert torch.get_default_dtype() == torch.float32
+
+
+def _validate_run(tmp_path, dx, t_end):
+    from torchsph import validate
+
+    run = tmp_path / "run"
+    rc = main(
+        [
+            "scene=dam_break",
+            f"scene.dx={dx}",
+            f"scene.t_end={t_end}",
+            "output.probe_every=1e-4",
+            "output.every=0.1",
+            "output.progress=false",
+            f"hydra.run.dir={run}",
+        ]
+    )
+    assert rc == 0
+    assert validate.main(["lobovsky", str(run)]) == 0
+    import json
+
+    return json.loads((run / "lobovsky_metrics.json").read_text()), run
+
+
+def test_validate_lobovsky_coarse_through_impact(tmp_path):
+    m, run = _validate_run(tmp_path, 0.03, 0.55)
+    assert set(m["sensors"]) == {"S1", "S2", "S3", "S4"}
+    assert set(m["gauges"]) == {"H1", "H2", "H3", "H4"}
+    assert (run / "lobovsky_comparison.png").exists()
+    s1 = m["sensors"]["S1"]
+    assert s1["peak_P*"] > 0.5 and s1["first_impact_t*"] is not None
+    # the front reaches the wall near the experiment's t* (2.44) even this coarse
+    assert abs(s1["first_impact_t*"] - s1["exp_first_impact_t*"]) < 0.4
+
+
+@pytest.mark.slow
+def test_validate_lobovsky_dx_001(tmp_path):
+    m, _ = _validate_run(tmp_path, 0.01, 1.4)
+    s1 = m["sensors"]["S1"]
+    assert 1.0 < s1["peak_P*"] < 6.0, s1
+    assert all(math.isfinite(v["rms_h/H_mean"]) for v in m["gauges"].values())

@@ -1,0 +1,226 @@
+"""Compare a dam-break run with the Lobovsky et al. (2014) experiment (H = 300 mm).
+
+    python -m torchsph.validate lobovsky RUN_DIR_OR_H5 [--out DIR] [--data DIR]
+
+Reads the run's ``/probes`` series (pressure sensors S1-S4, gauges H1-H4), non-dimensionalises
+(t* = t sqrt(g/H), P* = p/(rho g H), h/H), and writes ``lobovsky_metrics.json`` and
+``lobovsky_comparison.png`` next to the run file (or in ``--out``):
+
+- per sensor: computed peak P* and its t*, the experiment's median peak and 2.5-97.5% band
+  over 100 repetitions, whether the peak falls inside the band, and the peak t* of the
+  representative experimental run (Fig. 18); the first-impact time (first t* with P* > 0.5)
+  of the run against the experiment's;
+- per gauge: RMS error of h/H against each experimental series over t* in [0, 8] (and their
+  mean).
+
+The computed pressure is filtered by a moving average over ``--window`` (default 1 ms,
+the order of the sensor's own response) before taking peaks, as the band refers to measured
+(sensor-filtered) peaks; the unfiltered peak is reported too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+DATA = Path(__file__).resolve().parent / "data" / "lobovsky2014"
+RHO_G_H_MBAR = 29.34
+# peak pressure over 100 repetitions (mbar): median, 2.5 %, 97.5 % (Lobovsky et al. 2014)
+PEAK_STATS_MBAR = {
+    "S1": (91.44, 75.06, 130.98),
+    "S2": (57.49, 53.26, 63.31),
+    "S3": (43.76, 39.79, 49.62),
+    "S4": (30.15, 24.18, 36.32),
+}
+PRESSURE_FILES = {"S1": 5, "S2": 4, "S3": 2, "S4": 1}  # sensors_N.dat -> sensor
+GAUGE_FILES = {
+    "H1": ["H1_2"],
+    "H2": ["H2_3", "H2_4"],
+    "H3": ["H3_3", "H3_4"],
+    "H4": ["H4_4", "H4_5"],
+}
+T_STAR_MAX = 8.0
+
+
+def _load(path: Path) -> np.ndarray:
+    return np.loadtxt(path, comments="#")
+
+
+def experiment(data: Path = DATA) -> dict:
+    """Experimental series: {'pressure': {S: (t*, P*)}, 'level': {H: [(t*, h/H), ...]}}."""
+    pres = {
+        s: _load(data / "pressure" / f"Fig18_peak_event_5_sensors_{n}.dat")
+        for s, n in PRESSURE_FILES.items()
+    }
+    lev = {
+        g: [_load(data / "waterLevel" / f"Fig16_WaterLevels_{f}.dat") for f in files]
+        for g, files in GAUGE_FILES.items()
+    }
+    return {"pressure": pres, "level": lev}
+
+
+def _run_file(run: Path) -> Path:
+    run = Path(run)
+    if run.is_dir():
+        h5 = sorted(run.glob("*.h5"))
+        if not h5:
+            raise FileNotFoundError(f"no .h5 run file in {run}")
+        return h5[0]
+    return run
+
+
+def _moving_average(t: np.ndarray, y: np.ndarray, window: float) -> np.ndarray:
+    if window <= 0 or len(t) < 3:
+        return y
+    dt = float(np.median(np.diff(t)))
+    k = max(1, int(round(window / dt)))
+    if k <= 1:
+        return y
+    c = np.cumsum(np.insert(y, 0, 0.0))
+    out = y.copy()
+    half = k // 2
+    for_idx = np.arange(len(y))
+    lo = np.clip(for_idx - half, 0, len(y))
+    hi = np.clip(for_idx + half + 1, 0, len(y))
+    out = (c[hi] - c[lo]) / (hi - lo)
+    return out
+
+
+def metrics(run: Path, *, data: Path = DATA, window: float = 1e-3) -> dict:
+    """The comparison metrics of a run (see the module docstring)."""
+    import h5py
+    import yaml
+
+    path = _run_file(run)
+    with h5py.File(path, "r") as f:
+        if "probes" not in f:
+            raise KeyError(f"{path}: no /probes series (run the dam_break scene)")
+        pr = {k: f["probes"][k][()] for k in f["probes"].keys()}
+        cfg = yaml.safe_load(f.attrs["config"])
+    sc = cfg["scene"]
+    H, g, rho = float(sc["H"]), float(sc["g"]), float(sc["rho0"])
+    if abs(H - 0.3) > 0.011:
+        raise ValueError(f"scene.H = {H}: the shipped experimental series are for H = 0.3 m")
+    ts = math.sqrt(H / g)
+    t_star = pr["t"] / ts
+    exp = experiment(data)
+    out = {
+        "run": str(path),
+        "scheme": cfg["scheme"]["name"],
+        "dx": float(sc["dx"]),
+        "t_star_end": float(t_star[-1]) if len(t_star) else 0.0,
+        "filter_window_s": window,
+        "sensors": {},
+        "gauges": {},
+    }
+    for s, (med, lo, hi) in PEAK_STATS_MBAR.items():
+        P = pr[s] / (rho * g * H)
+        Pf = _moving_average(pr["t"], P, window)
+        k = int(np.argmax(Pf))
+        te, Pe = exp["pressure"][s][:, 0], exp["pressure"][s][:, 1]
+        first = np.nonzero(Pf > 0.5)[0]
+        first_e = np.nonzero(Pe > 0.5)[0]
+        peak = float(Pf[k])
+        out["sensors"][s] = {
+            "peak_P*": peak,
+            "peak_P*_unfiltered": float(P.max()),
+            "peak_t*": float(t_star[k]),
+            "exp_median_P*": med / RHO_G_H_MBAR,
+            "exp_band_P*": [lo / RHO_G_H_MBAR, hi / RHO_G_H_MBAR],
+            "in_band": bool(lo / RHO_G_H_MBAR <= peak <= hi / RHO_G_H_MBAR),
+            "exp_run_peak_P*": float(Pe.max()),
+            "exp_run_peak_t*": float(te[int(np.argmax(Pe))]),
+            "first_impact_t*": float(t_star[first[0]]) if first.size else None,
+            "exp_first_impact_t*": float(te[first_e[0]]) if first_e.size else None,
+        }
+    for gname, series in exp["level"].items():
+        h = pr[gname] / H
+        rms = []
+        for e in series:
+            keep = e[:, 0] <= min(T_STAR_MAX, float(t_star[-1]))
+            sim = np.interp(e[keep, 0], t_star, h)
+            rms.append(float(np.sqrt(np.mean((sim - e[keep, 1]) ** 2))))
+        out["gauges"][gname] = {"rms_h/H": rms, "rms_h/H_mean": float(np.mean(rms))}
+    return out
+
+
+def plot(run: Path, m: dict, png: Path, *, data: Path = DATA, window: float = 1e-3) -> None:
+    import h5py
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with h5py.File(_run_file(run), "r") as f:
+        pr = {k: f["probes"][k][()] for k in f["probes"].keys()}
+    H, g, rho = 0.3, 9.81, 1000.0
+    ts = math.sqrt(H / g)
+    t_star = pr["t"] / ts
+    exp = experiment(data)
+    fig, axes = plt.subplots(2, 4, figsize=(15, 6), sharex=True)
+    for a, s in zip(axes[0], PEAK_STATS_MBAR):
+        e = exp["pressure"][s]
+        a.plot(e[:, 0], e[:, 1], color="0.5", lw=0.7, label="experiment (Fig. 18)")
+        P = _moving_average(pr["t"], pr[s] / (rho * g * H), window)
+        a.plot(t_star, P, color="C0", lw=1.0, label=f"{m['scheme']} dx={m['dx']:g}")
+        lo, hi = m["sensors"][s]["exp_band_P*"]
+        a.axhspan(lo, hi, color="C1", alpha=0.2, label="peak band (100 runs)")
+        a.set_title(f"{s}: peak {m['sensors'][s]['peak_P*']:.2f}")
+        a.set_ylabel("P* = p/(rho g H)")
+        a.set_xlim(0, T_STAR_MAX)
+    axes[0][0].legend(fontsize=7)
+    for a, gname in zip(axes[1], exp["level"]):
+        for k, e in enumerate(exp["level"][gname]):
+            a.plot(e[:, 0], e[:, 1], color="0.5", lw=0.7, ls="-" if k == 0 else "--")
+        a.plot(t_star, pr[gname] / H, color="C0", lw=1.0)
+        a.set_title(f"{gname}: RMS {m['gauges'][gname]['rms_h/H_mean']:.3f}")
+        a.set_ylabel("h/H")
+        a.set_xlabel("t* = t sqrt(g/H)")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m torchsph.validate", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument("case", choices=["lobovsky"])
+    ap.add_argument("run", type=Path, help="run folder or .h5 file")
+    ap.add_argument("--out", type=Path, default=None, help="output folder (default: the run's)")
+    ap.add_argument("--data", type=Path, default=DATA, help="experimental data folder")
+    ap.add_argument("--window", type=float, default=1e-3, help="pressure filter window [s]")
+    a = ap.parse_args(argv)
+    try:
+        m = metrics(a.run, data=a.data, window=a.window)
+    except (FileNotFoundError, KeyError, ValueError) as exc:
+        print(f"torchsph.validate: error: {exc}", file=sys.stderr)
+        return 2
+    out = a.out or _run_file(a.run).parent
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "lobovsky_metrics.json").write_text(json.dumps(m, indent=2))
+    plot(a.run, m, out / "lobovsky_comparison.png", data=a.data, window=a.window)
+    print(
+        f"{'sensor':>6} {'peak P*':>8} {'band':>13} {'in':>3} {'t*peak':>7} {'t*first':>8} {'exp':>6}"
+    )
+    for s, v in m["sensors"].items():
+        lo, hi = v["exp_band_P*"]
+        fi = v["first_impact_t*"]
+        print(
+            f"{s:>6} {v['peak_P*']:8.2f} {lo:6.2f}-{hi:5.2f} {'y' if v['in_band'] else 'n':>3} "
+            f"{v['peak_t*']:7.3f} {fi if fi is None else round(fi, 3)!s:>8} "
+            f"{v['exp_first_impact_t*']:6.3f}"
+        )
+    for gname, v in m["gauges"].items():
+        print(f"{gname:>6} RMS h/H {v['rms_h/H_mean']:.3f}")
+    print(f"wrote {out / 'lobovsky_metrics.json'} and {out / 'lobovsky_comparison.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
