@@ -12,7 +12,7 @@ $(BIN)/torchsph: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet "$(TORCH)"
-	$(BIN)/pip install --quiet -e ".[dev]"
+	$(BIN)/pip install --quiet -e ".[dev,mpi]"
 	@touch $@
 
 install: $(BIN)/torchsph  ## create .venv and install torchsph with the test tools
