@@ -340,3 +340,31 @@ def test_mpirun_cli_writes_one_run_file(tmp_path):
     h5 = _cli([mpiexec, "-n", "2", sys.executable], tmp_path, "mpi")
     sim = _sim(CLI_ARGS[:1])
     _check_run_file(h5, sim.scene.state.n)
+
+
+FAIL_SCRIPT = """
+import sys, time
+import torch, torch.distributed as dist
+from torchsph.distributed import comm
+comm.init(timeout_s=60)
+if comm.rank() == 1:
+    raise RuntimeError("rank 1 fails on purpose")
+t = time.time()
+try:
+    dist.all_reduce(torch.ones(1))
+except Exception as exc:
+    print(f"rank 0 stopped after {time.time() - t:.1f} s: {type(exc).__name__}", flush=True)
+    raise
+"""
+
+
+def test_failing_rank_stops_all_ranks(tmp_path):
+    """A rank that raises: the others get an error from their next collective (the peer's
+    connection closes) and the launcher exits non-zero, well within the timeout."""
+    script = tmp_path / "fail.py"
+    script.write_text(FAIL_SCRIPT)
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cmd = [str(torchrun), "--nproc_per_node=2", f"--master_port={_free_port()}", str(script)]
+    r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    assert "rank 1 fails on purpose" in r.stdout + r.stderr
