@@ -38,12 +38,16 @@ q = p dt / (rho h), and row 2 multiplied by h / rho, so every block is O(1):
 
 Flexible GMRES (or BiCGStab) is right-preconditioned by the upper block-triangular
 P = [[A11^, A12], [0, S^]]: z_q = S^^-1 r_q, then z_u = A11^^-1 (r_u - A12 z_q), with
-Cahouet-Chabard for the Schur complement S = A22 - A21 A11^-1 A12 (NUMERICS §5.6):
+a Cahouet-Chabard-type inverse of the Schur complement S = A22 - A21 A11^-1 A12, which is
+positive here (symbol h^2 k^2 [beta + (1-beta)/(1 + c k^2)], c = (1-beta) nu dt; NUMERICS
+§5.6 up to its sign convention):
 
-    -S^-1 ~ (h^2 (-L_p))^-1 + (1-beta) nu dt / h^2,
+    S^-1 ~ (h^2 (-L_p))^-1 + (1-beta) c / h^2 (I + beta c (-L_p))^-1,
 
-the first term one background-cell multigrid V-cycle on the V-weighted Morris Laplacian
-(free surface Dirichlet, walls Neumann by truncation), or Jacobi; A11^^-1 is Jacobi or one
+each term one background-cell multigrid V-cycle on a V-weighted Morris Laplacian (plain and
+shifted; free surface Dirichlet, walls Neumann by truncation), or Jacobi. The shifted
+second term (instead of Cahouet-Chabard's mass matrix) is also right for the modes that D G
+annihilates (S = beta h^2 k^2 there): 7 instead of 22 FGMRES iterations at nu dt/dx^2 = 1000; A11^^-1 is Jacobi or one
 V-cycle on V + (1-beta) dt nu V (-L_v) (no-slip walls Dirichlet). The solve starts from the
 previous step's (u, p). There is no viscous time-step limit (stable_dt).
 
@@ -376,7 +380,12 @@ class BlockSystem:
 class BlockPreconditioner:
     """Upper block-triangular preconditioner for :class:`BlockSystem` (right-preconditioning).
 
-    z_q = -[ M_p(V r_q) / h^2 + (1-beta) nu dt / h^2 r_q ]  (Cahouet-Chabard; M_p ~ (-V L_p)^-1)
+    z_q = M_p(V r_q) / h^2 + (1-beta) nu dt / h^2 M_s(V r_q)   (Cahouet-Chabard type)
+
+    with M_p ~ (V (-L_p))^-1 and M_s ~ (V + beta c V (-L_p))^-1, c = (1-beta) nu dt: the inverse
+    of the symbol S = h^2 k^2 [beta + (1-beta)/(1 + c k^2)] of the (positive) Schur complement,
+    which is also right for the modes D G annihilates (S = beta h^2 k^2 there). The plain
+    Cahouet-Chabard mass term (M_s = I) is off by up to beta c k^2 ~ 20 on those modes.
     z_u = M_u(r_u - A12 z_q),  M_u ~ A11^-1 (Jacobi, or a V-cycle on V + c V (-L_v)).
 
     Args:
@@ -418,11 +427,15 @@ class BlockPreconditioner:
             self.p_index = s.pos[lap.index]  # unknown -> fluid row
             self.p_vol = V[lap.index]
             self.Mp = BackgroundCellMultigrid(lap, grid, x, **mg)
+            if self.cc > 0:  # shifted-Laplacian mass term: (I + beta c (-L))^-1
+                shifted = _Shifted(lap, self.p_vol, b * s.cv)
+                self.Ms = BackgroundCellMultigrid(shifted, grid, x, **mg)
         elif schur == "jacobi":
             dl = s.diag_L
             c = s.cv
             diag = h2 * dl * (b + (1.0 - b) / (1.0 + c * dl))
             self.p_dinv = torch.where(diag > 0, 1.0 / diag.clamp(min=1e-300), 0 * diag)
+            self.s_dinv = 1.0 / (1.0 + b * c * dl)
         # ---- velocity block
         if velocity == "multigrid" and s.cv > 0:
             vel_dir = s.wall if s.no_slip else None
@@ -446,13 +459,15 @@ class BlockPreconditioner:
         s = self.s
         if self.schur == "multigrid":
             z = torch.zeros_like(rq)
-            zz = self.Mp(self.p_vol * rq[self.p_index]) / s.h**2
+            vr = self.p_vol * rq[self.p_index]
+            zz = self.Mp(vr) / s.h**2
+            if self.cc > 0:
+                zz = zz + self.cc * self.Ms(vr)
             z = z.index_copy(0, self.p_index, zz)
         elif self.schur == "jacobi":
-            z = self.p_dinv * rq
+            z = self.p_dinv * rq + self.cc * self.s_dinv * rq
         else:
-            z = rq.clone()
-        z = -(z + self.cc * rq)
+            z = rq + self.cc * rq
         return torch.where(s.dir_f, rq, z)
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
