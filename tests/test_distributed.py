@@ -323,12 +323,40 @@ def _cli(launcher: list[str], tmp: Path, name: str) -> Path:
     return Path(outs[0].split("output: ", 1)[1])
 
 
+def _same_run_files(a: Path, b: Path):
+    """Same groups, datasets and (sorted by id) values as the serial run file."""
+    import h5py
+    import numpy as np
+
+    with h5py.File(a) as fa, h5py.File(b) as fb:
+        assert sorted(fa) == sorted(fb)
+        assert sorted(fa["frames"]) == sorted(fb["frames"])
+        for k in sorted(fa["frames"]):
+            ga, gb = fa["frames"][k], fb["frames"][k]
+            assert sorted(ga) == sorted(gb)
+            ia, ib = np.argsort(ga["id"][()]), np.argsort(gb["id"][()])
+            for name in ga:
+                x, y = ga[name][()][ia], gb[name][()][ib]
+                np.testing.assert_allclose(x, y, rtol=0, atol=RTOL * max(np.abs(y).max(), 1e-30))
+        for grp in sorted(fb):
+            if grp == "frames":
+                continue
+            assert sorted(fa[grp]) == sorted(fb[grp]), grp
+            for col in fb[grp]:
+                y = fb[grp][col][()]
+                np.testing.assert_allclose(fa[grp][col][()], y, rtol=1e-10, atol=1e-12, err_msg=col)
+
+
 def test_torchrun_cli_writes_one_run_file(tmp_path):
+    """torchrun -m torchsph: one HDF5 file, the serial layout, frames/diagnostics/probes equal
+    to the serial run's."""
     torchrun = Path(sys.executable).with_name("torchrun")
     h5 = _cli([str(torchrun), "--nproc_per_node=2"], tmp_path, "tr")
     sim = _sim(CLI_ARGS[:1])
     _check_run_file(h5, sim.scene.state.n)
     assert not list((tmp_path / "tr").glob("*.rank*"))
+    serial = _cli([sys.executable], tmp_path, "serial")
+    _same_run_files(h5, serial)
 
 
 @pytest.mark.skipif(

@@ -129,6 +129,10 @@ class Simulation(nn.Module):
                 scene.info["probes"], kernel=kernel, dx=scene.dx, device=device, dtype=dtype
             )
             sim.probe_every = c["output"]["probe_every"]
+            if domain is not None:  # interpolate over all ranks' particles (on rank 0)
+                from .distributed.output import GatheredProbes
+
+                sim.probes = GatheredProbes(domain, sim.probes)
         sim.config = c
         return sim
 
@@ -147,7 +151,10 @@ class Simulation(nn.Module):
         d = self.domain
         if getattr(self.scheme, "name", "") == "wcsph" and "dv_dt" not in state.extra:
             state = d.strip(self.scheme.initialise(d.exchange(state)))  # exact first rates
-        return d.strip(self.scheme.step(d.exchange(state), dt))
+        local = d.exchange(state)
+        if local.n == 0:  # nothing here (yet): keep time with the other ranks
+            return d.strip(local.replace(t=local.t + dt))
+        return d.strip(self.scheme.step(local, dt))
 
     def stable_dt(self, state: ParticleState) -> float:
         if self.domain is None:

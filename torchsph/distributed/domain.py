@@ -386,6 +386,26 @@ class Domain:
         flag_t = torch.tensor([flag], dtype=torch.float64, device=own.device)
         return bool(self.allreduce(flag_t, "max")[0] > 0)
 
+    def _agree_layout(self, own: ParticleState) -> ParticleState:
+        """Make every rank's set of ``extra`` fields the same (a rank that held no particles
+        skipped the scheme and may lack fields the others gained); once per domain rebuild."""
+        mine = tuple((k, tuple(v.shape[1:]), str(v.dtype)) for k, v in sorted(own.extra.items()))
+        allk = [None] * self.world
+        dist.all_gather_object(allk, (own.n, mine), group=self.group)
+        full = [k for n, k in allk if n > 0]
+        ref = max(full, key=len) if full else mine
+        if any(k != ref for k in full):
+            raise RuntimeError(f"ranks disagree on the particle fields: {sorted(set(full))}")
+        if mine == ref:
+            return own
+        if own.n:
+            raise RuntimeError(f"rank {self.rank} has fields {mine}, the others {ref}")
+        dt = {str(t): t for t in (torch.float16, torch.bfloat16, torch.float32, torch.float64)}
+        dt.update({str(t): t for t in (torch.int8, torch.int16, torch.int32, torch.int64)})
+        dt[str(torch.bool)] = torch.bool
+        extra = {k: torch.zeros((0, *tail), dtype=dt[d], device=own.device) for k, tail, d in ref}
+        return own.replace(extra=extra)
+
     def _migrate(self, own: ParticleState) -> ParticleState:
         counts = torch.zeros(self.world, dtype=torch.float64, device=own.device)
         counts[self.rank] = own.n
@@ -433,6 +453,8 @@ class Domain:
         pk = _Packer(own)
         rebuilt = self._needs_rebuild(own)
         if rebuilt:
+            own = self._agree_layout(own)
+            pk = _Packer(own)
             own = self._migrate(own)
             self._build_plan(own)
             self._packer = pk

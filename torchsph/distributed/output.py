@@ -51,3 +51,21 @@ class GatheringWriter:
     def close(self, consolidate: bool = True, **kw):
         path = self.writer.close(consolidate, **kw) if self.writer is not None else None
         return broadcast_object(path)
+
+
+class GatheredProbes:
+    """Probes sampled on the gathered state (rank 0), so that kernel interpolations see every
+    particle near a probe point, whichever rank owns it. Costs one gather per sample."""
+
+    def __init__(self, domain, probes):
+        self.domain = domain
+        self.probes = probes
+
+    def __getattr__(self, name):
+        return getattr(self.probes, name)
+
+    def sample(self, state) -> dict:
+        full = self.domain.gather(state)
+        if full is None:  # not rank 0: the GatheringWriter drops the row anyway
+            return {"t": state.t}
+        return self.probes.sample(full)
