@@ -1,5 +1,7 @@
 """VMS monolithic scheme: operator pairing, dense oracle, block solve, validation cases."""
 
+import math
+
 import pytest
 import torch
 
@@ -164,3 +166,106 @@ def test_matrix_free_operator_matches_dense_oracle_and_solve(nu, pairing, corr):
     res = gmres(sysm, b, M=M, rtol=1e-11, maxiter=200)
     assert res.converged
     assert torch.allclose(res.x, x_ref, atol=1e-8 * x_ref.abs().max())
+
+
+# ---------------------------------------------------------------- validation
+def run_to(sim, t_end, dt=None):
+    """Step to t_end; returns (state, per-step FGMRES iterations)."""
+    s = sim.initial_state()
+    its = []
+    while s.t < t_end - 1e-12:
+        step = sim.stable_dt(s) if dt is None else dt
+        s = sim(s, min(step, t_end - s.t))
+        its.append(sim.scheme.last_stats["iterations"])
+    return s, its
+
+
+@pytest.mark.parametrize("nu, beta_range", [(0.0, (0.999, 1.0)), (100.0, (0.0, 0.01))])
+def test_hydrostatic_tank_at_rest(nu, beta_range):
+    """beta ~ 1 (water) and beta ~ 0 (nu = 100 m^2/s): p within 1% of rho g (H - z) over the
+    whole fluid and |u| <= 1e-3 sqrt(g H) after 2 s (NUMERICS §7)."""
+    sim = make(["scene=hydrostatic", "scene.dx=0.02", f"scene.nu={nu}"])
+    s, its = run_to(sim, 2.0)
+    H, g = sim.scene.info["H"], 9.81
+    f = s.kind == 0
+    perr = float((s.p - sim.scene.analytic["p"](s.x))[f].abs().max() / (1000 * g * H))
+    umax = float(s.v[f].norm(dim=1).max() / math.sqrt(g * H))
+    beta = sim.scheme.last_stats["beta"]
+    assert beta_range[0] <= beta <= beta_range[1], beta
+    assert perr < 0.01, perr
+    assert umax < 1e-3, umax
+    assert max(its) <= 30
+
+
+def test_step_tank_three_walls_in_one_support_at_rest():
+    """Floor, riser and upper floor in one support near the step: still exactly at rest."""
+    sim = make(["scene=step_tank", "scene.dx=0.02"])
+    s, _ = run_to(sim, 1.0)
+    f = s.kind == 0
+    perr = float((s.p - sim.scene.analytic["p"](s.x))[f].abs().max() / (1000 * 9.81 * 0.3))
+    assert perr < 0.01, perr
+    assert float(s.v[f].norm(dim=1).max()) < 1e-3 * math.sqrt(9.81 * 0.3)
+
+
+STARTUP = [("poiseuille", 0.1), ("poiseuille", 10.0), ("poiseuille", 1000.0)]
+STARTUP += [("couette", 0.1), ("couette", 10.0), ("couette", 1000.0)]
+
+
+@pytest.mark.parametrize("scene, visc", STARTUP)
+def test_startup_flow_steady_profile(scene, visc):
+    """Start-up Poiseuille / Couette at nu dt / dx^2 = 0.1, 10, 1000 (10 particles across):
+    stable, the steady profile within 2% of the maximum speed, <= 30 FGMRES its per step."""
+    dx, nu = 1e-4, 1e-6
+    dt = visc * dx * dx / nu
+    sim = make([f"scene={scene}", f"scene.dx={dx}", f"scene.nu={nu}"])
+    t_end = 0.8 if visc < 1 else 40.0  # e^{-pi^2 nu t / L^2}: 4e-4 and 0 of the start-up mode
+    s, its = run_to(sim, t_end, dt)
+    f = s.kind == 0
+    u_ref = sim.scene.info.get("u_max", sim.scene.info.get("V0"))
+    err = float((s.v[f] - sim.scene.analytic["v"](s.x, s.t)[f]).abs().max() / u_ref)
+    assert err < 0.02, err
+    assert max(its) <= 30, its
+
+
+@pytest.mark.parametrize("scene", ["poiseuille", "couette"])
+def test_startup_transient_follows_series(scene):
+    """At nu dt/dx^2 = 0.1 the start-up profile at t = 0.1 s (half developed) follows the
+    series solution within 2% of the steady maximum speed."""
+    dx, nu = 1e-4, 1e-6
+    sim = make([f"scene={scene}", f"scene.dx={dx}"])
+    s, _ = run_to(sim, 0.1, 0.1 * dx * dx / nu)
+    f = s.kind == 0
+    u_ref = sim.scene.info.get("u_max", sim.scene.info.get("V0"))
+    err = float((s.v[f] - sim.scene.analytic["v"](s.x, s.t)[f]).abs().max() / u_ref)
+    assert err < 0.02, err
+
+
+def test_iterations_bounded_as_resolution_doubles():
+    """Poiseuille at nu dt/dx^2 = 1000 (beta ~ 0.003) and 10: FGMRES iterations per step with
+    the multigrid blocks stay <= 30 and grow by at most 3 from dx to dx/2."""
+    counts = {}
+    for visc in (10.0, 1000.0):
+        for dx in (1e-4, 5e-5):
+            sim = make(["scene=poiseuille", f"scene.dx={dx}"])
+            _, its = run_to(sim, 3 * visc * dx * dx / 1e-6, visc * dx * dx / 1e-6)
+            counts[(visc, dx)] = max(its)
+    for visc in (10.0, 1000.0):
+        assert counts[(visc, 5e-5)] <= 30 and counts[(visc, 1e-4)] <= 30, counts
+        assert counts[(visc, 5e-5)] <= counts[(visc, 1e-4)] + 3, counts
+
+
+def test_narrow_channel_both_walls_in_support_converges():
+    """Poiseuille in a gap of 3 / 6 particle spacings (every particle sees both walls):
+    pressure uniform, velocity error vs the parabola 12.5% -> 3.4% (second order)."""
+    errs = []
+    for n in (3, 6):
+        dx = 7.5e-4 / n
+        sim = make(["scene=narrow_channel", f"scene.n_across={n}", f"scene.dx={dx}"])
+        s, its = run_to(sim, 5.0, 0.5)
+        f = s.kind == 0
+        um = sim.scene.info["u_max"]
+        errs.append(float((s.v[f, 0] - sim.scene.analytic["v"](s.x)[f, 0]).abs().max() / um))
+        assert float(s.p[f].max() - s.p[f].min()) < 1e-2 * 1000 * 2e-4 * 7.5e-4  # rho F gap
+        assert max(its) <= 30
+    assert errs[0] < 0.14 and errs[1] < 0.04, errs
+    assert errs[0] / errs[1] > 3.0, errs
