@@ -45,7 +45,7 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
-def run_case(n: float, dtype: str, device: str, steps: int, warmup: int) -> dict:
+def run_case(n: float, dtype: str, device: str, steps: int, warmup: int, compile=False) -> dict:
     dx = spacing_for(n)
     cfg = compose(
         [
@@ -53,6 +53,7 @@ def run_case(n: float, dtype: str, device: str, steps: int, warmup: int) -> dict
             f"scene.dx={dx:.6g}",
             f"runtime.dtype={dtype}",
             f"runtime.device={device}",
+            f"scheme.compile={'true' if compile else 'false'}",
         ]
     )
     sim = Simulation.from_config(cfg)
@@ -78,6 +79,7 @@ def run_case(n: float, dtype: str, device: str, steps: int, warmup: int) -> dict
     nl = nb.nl
     return {
         "scheme": "wcsph",
+        "compiled": bool(compile),
         "dim": state.dim,
         "n_particles": state.n,
         "dx": dx,
@@ -104,10 +106,17 @@ def plot(records, path):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5, 3.5))
-    for dt in sorted({r["dtype"] for r in records}):
-        rs = sorted((r for r in records if r["dtype"] == dt), key=lambda r: r["n_particles"])
+    for dt, comp in sorted({(r["dtype"], r.get("compiled", False)) for r in records}):
+        rs = sorted(
+            (r for r in records if r["dtype"] == dt and r.get("compiled", False) == comp),
+            key=lambda r: r["n_particles"],
+        )
+        label = dt + (" compiled" if comp else "")
         ax.plot(
-            [r["n_particles"] for r in rs], [r["us_per_particle_step"] for r in rs], "o-", label=dt
+            [r["n_particles"] for r in rs],
+            [r["us_per_particle_step"] for r in rs],
+            "o-",
+            label=label,
         )
     ax.set_xscale("log")
     ax.set_xlabel("particles")
@@ -129,6 +138,9 @@ def main(argv=None):
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
     ap.add_argument("--out", type=Path, default=OUT_DIR / "throughput.json")
+    ap.add_argument(
+        "--compile", action="store_true", help="also time scheme.compile=true (inductor)"
+    )
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -138,11 +150,13 @@ def main(argv=None):
         f"{'nbr s':>6} {'builds':>6} {'pairs/p':>7} {'B/p':>6}"
     )
     for n in a.sizes:
-        for dt in a.dtypes:
-            r = run_case(n, dt, a.device, a.steps, a.warmup)
+        for dt, comp in [
+            (d, c) for d in a.dtypes for c in ([False, True] if a.compile else [False])
+        ]:
+            r = run_case(n, dt, a.device, a.steps, a.warmup, compile=comp)
             records.append(r)
             print(
-                f"{r['n_particles']:>10d} {dt:>8} {r['steps']:>5d} {r['seconds']:>7.2f} "
+                f"{r['n_particles']:>10d} {dt + ('+c' if comp else ''):>8} {r['steps']:>5d} {r['seconds']:>7.2f} "
                 f"{r['us_per_particle_step']:>9.2f} {r['neighbour_seconds']:>6.2f} "
                 f"{r['neighbour_builds']:>6d} {r['pairs_per_particle']:>7.1f} "
                 f"{r['bytes_per_particle']:>6.0f}",

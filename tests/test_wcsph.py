@@ -3,6 +3,8 @@
 import math
 
 import numpy as np
+import pytest
+import torch
 
 from torchsph.simulation import Simulation
 
@@ -121,3 +123,20 @@ def test_dam_break_surge_front_follows_martin_moyce(shared_data):
             f"{name}: delay dT = {dT:.2f}, max rel error {err:.3f}, "
             f"dZ/dT sim {slope_sim:.3f} exp {slope_exp:.3f}"
         )
+
+
+@pytest.mark.slow
+def test_compiled_rates_match_eager():
+    """scheme.compile=true (inductor) gives the eager trajectory to round-off."""
+    out = {}
+    for comp in ("false", "true"):
+        sim = Simulation.from_config(
+            cfg({"name": "dam_break", "dx": 0.03, "t_end": 1.0}, {"compile": comp})
+        )
+        s = sim.initial_state()
+        for _ in range(30):
+            s = sim(s, 1e-4)
+        out[comp] = s.sorted_by_id()
+    a, b = out["false"], out["true"]
+    assert torch.allclose(a.x, b.x, rtol=0, atol=1e-12)
+    assert torch.allclose(a.p, b.p, rtol=1e-9, atol=1e-6)

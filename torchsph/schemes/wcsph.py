@@ -106,6 +106,7 @@ class WCSPH(nn.Module):
         density: str = "continuity",
         shifting: float = 0.0,
         u_ref: float = 1.0,
+        compile: bool = False,
     ):
         super().__init__()
         if delta_form not in ("antuono", "molteni"):
@@ -123,6 +124,13 @@ class WCSPH(nn.Module):
         self.density = density
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self._wall_cache = (None, None)
+        # torch.compile (inductor) of the per-pair rate functions: fused gathers and
+        # elementwise pair expressions; dynamic shapes (the pair count changes at rebuilds)
+        self.compile = bool(compile)
+        self._acc, self._drho = self.acceleration, self.density_rate
+        if self.compile:
+            self._acc = torch.compile(self.acceleration, dynamic=True)
+            self._drho = torch.compile(self.density_rate, dynamic=True)
 
     @property
     def h(self) -> float:
@@ -292,14 +300,14 @@ class WCSPH(nn.Module):
         if self.shifting > 0:
             x_new = x_new + self.shift(state, pairs, dt)
         if self.density == "continuity":
-            rho_new = state.rho + dt * self.density_rate(state, pairs, v_half)
+            rho_new = state.rho + dt * self._drho(state, pairs, v_half)
             s = state.replace(x=x_new, v=v_half, rho=rho_new)
             s, pairs = self.neighbours.update(s)
         else:
             s, pairs = self.neighbours.update(state.replace(x=x_new, v=v_half))
             rho_sum = density_summation(s.m, pairs)
             s = s.replace(rho=torch.where(s.kind == FLUID, rho_sum, s.rho))
-        r = self.acceleration(s, pairs)
+        r = self._acc(s, pairs)
         is_fluid = s.kind == FLUID
         v_new = s.v + 0.5 * dt * r["dv_dt"]
         if "v_wall" in s.extra:
@@ -330,6 +338,7 @@ CONFIG_KEYS = {
         nullable=True,
     ),
     "p_background": _num(*NONNEG),
+    "compile": _bool(),
 }
 
 
