@@ -57,9 +57,10 @@ def worker(args) -> None:
         for k in d.stats:
             d.stats[k] = 0 * d.stats[k]
         d.allreduce(torch.zeros(1))  # line the ranks up before timing
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     state, _ = sim.run(state, n_steps=args.steps, check_every=0)
     seconds = time.perf_counter() - t0
+    cpu = time.process_time() - c0  # this process's CPU time: shows contention on a busy host
     n_local = torch.tensor([float(state.n), float(d.n_ghost if d else 0)], dtype=torch.float64)
     rec = {
         "scheme": args.scheme,
@@ -72,6 +73,7 @@ def worker(args) -> None:
         rec.update(
             n_particles=state.n,
             seconds_per_step=seconds / args.steps,
+            cpu_seconds_per_step=cpu / args.steps,
             comm_seconds_per_step=0.0,
             halo_bytes_per_step=0.0,
             messages_per_step=0.0,
@@ -82,7 +84,7 @@ def worker(args) -> None:
     else:
         tot = d.allreduce(n_local, "sum")
         mx = d.allreduce(n_local, "max")
-        sec = d.allreduce(torch.tensor([seconds], dtype=torch.float64), "max")
+        sec = d.allreduce(torch.tensor([seconds, cpu], dtype=torch.float64), "max")
         st = d.stats
         agg = d.allreduce(
             torch.tensor(
@@ -94,6 +96,7 @@ def worker(args) -> None:
         rec.update(
             n_particles=int(tot[0]),
             seconds_per_step=float(sec[0]) / args.steps,
+            cpu_seconds_per_step=float(sec[1]) / args.steps,  # slowest rank
             comm_seconds_per_step=float(agg[0]) / P / args.steps,  # mean over ranks
             halo_bytes_per_step=float(agg[1]) / args.steps,  # all ranks together
             messages_per_step=float(agg[2]) / args.steps,
@@ -209,8 +212,11 @@ def main(argv=None) -> int:
         f.unlink()
     (outdir / "scaling.json").write_text(json.dumps(records, indent=1))
     plot(records, outdir / "scaling.png")
-    hdr = "| kind | ranks | particles | s/step | comm s/step | halo kB/step | msgs/step | ghosts/rank | efficiency |"
-    print("\n" + hdr + "\n|" + "---|" * 9)
+    hdr = (
+        "| kind | ranks | particles | s/step | cpu s/step (max rank) | comm s/step | "
+        "halo kB/step | msgs/step | ghosts/rank | efficiency |"
+    )
+    print("\n" + hdr + "\n|" + "---|" * 10)
     base = {}
     for r in records:
         b = base.setdefault(r["kind"], r)
@@ -220,6 +226,7 @@ def main(argv=None) -> int:
             eff = b["seconds_per_step"] / r["seconds_per_step"]
         print(
             f"| {r['kind']} | {r['ranks']} | {r['n_particles']} | {r['seconds_per_step']:.4f} | "
+            f"{r['cpu_seconds_per_step']:.4f} | "
             f"{r['comm_seconds_per_step']:.4f} | {r['halo_bytes_per_step'] / 1e3:.1f} | "
             f"{r['messages_per_step']:.0f} | {r['ghosts_per_rank_mean']:.0f} | {eff:.2f} |"
         )
