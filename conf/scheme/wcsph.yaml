@@ -14,3 +14,5 @@ shifting: null       # particle shifting coefficient A (0 = off); null = 2 witho
 p_background: 0.0    # background pressure [Pa] in the momentum equation (no free surface only)
 compile: false       # torch.compile the per-pair rate functions (inductor): ~4x faster rates
                      # at 4.5e4 particles on CPU, after a one-off compile of 30-150 s
+operators: standard  # standard (conservative symmetric pressure gradient, Morris viscosity) |
+                     # corrected (L_i gradient, Fatehi-Manzari Laplacian) | second_order (FI)

@@ -25,6 +25,7 @@ from torch import nn
 
 from ..boundary import WallPairs, extrapolate_wall
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
+from ..consistent import OPERATOR_SETS, Operators
 from ..operators import (
     Neighbourhood,
     Pairs,
@@ -107,8 +108,12 @@ class WCSPH(nn.Module):
         shifting: float = 0.0,
         u_ref: float = 1.0,
         compile: bool = False,
+        operators: str = "standard",
     ):
         super().__init__()
+        if operators not in OPERATOR_SETS:
+            raise ValueError(f"scheme.operators = {operators!r}: allowed {list(OPERATOR_SETS)}")
+        self.operators = operators
         if delta_form not in ("antuono", "molteni"):
             raise ValueError(f"scheme.delta_form = {delta_form!r}: allowed 'antuono', 'molteni'")
         self.neighbours = neighbours
@@ -205,8 +210,15 @@ class WCSPH(nn.Module):
             # wall particles keep their volume V_w = m_w / rho0: m_w,eff = rho_w V_w (Adami 2012)
             m = torch.where(fluid, m, m * rho / self.rho0)
         p_mom = p + self.p_background if self.p_background else p
-        dv_dt = -gradient_symmetric(p_mom, rho, m, pairs) + g
-        if self.nu > 0:
+        if self.operators != "standard":  # consistent set (torchsph.consistent): not conservative
+            ops = Operators(self.operators, m / rho, pairs)
+            dv_dt = -ops.gradient(p) / rho[:, None] + g
+            if self.nu > 0:
+                lap = torch.stack([ops.laplacian(v_visc[:, a]) for a in range(state.dim)], -1)
+                dv_dt = dv_dt + self.nu * lap
+        else:
+            dv_dt = -gradient_symmetric(p_mom, rho, m, pairs) + g
+        if self.nu > 0 and self.operators == "standard":
             if not self.no_slip and bool((~fluid).any()):
                 v_visc = torch.where(fluid[:, None], v_visc, 0.0 * v_visc)
                 ff = (fluid[pairs.i] & fluid[pairs.j]).to(p.dtype)
@@ -339,6 +351,7 @@ CONFIG_KEYS = {
     ),
     "p_background": _num(*NONNEG),
     "compile": _bool(),
+    "operators": _str(set(OPERATOR_SETS)),
 }
 
 
