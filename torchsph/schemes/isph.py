@@ -126,6 +126,8 @@ class ISPH(nn.Module):
         surface_threshold: float | None = None,
         surface_offset: float = 0.5,
         surface_extrapolation: str = "lagged",
+        walls: str = "active",
+        wall_guard: float = 0.8,
         shifting: float = 0.0,
         u_ref: float = 1.0,
     ):
@@ -151,6 +153,10 @@ class ISPH(nn.Module):
                 "'gravity', 'lagged'"
             )
         self.surface_extrapolation = surface_extrapolation
+        self.wall_guard = float(wall_guard)
+        if walls not in ("active", "mirror"):
+            raise ValueError(f"scheme.walls = {walls!r}: allowed 'active', 'mirror'")
+        self.walls = walls
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self.last_stats: dict = {}
         self._initialised = False
@@ -261,6 +267,27 @@ class ISPH(nn.Module):
             return self.rho0 * f if gp is None else gp
         return None
 
+    def _guard(self, state, pairs, wp, V, u, v_wall):
+        """Kinematic no-penetration guard: a fluid particle closer than ``wall_guard`` dx to a
+        wall particle loses the part of its velocity (relative to the wall) that points into
+        the wall, u <- u - min(0, (u - u_w) . n) n, n = -sum_w V_w gradW_iw / |.| (the wall
+        normal into the fluid). The projection's Neumann condition acts on the divergence of
+        unknown rows only; free-surface (Dirichlet) particles sliding along a wall, e.g. the
+        surge front, are otherwise held off only by the mirrored pressure."""
+        n = state.n
+        fw = (state.kind == WALL)[pairs.j]
+        sel = torch.nonzero(fw & (state.kind[pairs.i] == FLUID)).flatten()
+        gw = scatter_sum(V[pairs.j[sel]][:, None] * pairs.gradW_ij[sel], pairs.i[sel], n)
+        nrm = -gw / torch.linalg.vector_norm(gw, dim=-1, keepdim=True).clamp(min=1e-30)
+        big = torch.full((n,), float("inf"), dtype=u.dtype, device=u.device)
+        dmin = big.scatter_reduce(0, pairs.i[sel], pairs.r_ij[sel], reduce="amin")
+        uw = scatter_sum(
+            v_wall[pairs.j[sel]] * pairs.w_ij[sel][:, None], pairs.i[sel], n
+        ) / scatter_sum(pairs.w_ij[sel], pairs.i[sel], n).clamp(min=1e-30)[:, None]
+        un = dot(u - uw, nrm)
+        close = (dmin < self.wall_guard * self.dx) & (state.kind == FLUID) & (un < 0)
+        return torch.where(close[:, None], u - un[:, None] * nrm, u)
+
     def _grad_diff(self, dq: torch.Tensor, V: torch.Tensor, pairs: Pairs, L) -> torch.Tensor:
         """L_i sum_j V_j dq_ij gradW_ij for per-pair differences dq_ij (P,) -> (N, d)."""
         g = pairs.sum_i((V[pairs.j] * dq)[:, None] * pairs.gradW_ij)
@@ -326,6 +353,7 @@ class ISPH(nn.Module):
             u_star = state.v + dt * f
         f = torch.where(fl, f, g.expand_as(f))
         u_star = torch.where(fl, u_star, v_wall)
+        has = None
         if wp is not None:  # wall acceleration (consistent Neumann) and mirrored u*
             a_wall = state.extra.get("a_wall")
             fw, has = self._shepard_to_walls(f, pairs, wp, n)
@@ -345,11 +373,23 @@ class ISPH(nn.Module):
             s = s + self.alpha * (rho0 - rho) / (dt * dt)
         a = morris_weights(V, pairs)
         wj = wall[pairs.j]
-        x_wi = -pairs.x_ij  # x_j - x_i
-        dp_wall = rho0 * dot(f[pairs.j], x_wi)  # p_w - p_i for wall neighbours j
-        q = pairs.sum_i(torch.where(wj, -a * dp_wall, torch.zeros_like(a)))
-        rhs_f = torch.where(fluid, q - s, torch.zeros_like(s))  # -lap_fluid p = q - s
+        mirror = wp is not None and self.walls == "mirror"
+        if wp is not None and not mirror:  # walls with a fluid neighbour are unknowns
+            active = fluid | (wall & has)
+        else:
+            active = fluid
+        if mirror:  # wall pairs: p_w - p_i = rho0 f_w . (x_w - x_i), a known flux
+            dp_wall = rho0 * dot(f[pairs.j], -pairs.x_ij)
+            q = pairs.sum_i(torch.where(wj, -a * dp_wall, torch.zeros_like(a)))
+            rhs_f = q - s  # -lap_fluid p = q - s
+        else:
+            rhs_f = -s
+        # first moment of the Laplacian weights over the particles that take part in the
+        # matrix (minus that of the missing part of the support: a full lattice sums to 0)
+        aA = torch.where(active[pairs.j], a, torch.zeros_like(a))
+        mA = pairs.sum_i(aA[:, None] * pairs.x_ij)
         surface = normal = None
+        gp_star = rho0 * f  # Neumann datum at walls: grad p = rho0 (g + nu lap u - a_w)
         if self.free_surface:
             surface = free_surface.detect(
                 V,
@@ -361,26 +401,32 @@ class ISPH(nn.Module):
             )
             gC = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)  # grad sum_j V_j W_ij
             normal = -gC / torch.linalg.vector_norm(gC, dim=-1, keepdim=True).clamp(min=1e-30)
-            gp_star = self._surface_gradient(state, f)
-            if gp_star is not None:
-                # missing (air) part of the support as ghosts p_i + grad p* . x_gi:
-                # sum_missing a_ig (p_i - p_g) = -2 grad p* . gC_i  ->  rhs
-                rhs_f = rhs_f - torch.where(fluid, 2.0 * dot(gp_star, gC), 0.0 * rhs_f)
+            gs = self._surface_gradient(state, f)
+            if gs is not None:
+                gp_star = torch.where(fl, gs, gp_star)
                 # p = 0 on the surface -> grad p is normal to it: p_s = delta |grad p*|,
                 # ramped to 0 where grad p* is not inward (cos < 0.5 to the inward normal)
-                gmag = torch.linalg.vector_norm(gp_star, dim=-1)
-                cos = -dot(normal, gp_star) / gmag.clamp(min=1e-30)
+                gmag = torch.linalg.vector_norm(gs, dim=-1)
+                cos = -dot(normal, gs) / gmag.clamp(min=1e-30)
                 p_s = self.surface_offset * self.dx * gmag * (2.0 * cos).clamp(0.0, 1.0)
             else:
                 p_s = rho0 * self.surface_offset * self.dx * (-(normal @ g))
             p_s = torch.where(surface, p_s.clamp(min=0.0), torch.zeros_like(p_s))
         else:
             p_s = None
-            Vf = torch.where(fluid, V, torch.zeros_like(V))
-            rhs_f = rhs_f - (Vf * rhs_f).sum() / Vf.sum()
-            rhs_f = torch.where(fluid, rhs_f, torch.zeros_like(rhs_f))
+        # missing part of the support (air, beyond the outer wall layer) as ghosts
+        # p_g = p_i + grad p* . (x_g - x_i):
+        # sum_missing a_ig (p_i - p_g) = grad p* . sum_missing a_ig x_ig = -grad p* . mA_i
+        ghost = dot(gp_star, mA)
+        if self.free_surface and self.surface_extrapolation == "none":
+            ghost = torch.where(fluid, torch.zeros_like(ghost), ghost)
+        rhs_f = torch.where(active, rhs_f - ghost, torch.zeros_like(rhs_f))
+        if not self.free_surface:  # pure Neumann: compatible source (zero V-weighted mean)
+            Va = torch.where(active, V, torch.zeros_like(V))
+            rhs_f = rhs_f - (Va * rhs_f).sum() / Va.sum()
+            rhs_f = torch.where(active, rhs_f, torch.zeros_like(rhs_f))
         A = ParticleLaplacian(
-            pairs.i, pairs.j, a, V, dirichlet=surface, active=fluid, isolated="pin"
+            pairs.i, pairs.j, a, V, dirichlet=surface, active=active, isolated="pin"
         )
         b = A.rhs(rhs_f, p_s)
         res = self.solver.solve(A, b, x0=A.gather(state.p), grid=self.neighbours.nl.grid, x=state.x)
@@ -399,10 +445,14 @@ class ISPH(nn.Module):
         )
 
         # 3. correction and update
-        dp = torch.where(wj, dp_wall, p[pairs.j] - p[pairs.i])
+        dp = p[pairs.j] - p[pairs.i]
+        if mirror:
+            dp = torch.where(wj, dp_wall, dp)
         grad_p = self._grad_diff(dp, V, pairs, L)
         grad_p = torch.where(fl, grad_p, torch.zeros_like(grad_p))
         u_new = torch.where(fl, u_star - (dt / rho0) * grad_p, v_wall)
+        if wp is not None and self.wall_guard > 0:
+            u_new = self._guard(state, pairs, wp, V, u_new, v_wall)
         x_new = state.x + dt * torch.where(fl, u_new, torch.zeros_like(u_new))
         if self.density == "continuity":
             u_div = torch.where(fl, u_new, v_wall)
@@ -412,7 +462,7 @@ class ISPH(nn.Module):
             rho_new = torch.where(fluid, density_summation(state.m, pairs), state.rho)
         if self.shifting > 0:
             x_new = x_new + self.shift(state, pairs, V, dt, surface, normal)
-        if wp is not None:  # wall pressure for output / probes: Adami average of the mirrors
+        if mirror:  # wall pressure for output / probes: Adami average of the mirrors
             p, _ = extrapolate_wall(
                 p=p,
                 rho=torch.full_like(p, rho0),
@@ -447,6 +497,8 @@ CONFIG_KEYS = {
     "surface_threshold": _num(*POS, nullable=True),
     "surface_offset": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
     "surface_extrapolation": _str({"none", "gravity", "lagged"}),
+    "walls": _str({"active", "mirror"}),
+    "wall_guard": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx; 0 = off)"),
     "shifting": _num(
         lambda v: 0 <= v <= 10, "a number in [0, 10] or null (scene default)", nullable=True
     ),
