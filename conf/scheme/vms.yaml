@@ -9,6 +9,7 @@ h_e: null              # element length [m]; null = diameter of the circle/spher
 dt: null               # fixed time step [s]; null = adaptive (advective CFL and body-force limit, no viscous limit)
 cfl: 0.25              # advective CFL number of the adaptive step: dt <= cfl h / |v|max
 force_factor: 0.1      # body-force step limit dt <= force_factor sqrt(h/|g|) (0.25 was unstable at beta ~ 1)
+u_floor: 0.1           # CFL velocity floor as a fraction of the scene velocity scale (first steps from rest)
 dt_max: null           # largest adaptive step [s]; null = no cap
 correction: true       # Bonet-Lok correction L_i in G and D (false: plain kernel gradients)
 no_slip: true          # true: no-slip walls (Adami ghost velocity); false: free slip

@@ -494,7 +494,9 @@ class VMS(nn.Module):
             or None = the background-cell rule.
         dt: fixed step [s] or None (adaptive: cfl h / |v|max and the body-force limit, no
             viscous limit). cfl: advective CFL number. force_factor: body-force limit
-            dt <= force_factor sqrt(h/|g|). dt_max: largest adaptive step [s].
+            dt <= force_factor sqrt(h/|g|). dt_max: largest adaptive step [s]. u_floor:
+            velocity floor [m/s] of the CFL rule (from scheme.u_floor x the scene's velocity
+            scale; keeps the first step of a flow starting from rest short).
         correction: Bonet-Lok corrected operator pair. no_slip: no-slip or free-slip walls.
         fs_method, fs_threshold: free-surface detection (torchsph.free_surface.detect).
         fs_offset: the free surface lies fs_offset dx beyond the marked particles: their
@@ -525,6 +527,7 @@ class VMS(nn.Module):
         cfl: float = 0.25,
         force_factor: float = 0.1,
         dt_max: float | None = None,
+        u_floor: float = 0.0,
         correction: bool = True,
         no_slip: bool = True,
         fs_method: str = "divergence",
@@ -547,6 +550,7 @@ class VMS(nn.Module):
         self.h_e_fixed = h_e
         self.dt_fixed, self.cfl, self.dt_max = dt, float(cfl), dt_max
         self.force_factor = float(force_factor)
+        self.u_floor = float(u_floor)
         self.correction, self.no_slip = bool(correction), bool(no_slip)
         self.fs_method, self.fs_threshold = fs_method, fs_threshold
         self.fs_offset = float(fs_offset)
@@ -592,7 +596,8 @@ class VMS(nn.Module):
 
     # ------------------------------------------------------------------ time step
     def stable_dt(self, state: ParticleState) -> float:
-        """dt = min(cfl h / |v|max, force_factor sqrt(h / |g|), dt_max): no viscous limit [s].
+        """dt = min(cfl h / max(|v|max, u_floor), force_factor sqrt(h / |g|), dt_max): no
+        viscous limit [s].
 
         The body-force limit: at beta ~ 1 the pressure answers the divergence of u^n only, and
         a resting tank (dx = 0.02 m) was unstable at 0.25 sqrt(h/g), stable at 0.1.
@@ -601,6 +606,7 @@ class VMS(nn.Module):
             return float(self.dt_fixed)
         h = self.h
         vmax = float(state.v.abs().amax()) * math.sqrt(state.dim) if state.n else 0.0
+        vmax = max(vmax, self.u_floor)
         dt = math.inf if vmax == 0 else self.cfl * h / vmax
         g = float(torch.linalg.vector_norm(self.gravity))
         if g > 0:
@@ -792,6 +798,7 @@ CONFIG_KEYS = {
     "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
     "force_factor": _num(*POS),
     "dt_max": _num(*POS, nullable=True),
+    "u_floor": _num(*NONNEG),
     "correction": _bool(),
     "no_slip": _bool(),
     "fs_method": _str({"divergence", "number_density"}),
@@ -820,6 +827,8 @@ def cross_check(cfg: dict) -> None:
 
 def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
     """VMS from the validated scheme group (without ``name``) and the solver group."""
+    kw = dict(cfg)
+    kw["u_floor"] = kw.pop("u_floor") * scene.u_ref
     return VMS(
         neighbours=neighbours,
         rho0=scene.rho0,
@@ -827,5 +836,5 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
         gravity=scene.gravity,
         free_surface=scene.free_surface,
         solver=solver,
-        **dict(cfg),
+        **kw,
     )
