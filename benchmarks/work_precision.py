@@ -1,0 +1,184 @@
+"""Work-precision: velocity error against wall time for every scheme x operator set x spacing.
+
+Cases (analytic references in the scenes):
+- ``taylor_green``: Re = 100, to t = 1 (``--t-tgv``), periodic box, relative L2 velocity error.
+- ``poiseuille``: body-force channel start-up to t = 0.2 s (series solution), relative L2.
+
+For each run: the scheme's own stable time step (or ``--dt-factor`` x it), the wall time of
+the time loop only (set-up excluded). Writes runs/bench/work_precision.json (records ``case,
+scheme, operators, dx, dt, n_particles, steps, seconds, l2_error``) and a log-log PNG of error
+against seconds (one line per case/scheme/operator set), prints the table, the fitted order
+per line, and for the target errors 1e-1, 1e-2, 1e-3 the fastest configuration reaching them.
+
+    .venv/bin/python benchmarks/work_precision.py            # full study
+    .venv/bin/python benchmarks/work_precision.py --quick    # about a minute
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from torchsph.cli import compose  # noqa: E402
+from torchsph.config import ConfigError  # noqa: E402
+from torchsph.schemes import available, scheme_module  # noqa: E402
+from torchsph.simulation import Simulation  # noqa: E402
+
+OUT = ROOT / "runs" / "bench" / "work_precision.json"
+CASES = {
+    "taylor_green": {"dxs": [0.1, 0.05, 0.025, 0.0125], "quick": [0.1, 0.05], "t": 1.0},
+    "poiseuille": {"dxs": [1e-4, 5e-5, 2.5e-5], "quick": [1e-4, 5e-5], "t": 0.2},
+}
+
+
+def operator_sets(scheme: str) -> list[str]:
+    keys = scheme_module(scheme).CONFIG_KEYS
+    if "operators" not in keys:
+        return ["standard"]
+    from torchsph.consistent import OPERATOR_SETS
+
+    return list(OPERATOR_SETS)
+
+
+def rel_l2(v, v_ex, mask) -> float:
+    e = (v - v_ex)[mask].pow(2).sum(-1).mean().sqrt()
+    return float(e / v_ex[mask].pow(2).sum(-1).mean().sqrt().clamp(min=1e-300))
+
+
+def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64"):
+    over = [f"scene={case}", f"scene.dx={dx}", f"scheme={scheme}", f"runtime.dtype={dtype}"]
+    if ops != "standard":
+        over.append(f"scheme.operators={ops}")
+    sim = Simulation.from_config(compose(over))
+    s = sim.initial_state()
+    steps, dts = 0, []
+    t0 = time.perf_counter()
+    while s.t < t_end - 1e-12:
+        dt = min(dt_factor * sim.stable_dt(s), t_end - s.t)
+        s = sim(s, dt)
+        dts.append(dt)
+        steps += 1
+    sec = time.perf_counter() - t0
+    fluid = s.kind == 0
+    v_ex = sim.scene.analytic["v"](s.x, s.t)
+    return {
+        "case": case,
+        "scheme": scheme,
+        "operators": ops,
+        "dx": dx,
+        "dt": float(np.median(dts)),
+        "n_particles": s.n,
+        "steps": steps,
+        "seconds": sec,
+        "l2_error": rel_l2(s.v, v_ex, fluid),
+    }
+
+
+def plot(records, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cases = sorted({r["case"] for r in records})
+    fig, axes = plt.subplots(1, len(cases), figsize=(6 * len(cases), 4.5), squeeze=False)
+    for ax, case in zip(axes[0], cases):
+        for key in sorted({(r["scheme"], r["operators"]) for r in records if r["case"] == case}):
+            rs = sorted(
+                (r for r in records if r["case"] == case and (r["scheme"], r["operators"]) == key),
+                key=lambda r: r["seconds"],
+            )
+            ax.loglog(
+                [r["seconds"] for r in rs], [r["l2_error"] for r in rs], "o-", label="/".join(key)
+            )
+        ax.set_xlabel("wall time [s]")
+        ax.set_ylabel("relative L2 velocity error")
+        ax.set_title(case)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def summary(records) -> str:
+    lines = [
+        f"{'case':13s} {'scheme':6s} {'operators':13s} {'dx':>9s} {'N':>7s} {'steps':>6s} "
+        f"{'s':>8s} {'L2 err':>9s}"
+    ]
+    for r in records:
+        lines.append(
+            f"{r['case']:13s} {r['scheme']:6s} {r['operators']:13s} {r['dx']:9.3g} "
+            f"{r['n_particles']:7d} {r['steps']:6d} {r['seconds']:8.2f} {r['l2_error']:9.2e}"
+        )
+    lines.append("\nfitted order (slope of log error vs log dx):")
+    for key in sorted({(r["case"], r["scheme"], r["operators"]) for r in records}):
+        rs = [r for r in records if (r["case"], r["scheme"], r["operators"]) == key]
+        if len(rs) >= 2:
+            k = np.polyfit(np.log([r["dx"] for r in rs]), np.log([r["l2_error"] for r in rs]), 1)
+            lines.append(f"  {'/'.join(key):40s} {k[0]:5.2f}")
+    lines.append("\nfastest configuration per target error:")
+    for case in sorted({r["case"] for r in records}):
+        for target in (1e-1, 1e-2, 1e-3):
+            ok = [r for r in records if r["case"] == case and r["l2_error"] <= target]
+            if not ok:
+                lines.append(f"  {case} {target:g}: not reached")
+                continue
+            b = min(ok, key=lambda r: r["seconds"])
+            lines.append(
+                f"  {case} {target:g}: {b['scheme']}/{b['operators']} dx {b['dx']:g} "
+                f"({b['seconds']:.2f} s, error {b['l2_error']:.2e})"
+            )
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="two spacings, Taylor-Green, wcsph only")
+    ap.add_argument("--cases", nargs="+", default=list(CASES))
+    ap.add_argument("--schemes", nargs="+", default=None, help="default: every available")
+    ap.add_argument("--dt-factor", type=float, default=1.0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=OUT)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    schemes = a.schemes or (["wcsph"] if a.quick else available())
+    cases = ["taylor_green"] if a.quick and a.cases == list(CASES) else a.cases
+    records = []
+    for case in cases:
+        spec = CASES[case]
+        for scheme in schemes:
+            for ops in operator_sets(scheme):
+                for dx in spec["quick"] if a.quick else spec["dxs"]:
+                    try:
+                        r = run_case(case, scheme, ops, dx, spec["t"], a.dt_factor)
+                    except (ConfigError, RuntimeError, ValueError) as exc:
+                        print(f"skip {case}/{scheme}/{ops} dx {dx}: {exc}", flush=True)
+                        continue
+                    records.append(r)
+                    print(
+                        f"{case} {scheme}/{ops} dx {dx:g}: {r['steps']} steps, "
+                        f"{r['seconds']:.2f} s, L2 {r['l2_error']:.3e}",
+                        flush=True,
+                    )
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(records, indent=2))
+    plot(records, a.out.with_suffix(".png"))
+    print()
+    print(summary(records))
+    print(f"\nwrote {a.out} and {a.out.with_suffix('.png')}")
+    return records
+
+
+if __name__ == "__main__":
+    main()
