@@ -70,6 +70,20 @@ def _case_steps(tmp, rank, case):
         )
 
 
+def _case_rebalance(tmp, rank):
+    """TG with re-decomposition at every domain rebuild and slab cuts."""
+    from torchsph.io.checkpoint import state_to_dict
+
+    sim = _sim(TG[1])
+    sim.domain.rebalance = 0.99  # any max/mean >= 1 re-decomposes
+    sim.domain.method = "slabs"
+    _, state = _run(TG[1], TG[2], sim=sim)
+    full = sim.domain.gather(state)
+    if rank == 0:
+        out = {"state": state_to_dict(full), "stats": dict(sim.domain.stats)}
+        torch.save(out, tmp / "rebalance.pt")
+
+
 def _case_halo(tmp, rank):
     """Fields evaluated on owned + ghost particles (density sum, corrected gradient)."""
     from torchsph.operators import correction_matrix, density_summation, gradient
@@ -183,7 +197,7 @@ def _spawn(world, tmp, cases):
 @pytest.fixture(scope="module")
 def two_ranks(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dist2")
-    _spawn(2, tmp, [DAM, POIS3D, "halo", "poisson", "checkpoint"])
+    _spawn(2, tmp, [DAM, POIS3D, "halo", "poisson", "checkpoint", "rebalance"])
     return tmp
 
 
@@ -240,6 +254,12 @@ def test_four_ranks_dam_break_long_equal_serial(tmp_path):
     out = torch.load(tmp_path / f"{DAM_LONG[0]}.pt")
     _assert_close(_serial(DAM_LONG), out["state"])
     assert out["stats"]["rebuilds"] > 1
+
+
+def test_rebalance_and_slabs_equal_serial(two_ranks):
+    out = torch.load(two_ranks / "rebalance.pt")
+    _assert_close(_serial(TG), out["state"])
+    assert out["stats"]["rebalances"] > 1
 
 
 def test_halo_fields_equal_serial(two_ranks):
