@@ -109,9 +109,15 @@ class Simulation(nn.Module):
         )
         from .distributed.domain import make_domain
 
-        domain = make_domain(
-            search, support=kernel.support, depth=getattr(scheme, "halo_depth", 4)
-        )  # None unless torch.distributed runs with > 1 rank
+        # None unless torch.distributed runs with > 1 rank. WCSPH: ghosts are refreshed when the
+        # step asks for pairs after its drift, so the halo needs only the passes between two
+        # refreshes: 2 supports (continuity: density gradient, then the wall extrapolation),
+        # 3 with summation density (sum, wall extrapolation, force).
+        explicit = getattr(scheme, "name", "") == "wcsph"
+        depth = getattr(scheme, "halo_depth", None) or (
+            (2 if getattr(scheme, "density", "") == "continuity" else 3) if explicit else 4
+        )
+        domain = make_domain(search, support=kernel.support, depth=depth, sync_updates=explicit)
         if domain is not None:  # schemes run on owned + ghost particles (see distributed/)
             if getattr(scheme, "domain_aware", False):
                 scheme.domain = domain  # it exchanges halos inside its solves itself

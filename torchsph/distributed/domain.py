@@ -137,6 +137,7 @@ class Domain:
         method: str = "rcb",
         rebalance: float = 1.2,
         group=None,
+        sync_updates: bool = False,
     ):
         if method not in ("rcb", "slabs"):
             raise ValueError(f"domain method {method!r}: allowed 'rcb', 'slabs'")
@@ -153,6 +154,10 @@ class Domain:
         self.periodic = tuple(search.periodic)
         self.boxes: list[tuple[list[int], list[int]]] | None = None
         self.neighbours = None
+        # refresh ghost fields whenever the scheme asks the attached Neighbourhood for pairs
+        # at new positions (mid-step synchronisation: explicit steps then need a shallower halo)
+        self.sync_updates = bool(sync_updates)
+        self._fresh_x = None
         self._reset_plan()
         self.stats = {
             "exchanges": 0,
@@ -359,6 +364,25 @@ class Domain:
             return out
 
         neighbours.rebuild = tracked_rebuild
+        update = neighbours.update
+
+        def synced_update(state, *, force: bool = False):
+            fresh = self.sync_updates and self._fresh_x is not None and state.n == self.n_local
+            if fresh and state.x is not self._fresh_x:
+                state = self.refresh(state)
+            state, pairs = update(state, force=force)
+            if fresh:
+                self._fresh_x = state.x
+            return state, pairs
+
+        neighbours.update = synced_update
+
+    def refresh(self, state: ParticleState) -> ParticleState:
+        """A local state whose ghost rows carry the owners' current float fields (positions,
+        velocities, density, pressure, mass, float extras); one all-to-all."""
+        pk = _Packer(state)
+        F = self.halo_update(pk.pack_f(state))
+        return pk.unpack(F, pk.pack_i(state), state.t)
 
     @property
     def n_local(self) -> int:
@@ -472,6 +496,7 @@ class Domain:
         local = _cat_states(own, pk.unpack(F, self._ghost_i, own.t))
         if self.canon is not None:
             local = local.permute(self.canon)
+        self._fresh_x = local.x
         return local
 
     def _inverse(self) -> torch.Tensor:
@@ -488,6 +513,7 @@ class Domain:
         """Owned particles of a local (owned + ghost) state, in canonical order."""
         if self.single:
             return state
+        self._fresh_x = None
         if state.n != self.n_local:
             raise RuntimeError(
                 f"Domain.strip: state has {state.n} rows, the local layout {self.n_local}"
@@ -576,11 +602,11 @@ class Domain:
         return full, fields
 
 
-def make_domain(search, *, support: float, depth: int = 4, method: str = "rcb", **kw):
+def make_domain(search, *, support: float, depth: float = 4, method: str = "rcb", **kw):
     """A :class:`Domain` when a multi-rank process group is active, else ``None`` (no-op)."""
     if not is_distributed():
         return None
-    depth = float(os.environ.get("TORCHSPH_HALO_DEPTH", depth))  # expert override
-    method = os.environ.get("TORCHSPH_DECOMPOSITION", method)
+    depth = float(os.environ.get("TORCHSPH_HALO_DEPTH") or depth)  # expert override
+    method = os.environ.get("TORCHSPH_DECOMPOSITION") or method
     width = depth * float(support) + 2.0 * float(search.skin)
     return Domain(search, halo_width=width, method=method, **kw)
