@@ -559,6 +559,7 @@ class Domain:
         tail = send.shape[1:]
         recv = self._all_to_all(send.reshape(send.shape[0], -1), sc, rc).reshape(-1, *tail)
         self.stats["halo_bytes"] += recv.numel() * recv.element_size()
+        self.stats["messages"] += sum(1 for r, c in enumerate(rc) if c and r != self.rank)
         out = field.clone()
         if ghost_rows is None:
             out[self.n_owned :] = recv
