@@ -339,11 +339,18 @@ class BlockSystem:
             return (self.Vj * (Pf[j] - Pf[i]))[:, None] * self.gi
         return self.Vj[:, None] * (Pf[i][:, None] * self.gi + Pf[j][:, None] * self.gj)
 
-    def rhs(self, u_n: torch.Tensor, compression: torch.Tensor | None = None) -> torch.Tensor:
+    def rhs(
+        self,
+        u_n: torch.Tensor,
+        compression: torch.Tensor | None = None,
+        div_pi: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """b - A(0) for the state velocity u_n (N, d): wall and hydrostatic constants.
 
         ``compression`` (n_f,): alpha max(S_i / S_ref - 1, 0), the relaxed density-invariance
-        source (Asai et al. 2012) added to row 2 as + rho compression / dt.
+        source (Asai et al. 2012) added to row 2 as + rho compression / dt. ``div_pi``
+        (n_f,): D pi^n of the previous pressure gradient (orthogonal subscales, Codina 2002):
+        the stabilisation becomes -beta dt (L_p p - D pi^n), added as - beta dt D pi^n.
         """
         Un = u_n[self.fidx]
         zq = Un.new_zeros(self.nf)
@@ -353,6 +360,8 @@ class BlockSystem:
         src = -b * self.rho * div_n
         if compression is not None:
             src = src + self.rho * compression / self.dt
+        if div_pi is not None:
+            src = src - b * self.dt * div_pi
         b2 = (self.h / self.rho) * src
         b2 = torch.where(self.dir_f, self.p_dir[self.fidx] / self.p_scale, b2)
         c0 = self._rows(Un.new_zeros(Un.shape), zq, const=True)
@@ -537,6 +546,7 @@ class VMS(nn.Module):
         dry_walls: bool = False,
         alpha: float = 0.0,
         air_ghosts: bool = True,
+        oss: bool = False,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
         solver: dict | None = None,
@@ -557,6 +567,7 @@ class VMS(nn.Module):
         self.pairing, self.dry_walls = pairing, bool(dry_walls)
         self.alpha = float(alpha)
         self.air_ghosts = bool(air_ghosts)
+        self.oss = bool(oss)
         self._S_ref = None
         if velocity_block not in ("auto", "multigrid", "jacobi"):
             raise ValueError(f"scheme.velocity_block = {velocity_block!r}")
@@ -726,7 +737,16 @@ class VMS(nn.Module):
         sysm = self.system(state, pairs, dt)
         M = self.preconditioner(sysm, pairs, state)
         comp = self.compression(state, pairs)
-        b = sysm.rhs(state.v, None if comp is None else comp[sysm.fidx])
+        div_pi = None
+        if self.oss:
+            pi = state.extra.get("grad_p")
+            g_rho = (self.rho0 * self.gravity.to(state.dtype)).expand_as(state.v)
+            if pi is None:
+                pi = g_rho
+            elif sysm.has_walls:  # walls: Shepard extrapolation of the fluid's pi
+                pi = torch.where(sysm.fluid[:, None], pi, sysm._extrap(pi))
+            div_pi = difference_divergence(pi, sysm.V, pairs, sysm.L)[sysm.fidx]
+        b = sysm.rhs(state.v, None if comp is None else comp[sysm.fidx], div_pi)
         x0 = sysm.pack(state.v, state.p)
         c = self.solver_cfg
         kw = dict(
@@ -776,7 +796,7 @@ class VMS(nn.Module):
         p_new = sysm.pressure(X[:, d])
         x_new = state.x + dt * v_new
         out = state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
-        if self.free_surface:
+        if self.free_surface or self.oss:
             zu = X.new_zeros((sysm.nf, d))
             gp = sysm.terms(zu, sysm.p_scale * X[:, d], const=True)[1]
             gp_full = torch.zeros_like(state.v).index_copy_(0, sysm.fidx, gp)
@@ -808,6 +828,7 @@ CONFIG_KEYS = {
     "dry_walls": _bool(),
     "alpha": _num(lambda v: 0 <= v <= 1, "a number in [0, 1]"),
     "air_ghosts": _bool(),
+    "oss": _bool(),
     "velocity_block": _str({"auto", "multigrid", "jacobi"}),
     "cahouet_chabard": _bool(),
 }
