@@ -765,12 +765,12 @@ class VMS(nn.Module):
         self.last_stats = {
             "iterations": res.iterations,
             "residual": res.relative_residual,
-            "converged": res.converged,
+            "converged": int(res.converged),
             "seconds": time.perf_counter() - t0,
             "solve_seconds": res.seconds,
             "setup_seconds": M.setup_seconds,
             "beta": sysm.beta,
-            "velocity_block": M.velocity,
+            "velocity_multigrid": int(M.velocity == "multigrid"),
             "n_dirichlet": int(sysm.dir_f.sum()),
         }
         if not res.converged and not bool(torch.isfinite(res.x).all()):
