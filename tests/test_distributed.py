@@ -416,3 +416,44 @@ def test_failing_rank_stops_all_ranks(tmp_path):
     r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=120)
     assert r.returncode != 0
     assert "rank 1 fails on purpose" in r.stdout + r.stderr
+
+
+# ---------------------------------------------------------------------- in-process unit tests
+def _domain(world, rank=0, method="rcb", periodic=(True, False)):
+    from torchsph.distributed.domain import Domain
+    from torchsph.neighbours import NeighbourSearch
+
+    search = NeighbourSearch(support=0.1, lo=[0, 0], hi=[1.0, 0.6], periodic=list(periodic))
+    d = Domain(search, halo_width=0.15, method=method)
+    d.world, d.rank = world, rank  # decomposition geometry only: no collectives used
+    return d
+
+
+@pytest.mark.parametrize("method", ["rcb", "slabs"])
+@pytest.mark.parametrize("world", [2, 3, 4, 7])
+def test_decomposition_tiles_the_grid_and_balances(method, world):
+    d = _domain(world, method=method)
+    gen = torch.Generator().manual_seed(1)
+    x = torch.rand(4000, 2, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 0.6])
+    d.decompose(x, reduce=False)
+    own = d.owner(x)
+    assert bool((own >= 0).all())
+    counts = torch.bincount(own, minlength=world)
+    # cuts on cell boundaries: each part within a few cell columns of the mean
+    cells = torch.tensor(d.shape).prod()
+    assert float(counts.max() - counts.min()) <= 4 * 4000 * world / float(cells) + 1
+    # boxes tile the cell grid exactly once
+    cov = torch.zeros(d.shape, dtype=torch.int64)
+    for lo, hi in d.boxes:
+        cov[lo[0] : hi[0], lo[1] : hi[1]] += 1
+    assert bool((cov == 1).all())
+
+
+def test_box_distance_minimum_image():
+    d = _domain(2)
+    d.boxes = [([0, 0], [5, 6]), ([5, 0], [10, 6])]  # cells of 0.1 m: x in [0, .5) / [.5, 1)
+    x = torch.tensor([[0.95, 0.3], [0.55, 0.3], [0.02, 0.3], [0.3, 0.3]], dtype=torch.float64)
+    d2 = d.box_distance2(x, 0)  # box 0: x in [0, 0.5], periodic in x with period 1
+    assert torch.allclose(d2.sqrt(), torch.tensor([0.05, 0.05, 0.0, 0.0], dtype=torch.float64))
+    d2 = d.box_distance2(x, 1)
+    assert torch.allclose(d2.sqrt(), torch.tensor([0.0, 0.0, 0.02, 0.2], dtype=torch.float64))
