@@ -269,3 +269,58 @@ def test_narrow_channel_both_walls_in_support_converges():
         assert max(its) <= 30
     assert errs[0] < 0.14 and errs[1] < 0.04, errs
     assert errs[0] / errs[1] > 3.0, errs
+
+
+def _front_and_energy(s):
+    f = s.kind == 0
+    front = float(s.x[f & (s.x[:, 1] < 0.1), 0].max())
+    return front, float(0.5 * (s.m[f] * (s.v[f] ** 2).sum(1)).sum())
+
+
+@pytest.mark.slow
+def test_dam_break_coarse_agrees_with_isph():
+    """Lobovsky geometry, dx = 2 cm, to t = 0.2 s (t* = 1.14, before the wall impact): the
+    VMS surge front and kinetic energy agree with projection ISPH within 5% (beta ~ 1)."""
+    pytest.importorskip("torchsph.schemes.isph")
+    out = {}
+    for scheme in ("vms", "isph"):
+        ov = ["scene=dam_break", f"scheme={scheme}", "scene.dx=0.02"]
+        sim = Simulation.from_config(
+            compose(ov + (["solver=mg_fgmres"] if scheme == "vms" else []))
+        )
+        s, _ = run_to(sim, 0.2) if scheme == "vms" else (None, None)
+        if scheme == "isph":
+            s = sim.initial_state()
+            while s.t < 0.2 - 1e-12:
+                s = sim(s, min(sim.stable_dt(s), 0.2 - s.t))
+        out[scheme] = _front_and_energy(s)
+    (fv, kv), (fi, ki) = out["vms"], out["isph"]
+    assert abs(fv / fi - 1) < 0.05, out
+    assert abs(kv / ki - 1) < 0.05, out
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    reason="the coarse current loses volume (kernel-sum compression 30-45% by t = 30 s): the "
+    "front lags the Huppert law by 14% at t = 27 s (see the VMS report)",
+    strict=False,
+)
+def test_viscous_gravity_current_front_follows_huppert():
+    """Huppert (1982): x_N = 1.411 (g A^3 t / (3 nu))^(1/5) within 5% once thin (aspect
+    ratio < 0.25), at a step far above the explicit viscous limit 0.125 h^2 / nu."""
+    sim = make(["scene=viscous_gravity_current", "scheme.force_factor=100", "scheme.dt_max=2.0"])
+    sc = sim.scene
+    s = sim.initial_state()
+    dts = []
+    while True:
+        dt = sim.stable_dt(s)
+        s = sim(s, dt)
+        dts.append(dt)
+        f = s.kind == 0
+        x_n = 0.5 * (float(s.x[f, 0].max()) - float(s.x[f, 0].min())) + 0.5 * sc.dx
+        h = float(s.x[f, 1].max()) + 0.5 * sc.dx
+        if h / x_n < 0.2 or s.t > 600:
+            break
+    h_kernel = sim.neighbours.kernel.h
+    assert min(dts[5:]) > 100 * 0.125 * h_kernel**2 / sc.nu
+    assert abs(x_n / sc.info["front"](s.t) - 1) < 0.05, (s.t, x_n, sc.info["front"](s.t))

@@ -21,5 +21,6 @@ dry_walls: false       # true: walls whose extrapolated pressure is < 0 (above t
 alpha: 0.0             # relaxed density invariance (Asai 2012): row-2 source rho alpha max(S/S_ref - 1, 0)/dt
 air_ghosts: true       # free surface: the missing support holds ghosts p_i + grad p*.x (lagged grad p) in L_p
 oss: false             # orthogonal subscales: stabilise with -beta dt (L_p p - D pi^n), pi^n the previous G p
+wall_guard: 0.8        # fluid closer than this x dx to a wall particle loses its velocity into the wall (0 = off)
 velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse

@@ -547,6 +547,7 @@ class VMS(nn.Module):
         alpha: float = 0.0,
         air_ghosts: bool = True,
         oss: bool = False,
+        wall_guard: float = 0.8,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
         solver: dict | None = None,
@@ -568,6 +569,7 @@ class VMS(nn.Module):
         self.alpha = float(alpha)
         self.air_ghosts = bool(air_ghosts)
         self.oss = bool(oss)
+        self.wall_guard = float(wall_guard)
         self._S_ref = None
         if velocity_block not in ("auto", "multigrid", "jacobi"):
             raise ValueError(f"scheme.velocity_block = {velocity_block!r}")
@@ -793,6 +795,8 @@ class VMS(nn.Module):
         v_new[sysm.fidx] = X[:, :d]
         vw = state.extra.get("v_wall")
         v_new = torch.where(fluid[:, None], v_new, vw if vw is not None else 0 * v_new)
+        if self.wall_guard > 0 and sysm.has_walls:
+            v_new = self.guard(state, pairs, v_new)
         p_new = sysm.pressure(X[:, d])
         x_new = state.x + dt * v_new
         out = state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
@@ -802,6 +806,35 @@ class VMS(nn.Module):
             gp_full = torch.zeros_like(state.v).index_copy_(0, sysm.fidx, gp)
             out = out.with_extra(grad_p=gp_full)
         return out
+
+    def guard(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
+        """Kinematic no-penetration guard (as the ISPH scheme's): a fluid particle closer than
+        ``wall_guard`` dx to a wall particle loses the part of its velocity (relative to the
+        wall) that points into the wall, u <- u - min(0, (u - u_w) . n) n, n = -sum_w V_w
+        gradW_iw / |.|. Free-surface (Dirichlet) particles have no continuity row, so the
+        sliding surge front is otherwise held off the floor only by the wall pressure."""
+        n = state.n
+        V = state.m / state.rho
+        fw = (state.kind == WALL)[pairs.j] & (state.kind == FLUID)[pairs.i]
+        sel = torch.nonzero(fw).flatten()
+        i, j = pairs.i[sel], pairs.j[sel]
+        gw = scatter_sum(V[j][:, None] * pairs.gradW_ij[sel], i, n)
+        nrm = -gw / torch.linalg.vector_norm(gw, dim=-1, keepdim=True).clamp(min=1e-300)
+        big = torch.full((n,), float("inf"), dtype=v.dtype, device=v.device)
+        dmin = big.scatter_reduce(0, i, pairs.r_ij[sel], reduce="amin")
+        vw = state.extra.get("v_wall")
+        if vw is not None:
+            w = pairs.w_ij[sel]
+            uw = (
+                scatter_sum(vw[j] * w[:, None], i, n)
+                / scatter_sum(w, i, n).clamp(min=1e-300)[:, None]
+            )
+        else:
+            uw = torch.zeros_like(v)
+        un = dot(v - uw, nrm)
+        dx = V ** (1.0 / state.dim)
+        close = (dmin < self.wall_guard * dx) & (state.kind == FLUID) & (un < 0)
+        return torch.where(close[:, None], v - un[:, None] * nrm, v)
 
     def forward(self, state: ParticleState, dt: float) -> ParticleState:
         return self.step(state, dt)
@@ -829,6 +862,7 @@ CONFIG_KEYS = {
     "alpha": _num(lambda v: 0 <= v <= 1, "a number in [0, 1]"),
     "air_ghosts": _bool(),
     "oss": _bool(),
+    "wall_guard": _num(*NONNEG),
     "velocity_block": _str({"auto", "multigrid", "jacobi"}),
     "cahouet_chabard": _bool(),
 }

@@ -1,0 +1,66 @@
+"""Time per step of VMS against ISPH and WCSPH on the same coarse dam break (2D Lobovsky
+geometry), from rest, each scheme at its own adaptive step; also the VMS/ISPH front position
+and kinetic energy at the end (they should agree: beta ~ 1 for water).
+
+    .venv/bin/python benchmarks/vms_timing.py --dx 0.02 --t-end 0.1
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from torchsph.cli import compose
+from torchsph.simulation import Simulation
+
+
+def run(scheme, dx, t_end, extra=()):
+    ov = ["scene=dam_break", f"scheme={scheme}", f"scene.dx={dx}", *extra]
+    if scheme == "vms":
+        ov.append("solver=mg_fgmres")
+    sim = Simulation.from_config(compose(ov))
+    s = sim.initial_state()
+    s = sim(s, sim.stable_dt(s))  # warm-up step (neighbour build, first solve)
+    steps, t0 = 0, time.perf_counter()
+    its = []
+    while s.t < t_end - 1e-12:
+        s = sim(s, min(sim.stable_dt(s), t_end - s.t))
+        steps += 1
+        its.append(getattr(sim.scheme, "last_stats", {}).get("iterations", 0))
+    sec = time.perf_counter() - t0
+    f = s.kind == 0
+    front = float(s.x[f & (s.x[:, 1] < 0.1), 0].max())
+    ke = float(0.5 * (s.m[f] * (s.v[f] ** 2).sum(1)).sum())
+    return dict(
+        scheme=scheme,
+        steps=steps,
+        s_per_step=sec / max(steps, 1),
+        seconds=sec,
+        front=front,
+        ke=ke,
+        its_mean=sum(its) / max(len(its), 1),
+        n=s.n,
+    )
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dx", type=float, default=0.02)
+    ap.add_argument("--t-end", type=float, default=0.1)
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    print("scheme | particles | steps | s/step | wall s | front [m] | KE [J/m] | mean its")
+    for scheme in ("vms", "isph", "wcsph"):
+        r = run(scheme, a.dx, a.t_end)
+        print(
+            f"{r['scheme']} | {r['n']} | {r['steps']} | {r['s_per_step']:.4f} | {r['seconds']:.1f} | "
+            f"{r['front']:.4f} | {r['ke']:.3f} | {r['its_mean']:.1f}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
