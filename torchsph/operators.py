@@ -71,7 +71,7 @@ class Pairs:
         S = None
         if self.nl is not None and per_pair.is_floating_point() and per_pair.dim() >= 1:
             S = self.nl.summation_matrix(per_pair.dtype)
-        if S is None or per_pair.shape[0] != S.shape[1]:
+        if S is None or per_pair.shape[0] != S.shape[1] or per_pair.shape[0] == 0:
             return scatter_sum(per_pair, self.i, self.n)
         tail = per_pair.shape[1:]
         out = S @ per_pair.reshape(per_pair.shape[0], -1)

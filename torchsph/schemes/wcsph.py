@@ -109,8 +109,10 @@ class WCSPH(nn.Module):
         u_ref: float = 1.0,
         compile: bool = False,
         operators: str = "standard",
+        dx: float | None = None,
     ):
         super().__init__()
+        self.dx = None if dx is None else float(dx)
         if operators not in OPERATOR_SETS:
             raise ValueError(f"scheme.operators = {operators!r}: allowed {list(OPERATOR_SETS)}")
         self.operators = operators
@@ -269,7 +271,8 @@ class WCSPH(nn.Module):
         """Particle shifting displacement (N, d) [m] of the fluid (Sun et al. 2017 form)."""
         fluid = state.kind == FLUID
         V = state.m / state.rho
-        dx = V.mean() ** (1.0 / state.dim)
+        # the particle spacing (a constant: the same on every rank of a distributed run)
+        dx = V.mean() ** (1.0 / state.dim) if self.dx is None else V.new_tensor(self.dx)
         w_dx = self.neighbours.kernel.w(dx)
         f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
         gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
@@ -383,5 +386,6 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> WCSPH:
         gravity=scene.gravity,
         nu=scene.nu,
         u_ref=scene.u_ref,
+        dx=scene.dx,
         **kw,
     )
