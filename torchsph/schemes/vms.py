@@ -548,6 +548,8 @@ class VMS(nn.Module):
         air_ghosts: bool = True,
         oss: bool = False,
         wall_guard: float = 0.8,
+        shifting: float = 0.0,
+        u_ref: float = 1.0,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
         solver: dict | None = None,
@@ -570,6 +572,8 @@ class VMS(nn.Module):
         self.air_ghosts = bool(air_ghosts)
         self.oss = bool(oss)
         self.wall_guard = float(wall_guard)
+        self.shifting, self.u_ref = float(shifting), float(u_ref)
+        self._a_shift = 0.0
         self._S_ref = None
         if velocity_block not in ("auto", "multigrid", "jacobi"):
             raise ValueError(f"scheme.velocity_block = {velocity_block!r}")
@@ -605,6 +609,7 @@ class VMS(nn.Module):
             tau_dyn=self.tau_dyn,
             c1=self.c1,
             c2=self.c2,
+            a=self._a_shift,
         )
 
     # ------------------------------------------------------------------ time step
@@ -799,6 +804,10 @@ class VMS(nn.Module):
             v_new = self.guard(state, pairs, v_new)
         p_new = sysm.pressure(X[:, d])
         x_new = state.x + dt * v_new
+        if self.shifting > 0:
+            dr = self.shift(state, pairs, sysm, dt)
+            x_new = x_new + dr
+            self._a_shift = float(torch.linalg.vector_norm(dr[sysm.fidx], dim=-1).mean()) / dt
         out = state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
         if self.free_surface or self.oss:
             zu = X.new_zeros((sysm.nf, d))
@@ -806,6 +815,28 @@ class VMS(nn.Module):
             gp_full = torch.zeros_like(state.v).index_copy_(0, sysm.fidx, gp)
             out = out.with_extra(grad_p=gp_full)
         return out
+
+    def shift(self, state: ParticleState, pairs: Pairs, sysm: BlockSystem, dt: float):
+        """Particle shifting (Lind et al. 2012; Sun et al. 2017 form), (N, d) [m]:
+        dr_i = -A h u_ref dt grad C_i, grad C_i = sum_j V_j [1 + 0.2 (W_ij / W(dx))^4] gradW_ij,
+        tangential only on free-surface particles; its mean speed |dr| / dt is the convective
+        velocity |a| in tau for the next step."""
+        V = state.m / state.rho
+        fluid = state.kind == FLUID
+        dx = float(V[fluid].mean()) ** (1.0 / state.dim)
+        w_dx = self.neighbours.kernel.w(torch.as_tensor(dx, dtype=V.dtype))
+        f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
+        gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
+        dr = -self.shifting * self.h * self.u_ref * dt * gradC
+        surf = sysm.dirichlet
+        if self.free_surface and bool(surf.any()):
+            gS = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)
+            n = -gS / torch.linalg.vector_norm(gS, dim=-1, keepdim=True).clamp(min=1e-300)
+            dr = torch.where(surf[:, None], dr - dot(dr, n)[:, None] * n, dr)
+        lim = 0.1 * dx  # no more than 0.1 dx per step
+        mag = torch.linalg.vector_norm(dr, dim=-1, keepdim=True)
+        dr = dr * (lim / mag.clamp(min=lim))
+        return torch.where(fluid[:, None], dr, torch.zeros_like(dr))
 
     def guard(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
         """Kinematic no-penetration guard (as the ISPH scheme's): a fluid particle closer than
@@ -863,6 +894,7 @@ CONFIG_KEYS = {
     "air_ghosts": _bool(),
     "oss": _bool(),
     "wall_guard": _num(*NONNEG),
+    "shifting": _num(lambda v: 0 <= v <= 5, "a number in [0, 5]"),
     "velocity_block": _str({"auto", "multigrid", "jacobi"}),
     "cahouet_chabard": _bool(),
 }
@@ -884,6 +916,7 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
     """VMS from the validated scheme group (without ``name``) and the solver group."""
     kw = dict(cfg)
     kw["u_floor"] = kw.pop("u_floor") * scene.u_ref
+    kw["u_ref"] = scene.u_ref
     return VMS(
         neighbours=neighbours,
         rho0=scene.rho0,
