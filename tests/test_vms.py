@@ -332,3 +332,16 @@ def test_viscous_gravity_current_front_follows_huppert():
     assert sorted(dts)[len(dts) // 2] > 100 * 0.125 * h_kernel**2 / sc.nu  # median step
     assert max(its) <= 30
     assert abs(x_n / sc.info["front"](s.t) - 1) < 0.05, (s.t, x_n, sc.info["front"](s.t))
+
+
+def test_float32_runs():
+    """float32: the Poiseuille start-up at nu dt/dx^2 = 10 reaches the same steady profile
+    (the FGMRES tolerance is floored at 50 eps)."""
+    dx, nu = 1e-4, 1e-6
+    sim = make(["scene=poiseuille", f"scene.dx={dx}", "runtime.dtype=float32"])
+    s, its = run_to(sim, 2.0, 10 * dx * dx / nu)
+    assert s.x.dtype == torch.float32
+    f = s.kind == 0
+    err = float((s.v[f] - sim.scene.analytic["v"](s.x, s.t)[f]).abs().max())
+    assert err / sim.scene.info["u_max"] < 0.02
+    assert max(its) <= 30

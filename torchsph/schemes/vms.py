@@ -756,10 +756,12 @@ class VMS(nn.Module):
         b = sysm.rhs(state.v, None if comp is None else comp[sysm.fidx], div_pi)
         x0 = sysm.pack(state.v, state.p)
         c = self.solver_cfg
+        # round-off floor of the relative residual (float32: ~6e-6)
+        rtol = max(c["rtol"], 50.0 * torch.finfo(b.dtype).eps)
         kw = dict(
             x0=x0,
             M=M,
-            rtol=c["rtol"],
+            rtol=rtol,
             atol=c["atol"],
             maxiter=c["maxiter"],
             divergence_factor=c["divergence_factor"],
