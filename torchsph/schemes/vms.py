@@ -6,35 +6,45 @@ beta := tau rho / dt and tau = [tau_dyn rho/dt + c1 mu/h_e^2 + c2 rho |a|/h_e]^-
     [ I - (1-beta) dt nu L_v ] u + (dt/rho) G p       = u^n + beta dt nu L_v u^n + dt g
     (1-beta) rho D u         - beta dt L_p p          = -beta rho D u^n
 
-then x^{n+1} = x^n + dt u^{n+1}. The convective velocity in tau is a = 0 (Lagrangian), so
-beta = 1 / (tau_dyn + c1 nu dt / h_e^2) is one number per step; h_e = diameter of the
-circle (2D) / sphere (3D) with the area (volume) of one background (neighbour-search) cell.
-beta -> 1 (water): row 2 is the ISPH pressure Poisson equation; beta -> 0 (very viscous):
-fully implicit viscosity with a PSPG-scaled pressure stabilisation (Stokes).
+then x^{n+1} = x^n + dt u^{n+1} (plus optional particle shifting). The convective velocity
+in tau is a = 0 (Lagrangian) unless shifting is on (then |a| = mean |dr| / dt), so
+beta = 1 / (tau_dyn + c1 nu dt / h_e^2 + c2 |a| dt / h_e) is one number per step; h_e = diameter
+of the circle (2D) / sphere (3D) with the area (volume) of one background (neighbour-search)
+cell. beta -> 1 (water): row 2 is the ISPH pressure Poisson equation; beta -> 0 (very
+viscous): fully implicit viscosity with a PSPG-scaled pressure stabilisation (Stokes).
 
 Discrete operators, all from the per-step pair list (fluid rows i, neighbours j fluid or wall):
 
-    (G p)_i   = sum_j V_j (p_i L_i + p_j L_j) gradW_ij              (corrected sum gradient)
+    (G p)_i   = sum_j V_j (p_j - p_i) L_i gradW_ij       pairing = consistent (default)
+    (G p)_i   = sum_j V_j (p_i L_i + p_j L_j) gradW_ij   pairing = adjoint (D = -G^T)
     (D u)_i   = sum_j V_j (u_j - u_i) . L_i gradW_ij                (corrected difference div.)
     (L f)_i   = sum_j a_ij (f_i - f_j),  a_ij = 2 V_j (x_ij . gradW_ij) / (r_ij^2 + eta^2)  (Morris)
 
 with L_i the Bonet-Lok correction (identity when ``correction=False``, on walls and where
-ill-conditioned). On the whole particle set D = -G^T in the volume-weighted inner product
-<a, b>_V = sum_i V_i a_i b_i (NUMERICS §5.4; see :func:`sum_gradient`), exact for linear
-fields where L_i is smooth. Walls are Adami et al. (2012) dummy particles closed by affine
-extrapolation from the fluid: p_w = sum_f p_f W_wf / sum_f W_wf + g . sum_f rho x_wf W_wf /
-sum_f W_wf (the hydrostatic Neumann condition n . grad p = rho n . g), the no-slip viscous
-ghost u_w = 2 v_wall - sum_f u_f W_wf / sum_f W_wf, and v_wall in the divergence. Wall
-particles whose extrapolated previous pressure is negative (above a free surface) get
-p_w = 0 for the step (an active set fixed per step, so the operator stays linear). Free-surface
-particles (torchsph.free_surface) get the Dirichlet row p = 0; a domain without a free surface
-pins p = 0 at one fluid particle (the gauge).
+ill-conditioned). The adjoint pair satisfies D = -G^T in the volume-weighted inner product
+<a, b>_V = sum_i V_i a_i b_i on the whole particle set (NUMERICS §5.4; :func:`sum_gradient`,
+tested against dense matrices). The default is the consistent pair, exact for linear p on any
+support: a resting tank is then a discrete equilibrium (tests/test_vms.py tank, 2 s:
+|u| = 4e-7 sqrt(gH)). With the adjoint pair the same tank drifts: plain kernels |u| = 1e-3
+m/s at 0.25 s, 0.11 m/s at 2 s (the sum gradient is inconsistent on the truncated supports
+below the free surface); with correction it blows up within 0.75 s. Walls are Adami et al. (2012) dummy
+particles closed by affine extrapolation from the fluid: p_w = sum_f p_f W_wf / sum_f W_wf +
+g . sum_f rho x_wf W_wf / sum_f W_wf (the hydrostatic Neumann condition n . grad p = rho n .
+g), the no-slip viscous ghost u_w = 2 v_wall - sum_f u_f W_wf / sum_f W_wf, and v_wall in the
+divergence. Free-surface particles (torchsph.free_surface) get the Dirichlet row p = p_s =
+fs_offset dx |grad p*| (the surface half a spacing beyond them; grad p* the previous step's
+G p, rho g at first), and the missing (air) part of their neighbours' supports holds ghosts
+p_i + grad p* . x_gi in L_p (a constant flux -2 grad p* . sum_j V_j gradW_ij, the ISPH
+scheme's rule): without these air ghosts a resting tank goes unstable after ~1 s. A domain
+without a free surface pins p = 0 at one fluid particle (the gauge). Optional: relaxed
+density invariance (alpha), orthogonal subscales (oss), particle shifting, and a kinematic
+wall guard (fluid closer than wall_guard dx to a wall loses its velocity into the wall).
 
 Solver: the block operator is applied matrix-free (one gather-multiply-``index_add_`` pass
 over the fluid-row pairs per application); unknowns are scaled to velocities,
 q = p dt / (rho h), and row 2 multiplied by h / rho, so every block is O(1):
 
-    [[A11, h G], [(1-beta) h D, -beta h^2 L_p]]  (D = -G^T makes A21 = -(1-beta) A12^T).
+    [[A11, h G], [(1-beta) h D, -beta h^2 L_p]]  (adjoint pair: A21 = -(1-beta) A12^T).
 
 Flexible GMRES (or BiCGStab) is right-preconditioned by the upper block-triangular
 P = [[A11^, A12], [0, S^]]: z_q = S^^-1 r_q, then z_u = A11^^-1 (r_u - A12 z_q), with
@@ -47,8 +57,9 @@ positive here (symbol h^2 k^2 [beta + (1-beta)/(1 + c k^2)], c = (1-beta) nu dt;
 each term one background-cell multigrid V-cycle on a V-weighted Morris Laplacian (plain and
 shifted; free surface Dirichlet, walls Neumann by truncation), or Jacobi. The shifted
 second term (instead of Cahouet-Chabard's mass matrix) is also right for the modes that D G
-annihilates (S = beta h^2 k^2 there): 7 instead of 22 FGMRES iterations at nu dt/dx^2 = 1000; A11^^-1 is Jacobi or one
-V-cycle on V + (1-beta) dt nu V (-L_v) (no-slip walls Dirichlet). The solve starts from the
+annihilates (S = beta h^2 k^2 there): 7 instead of 22 FGMRES iterations at nu dt/dx^2 =
+1000. A11^^-1 is Jacobi or one V-cycle on V + (1-beta) dt nu V (-L_v) (no-slip walls
+Dirichlet, their coupling doubled for the mirrored ghost). The solve starts from the
 previous step's (u, p). There is no viscous time-step limit (stable_dt).
 
 Report: shared/seed/report-en.md §3; NUMERICS.md §5. Codina (2001) CMAME 190:2681 (ASGS tau),
