@@ -149,3 +149,34 @@ def test_periodic_box_too_small_is_a_config_error(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert rc == 2 and "scene.dx" in err and "periodic axis" in err, err
+
+
+@pytest.mark.parametrize("policy", ["retry", "stop"])
+def test_failed_step_retry_policy(policy):
+    """runtime.on_failure=retry halves dt until the step succeeds; stop raises at once."""
+    from torchsph.cli import compose
+    from torchsph.linalg import SolverDivergence
+    from torchsph.simulation import Simulation, SimulationError
+
+    sim = Simulation.from_config(compose([*BASE, f"runtime.on_failure={policy}"]))
+    real_step = sim.scheme.step
+    dts = []
+
+    def fragile(state, dt):  # a scheme whose solve diverges above dt = 1e-4
+        dts.append(dt)
+        if dt > 1e-4:
+            raise SolverDivergence("residual grew")
+        return real_step(state, dt)
+
+    sim.scheme.step = fragile
+    sim.scheme.stable_dt = lambda s: 3e-4
+    s = sim.initial_state()
+    if policy == "stop":
+        with pytest.raises(SimulationError, match="residual grew"):
+            sim.run(s, n_steps=3)
+        return
+    with pytest.warns(UserWarning, match="retrying with dt"):
+        out, info = sim.run(s, n_steps=3)
+    assert info.steps == 3 and sim.n_retries == 6
+    assert dts[:3] == [3e-4, 1.5e-4, 7.5e-5]
+    assert abs(out.t - 3 * 7.5e-5) < 1e-15

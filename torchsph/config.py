@@ -70,6 +70,9 @@ RUNTIME_KEYS = {
     "dtype": _str({"float32", "float64"}),
     "threads": _int(lambda v: v >= 0, "an integer >= 0"),
     "seed": _int(),
+    "on_failure": _str({"stop", "retry"}),
+    "max_retries": _int(lambda v: 0 <= v <= 20, "an integer in [0, 20]"),
+    "retry_factor": _num(lambda v: 0 < v < 1, "a number in (0, 1)"),
 }
 
 OUTPUT_KEYS = {

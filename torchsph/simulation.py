@@ -128,6 +128,9 @@ class Simulation(nn.Module):
                 )
         sim = cls(scene=scene, scheme=scheme, neighbours=neighbours, domain=domain)
         sim.out_of_domain, sim.max_lost = nb_cfg["out_of_domain"], nb_cfg["max_lost"]
+        rt = c["runtime"]
+        sim.on_failure = rt["on_failure"]
+        sim.max_retries, sim.retry_factor = rt["max_retries"], rt["retry_factor"]
         if scene.info.get("probes"):
             from .probes import Probes
 
@@ -174,6 +177,50 @@ class Simulation(nn.Module):
     n_lost = 0
     probes = None  # torchsph.probes.Probes from the scene (recorded in /probes)
     probe_every = 0.0
+
+    # failure policy of the run loop: "stop" or "retry" a failed step with a smaller dt
+    on_failure = "stop"
+    max_retries = 3
+    retry_factor = 0.5
+    n_retries = 0
+
+    def _step_with_policy(self, state: ParticleState, dt: float, step: int) -> ParticleState:
+        """One step; under ``on_failure = retry`` a step that raises (solver divergence,
+        non-convergence with raise_on_fail, overflow) or returns non-finite fields is retried
+        from the same state with dt x ``retry_factor``, up to ``max_retries`` times."""
+        if self.on_failure != "retry":
+            return self.forward(state, dt)
+        for attempt in range(self.max_retries + 1):
+            try:
+                new = self.forward(state, dt)
+                ok = bool(
+                    torch.isfinite(new.x).all()
+                    & torch.isfinite(new.v).all()
+                    & torch.isfinite(new.p).all()
+                )
+                if ok:
+                    return new
+                why = "non-finite fields"
+            except (RuntimeError, FloatingPointError, ValueError) as exc:
+                if attempt == self.max_retries:
+                    raise
+                why = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
+            if attempt == self.max_retries:
+                break
+            import warnings
+
+            self.n_retries += 1
+            self.neighbours.nl = None  # the failed step may have rebuilt/reordered the list
+            warnings.warn(
+                f"step {step + 1}, t = {state.t:.6g} s: {why}; retrying with dt = "
+                f"{dt * self.retry_factor:.3g} s (attempt {attempt + 1}/{self.max_retries})",
+                stacklevel=2,
+            )
+            dt *= self.retry_factor
+        raise SimulationError(
+            f"step {step + 1}, t = {state.t:.6g} s: still failing after {self.max_retries} "
+            f"retries with dt down to {dt:.3g} s ({why})"
+        )
 
     def remove_lost(self, state: ParticleState, step: int) -> ParticleState:
         """Drop fluid particles outside the domain (policy ``out_of_domain = remove``).
@@ -301,7 +348,7 @@ class Simulation(nn.Module):
                 dt = self.stable_dt(state)
                 if math.isfinite(t_end):
                     dt = min(dt, t_end - state.t)
-                state = self.forward(state, dt)
+                state = self._step_with_policy(state, dt, step)
                 step += 1
                 if probing and state.t >= next_probe - eps:
                     writer.write_series("probes", self.probes.sample(state))
