@@ -7,9 +7,10 @@ import time
 
 import torch
 
-torch.set_num_threads(1)
 from torchsph.cli import compose
 from torchsph.simulation import Simulation
+
+torch.set_num_threads(1)
 
 
 def t_step(over, n=15):
@@ -26,7 +27,7 @@ def t_step(over, n=15):
 
 
 res = {}
-for r in range(2):
+for _r in range(2):
     for name, over in (
         ("full", []),
         ("nu=0", ["scene.nu=0"]),
