@@ -180,3 +180,36 @@ def test_failed_step_retry_policy(policy):
     assert info.steps == 3 and sim.n_retries == 6
     assert dts[:3] == [3e-4, 1.5e-4, 7.5e-5]
     assert abs(out.t - 3 * 7.5e-5) < 1e-15
+
+
+@pytest.mark.parametrize(
+    "override, words",
+    [
+        ("kernel.h_factor=0.5", ["kernel.h_factor", "0.5", "[1, 3]"]),
+        ("runtime.device=cuda:7", ["runtime.device", "cuda:7"]),
+        ("runtime.device=tpu", ["runtime.device", "tpu"]),
+        ("scene.dx=0.2", ["scene.dx", "too coarse"]),
+        ("scene.t_end=0", ["scene.t_end"]),
+        ("output.fields=[x,vorticity]", ["output.fields", "vorticity"]),
+        ("neighbours.out_of_domain=ignore", ["neighbours.out_of_domain", "ignore", "remove"]),
+        ("runtime.retry_factor=2", ["runtime.retry_factor", "(0, 1)"]),
+        ("solver.rtol=-1", ["solver", "rtol"]),
+        ("scheme.dt=0", ["scheme.dt", "> 0"]),
+    ],
+)
+def test_more_bad_inputs(tmp_path, capsys, override, words):
+    rc, _ = _run(tmp_path, "bad", ["scene.t_end=0.01", override])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    for w in words:
+        assert w in err, (w, err)
+
+
+@pytest.mark.parametrize("content", [None, b"not a checkpoint"])
+def test_missing_or_corrupt_restart(tmp_path, capsys, content):
+    ck = tmp_path / "ck.pt"
+    if content is not None:
+        ck.write_bytes(content)
+    rc, _ = _run(tmp_path, "r", ["scene.t_end=0.01", f"restart={ck}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "ck.pt" in err, err
