@@ -127,6 +127,7 @@ class ISPH(nn.Module):
         surface_offset: float = 0.5,
         surface_extrapolation: str = "lagged",
         walls: str = "active",
+        pressure_gradient: str = "sum",
         wall_guard: float = 0.8,
         shifting: float = 0.0,
         u_ref: float = 1.0,
@@ -157,6 +158,11 @@ class ISPH(nn.Module):
         if walls not in ("active", "mirror"):
             raise ValueError(f"scheme.walls = {walls!r}: allowed 'active', 'mirror'")
         self.walls = walls
+        if pressure_gradient not in ("sum", "difference"):
+            raise ValueError(
+                f"scheme.pressure_gradient = {pressure_gradient!r}: allowed 'sum', 'difference'"
+            )
+        self.pressure_gradient = pressure_gradient
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self.last_stats: dict = {}
         self._initialised = False
@@ -281,9 +287,10 @@ class ISPH(nn.Module):
         nrm = -gw / torch.linalg.vector_norm(gw, dim=-1, keepdim=True).clamp(min=1e-30)
         big = torch.full((n,), float("inf"), dtype=u.dtype, device=u.device)
         dmin = big.scatter_reduce(0, pairs.i[sel], pairs.r_ij[sel], reduce="amin")
-        uw = scatter_sum(
-            v_wall[pairs.j[sel]] * pairs.w_ij[sel][:, None], pairs.i[sel], n
-        ) / scatter_sum(pairs.w_ij[sel], pairs.i[sel], n).clamp(min=1e-30)[:, None]
+        uw = (
+            scatter_sum(v_wall[pairs.j[sel]] * pairs.w_ij[sel][:, None], pairs.i[sel], n)
+            / scatter_sum(pairs.w_ij[sel], pairs.i[sel], n).clamp(min=1e-30)[:, None]
+        )
         un = dot(u - uw, nrm)
         close = (dmin < self.wall_guard * self.dx) & (state.kind == FLUID) & (un < 0)
         return torch.where(close[:, None], u - un[:, None] * nrm, u)
@@ -445,10 +452,15 @@ class ISPH(nn.Module):
         )
 
         # 3. correction and update
-        dp = p[pairs.j] - p[pairs.i]
-        if mirror:
-            dp = torch.where(wj, dp_wall, dp)
-        grad_p = self._grad_diff(dp, V, pairs, L)
+        if self.pressure_gradient == "sum" and not mirror:
+            # sum form sum_j V_j (p_i + p_j) gradW_ij = -D^T (V inner product): with the
+            # difference divergence an energy-stable pair (NUMERICS §5.4)
+            grad_p = pairs.sum_i((V[pairs.j] * (p[pairs.i] + p[pairs.j]))[:, None] * pairs.gradW_ij)
+        else:
+            dp = p[pairs.j] - p[pairs.i]
+            if mirror:
+                dp = torch.where(wj, dp_wall, dp)
+            grad_p = self._grad_diff(dp, V, pairs, L)
         grad_p = torch.where(fl, grad_p, torch.zeros_like(grad_p))
         u_new = torch.where(fl, u_star - (dt / rho0) * grad_p, v_wall)
         if wp is not None and self.wall_guard > 0:
@@ -498,6 +510,7 @@ CONFIG_KEYS = {
     "surface_offset": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
     "surface_extrapolation": _str({"none", "gravity", "lagged"}),
     "walls": _str({"active", "mirror"}),
+    "pressure_gradient": _str({"sum", "difference"}),
     "wall_guard": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx; 0 = off)"),
     "shifting": _num(
         lambda v: 0 <= v <= 10, "a number in [0, 10] or null (scene default)", nullable=True

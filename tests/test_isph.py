@@ -1,0 +1,99 @@
+"""ISPH (projection) validation: hydrostatic tank, start-up Poiseuille, Taylor-Green slope,
+dam-break run (slow). Numbers asserted are errors against analytic solutions and solver
+iteration counts; see the module docstring of torchsph.schemes.isph for the scheme."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchsph.simulation import Simulation
+
+
+def make(scene: str, overrides=(), **scene_kw) -> Simulation:
+    from torchsph.cli import compose
+
+    ov = [f"scene={scene}", "scheme=isph"] + [f"scene.{k}={v}" for k, v in scene_kw.items()]
+    return Simulation.from_config(compose(ov + list(overrides)))
+
+
+def run(sim: Simulation, t_end: float, state=None):
+    """Step to t_end; returns (state, per-step solver stats)."""
+    state = sim.initial_state() if state is None else state
+    stats = []
+    while state.t < t_end - 1e-12:
+        state = sim(state, min(sim.stable_dt(state), t_end - state.t))
+        stats.append(dict(sim.scheme.last_stats, t=state.t))
+    return state, stats
+
+
+def test_config_keys_and_bad_value():
+    from torchsph.config import ConfigError
+
+    sim = make("hydrostatic", dx=0.05)
+    assert sim.scheme.name == "isph"
+    with pytest.raises(ConfigError, match="scheme.walls"):
+        make("hydrostatic", ["scheme.walls=bogus"], dx=0.05)
+
+
+def test_hydrostatic_tank_2s():
+    """2 s at rest: |p - rho g (H - z)| <= 1% rho g H on every fluid particle, |u| <= 1e-3
+    sqrt(gH), every solve converged. coarse_size=50 so that the multigrid has 3 levels."""
+    sim = make("hydrostatic", ["solver.coarse_size=50"], dx=0.02, t_end=2.0)
+    state, stats = run(sim, 2.0)
+    sc = sim.scene
+    H, g = sc.info["H"], 9.81
+    f = state.kind == 0
+    rel = float((state.p - sc.analytic["p"](state.x))[f].abs().max() / (sc.rho0 * g * H))
+    vmax = float(state.v[f].norm(dim=1).max() / math.sqrt(g * H))
+    print(f"hydrostatic: max |dp|/(rho g H) = {rel:.2e}, max |u|/sqrt(gH) = {vmax:.2e}")
+    assert rel < 0.01, rel
+    assert vmax < 1e-3, vmax
+    assert all(s["converged"] for s in stats)
+    assert max(s["iterations"] for s in stats) <= 15
+
+
+def test_hydrostatic_float32_runs():
+    sim = make("hydrostatic", ["runtime.dtype=float32", "solver.rtol=1e-5"], dx=0.03)
+    state, stats = run(sim, 0.2)
+    assert state.x.dtype == torch.float32
+    f = state.kind == 0
+    rel = float((state.p - sim.scene.analytic["p"](state.x))[f].abs().max() / (1000 * 9.81 * 0.3))
+    assert rel < 0.01, rel
+
+
+def test_poiseuille_startup_profile():
+    """Start-up Poiseuille (Morris et al. 1997 set-up) against the series solution: max error
+    <= 2% of u_max at t = 0.6 s (the slowest mode has decayed to 0.27%)."""
+    sim = make("poiseuille", dx=1e-4, t_end=0.6)
+    state, stats = run(sim, 0.6)
+    f = state.kind == 0
+    ue = sim.scene.analytic["v"](state.x, state.t)
+    umax = sim.scene.info["u_max"]
+    err = float((state.v - ue)[f].abs().max() / umax)
+    print(f"poiseuille: max |u - u_series| / u_max = {err:.3e} ({len(stats)} steps)")
+    assert err < 0.02, err
+    assert all(s["converged"] for s in stats)
+
+
+def tg_error(dx: float) -> float:
+    sim = make("taylor_green", dx=dx, t_end=1.0)
+    state, _ = run(sim, 1.0)
+    ve = sim.scene.analytic["v"](state.x, state.t)
+    return float(
+        (state.v - ve).norm(dim=1).pow(2).mean().sqrt() / ve.norm(dim=1).pow(2).mean().sqrt()
+    )
+
+
+@pytest.mark.slow
+def test_taylor_green_three_resolutions():
+    """Re = 100 to t = 1: relative L2 velocity error at dx = 1/16, 1/32, 1/64; fitted slope."""
+    dxs = [1 / 16, 1 / 32, 1 / 64]
+    errs = [tg_error(dx) for dx in dxs]
+    slope = np.polyfit(np.log(dxs), np.log(errs), 1)[0]
+    print(f"taylor-green: errors {errs}, slope {slope:.2f}")
+    assert errs[-1] < errs[0]
+    assert slope > 0.8, slope
