@@ -13,6 +13,9 @@ from pathlib import Path
 VIZ_COMMANDS = ("plot", "animate", "report")
 
 
+AUTO_ONE_THREAD_BELOW = 20_000  # particles; runtime.threads = 0 (auto) uses one thread below
+
+
 def _setup_runtime(rt: dict) -> None:
     import torch
 
@@ -43,6 +46,10 @@ def run_from_config(cfg, run_dir: Path) -> Path:
     if rank0:
         (run_dir / "config_resolved.yaml").write_text(resolved)
     sim = Simulation.from_config(c)
+    if c["runtime"]["threads"] == 0 and sim.scene.state.n < AUTO_ONE_THREAD_BELOW:
+        # small runs: one thread (OpenMP barriers cost more than two threads gain, and far
+        # more on a busy machine: measured 20x slower with 2 threads under load)
+        torch.set_num_threads(1)
     out = c["output"]
     stem = out["name"] or c["scene"]["name"]
     h5 = run_dir / f"{stem}.h5"
