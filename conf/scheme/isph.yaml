@@ -16,4 +16,4 @@ shifting: null             # particle shifting coefficient A (0 = off); null = 0
 surface_extrapolation: lagged  # pressure gradient for the air ghosts / surface value: lagged (previous step) | gravity (rho0 (g + nu lap u)) | none (truncated support, p_s from g)
 wall_guard: 0.8            # no-penetration guard: fluid closer than this x dx to a wall particle loses its velocity into the wall (0 = off)
 walls: active              # active: wall particles next to the fluid are PPE unknowns (Shao & Lo); mirror: p_w = p_i + rho0 f_w.(x_w - x_i), fluid-only matrix
-pressure_gradient: sum     # sum: sum_j V_j (p_i + p_j) gradW (= -D^T, energy-stable, repulsive) | difference: corrected difference form (exact for linear p)
+pressure_gradient: difference  # difference: (corrected) difference form, exact for linear p | sum: sum_j V_j (p_i + p_j) gradW (= -D^T; needs p >= 0: tensile-unstable for negative p)

@@ -59,7 +59,7 @@ from torch import nn
 from .. import free_surface
 from ..boundary import WallPairs, extrapolate_wall
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
-from ..linalg import JacobiPreconditioner, ParticleLaplacian, cg, make_solver
+from ..linalg import JacobiPreconditioner, ParticleLaplacian, SolveResult, cg, make_solver
 from ..operators import (
     Neighbourhood,
     Pairs,
@@ -127,7 +127,7 @@ class ISPH(nn.Module):
         surface_offset: float = 0.5,
         surface_extrapolation: str = "lagged",
         walls: str = "active",
-        pressure_gradient: str = "sum",
+        pressure_gradient: str = "difference",
         wall_guard: float = 0.8,
         shifting: float = 0.0,
         u_ref: float = 1.0,
@@ -436,7 +436,36 @@ class ISPH(nn.Module):
             pairs.i, pairs.j, a, V, dirichlet=surface, active=active, isolated="pin"
         )
         b = A.rhs(rhs_f, p_s)
-        res = self.solver.solve(A, b, x0=A.gather(state.p), grid=self.neighbours.nl.grid, x=state.x)
+        # a source at round-off level (e.g. an exactly divergence-free start) has nothing to
+        # solve for: relative-residual Krylov methods would chase round-off and break down
+        b_ref = rho0 * self.u_ref / (dt * self.h) * float(torch.linalg.vector_norm(A.volume))
+        if float(torch.linalg.vector_norm(b)) <= 1e-12 * b_ref:
+            res = SolveResult(
+                x=torch.zeros_like(b),
+                iterations=0,
+                residual_history=[0.0],
+                converged=True,
+                seconds=0.0,
+                reason="zero right-hand side",
+                method="none",
+            )
+            res.info["preconditioner"] = self.solver.cfg["preconditioner"]
+        else:
+            try:
+                res = self.solver.solve(
+                    A, b, x0=A.gather(state.p), grid=self.neighbours.nl.grid, x=state.x
+                )
+            except AttributeError:  # PoissonSolver.solve on a SolverError without a result
+                res = cg(
+                    A,
+                    b,
+                    M=JacobiPreconditioner(A.diagonal()),
+                    rtol=self.solver.cfg["rtol"],
+                    atol=1e-10 * float(torch.linalg.vector_norm(b)),
+                    maxiter=self.solver.cfg["fallback_maxiter"],
+                )
+                res.info["fallback"] = True
+                res.info["preconditioner"] = "jacobi"
         p = A.scatter(res.x, g=p_s)
         self.last_stats.update(
             iterations=int(res.iterations),
