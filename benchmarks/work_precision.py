@@ -148,6 +148,7 @@ def main(argv=None):
     ap.add_argument("--cases", nargs="+", default=list(CASES))
     ap.add_argument("--schemes", nargs="+", default=None, help="default: every available")
     ap.add_argument("--dt-factor", type=float, default=1.0)
+    ap.add_argument("--dxs", type=float, nargs="+", default=None, help="override the spacings")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=OUT)
     a = ap.parse_args(argv)
@@ -159,7 +160,7 @@ def main(argv=None):
         spec = CASES[case]
         for scheme in schemes:
             for ops in operator_sets(scheme):
-                for dx in spec["quick"] if a.quick else spec["dxs"]:
+                for dx in a.dxs or (spec["quick"] if a.quick else spec["dxs"]):
                     try:
                         r = run_case(case, scheme, ops, dx, spec["t"], a.dt_factor)
                     except (ConfigError, RuntimeError, ValueError) as exc:
