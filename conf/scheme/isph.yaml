@@ -17,3 +17,4 @@ surface_extrapolation: lagged  # pressure gradient for the air ghosts / surface 
 wall_guard: 0.8            # no-penetration guard: fluid closer than this x dx to a wall particle loses its velocity into the wall (0 = off)
 walls: active              # active: wall particles next to the fluid are PPE unknowns (Shao & Lo); mirror: p_w = p_i + rho0 f_w.(x_w - x_i), fluid-only matrix
 pressure_gradient: difference  # difference: (corrected) difference form, exact for linear p | sum: sum_j V_j (p_i + p_j) gradW (= -D^T; needs p >= 0: tensile-unstable for negative p)
+time_integration: midpoint # midpoint: x^{n+1/2} = x^n + dt/2 u^n, PPE and correction there, x^{n+1} = x^{n+1/2} + dt/2 u^{n+1} (Lind et al. 2012) | euler: PPE at x^n, x^{n+1} = x^n + dt u^{n+1}

@@ -127,6 +127,7 @@ class ISPH(nn.Module):
         surface_offset: float = 0.5,
         surface_extrapolation: str = "lagged",
         walls: str = "active",
+        time_integration: str = "midpoint",
         pressure_gradient: str = "difference",
         wall_guard: float = 0.8,
         shifting: float = 0.0,
@@ -158,6 +159,11 @@ class ISPH(nn.Module):
         if walls not in ("active", "mirror"):
             raise ValueError(f"scheme.walls = {walls!r}: allowed 'active', 'mirror'")
         self.walls = walls
+        if time_integration not in ("midpoint", "euler"):
+            raise ValueError(
+                f"scheme.time_integration = {time_integration!r}: allowed 'midpoint', 'euler'"
+            )
+        self.time_integration = time_integration
         if pressure_gradient not in ("sum", "difference"):
             raise ValueError(
                 f"scheme.pressure_gradient = {pressure_gradient!r}: allowed 'sum', 'difference'"
@@ -334,6 +340,9 @@ class ISPH(nn.Module):
         if not self._initialised:
             state = self.initialise(state)
         self._dt = dt
+        if self.time_integration == "midpoint":  # Lind et al. 2012: PPE at x^{n+1/2}
+            fl0 = (state.kind == FLUID)[:, None]
+            state = state.replace(x=state.x + 0.5 * dt * torch.where(fl0, state.v, 0.0 * state.v))
         state, pairs = self.neighbours.update(state)
         n, dtype = state.n, state.dtype
         fluid = state.kind == FLUID
@@ -494,7 +503,9 @@ class ISPH(nn.Module):
         u_new = torch.where(fl, u_star - (dt / rho0) * grad_p, v_wall)
         if wp is not None and self.wall_guard > 0:
             u_new = self._guard(state, pairs, wp, V, u_new, v_wall)
-        x_new = state.x + dt * torch.where(fl, u_new, torch.zeros_like(u_new))
+        x_new = state.x + (0.5 * dt if self.time_integration == "midpoint" else dt) * torch.where(
+            fl, u_new, torch.zeros_like(u_new)
+        )
         if self.density == "continuity":
             u_div = torch.where(fl, u_new, v_wall)
             rho_new = state.rho - dt * state.rho * self._div(u_div, V, pairs, L)
@@ -539,6 +550,7 @@ CONFIG_KEYS = {
     "surface_offset": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
     "surface_extrapolation": _str({"none", "gravity", "lagged"}),
     "walls": _str({"active", "mirror"}),
+    "time_integration": _str({"midpoint", "euler"}),
     "pressure_gradient": _str({"sum", "difference"}),
     "wall_guard": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx; 0 = off)"),
     "shifting": _num(
