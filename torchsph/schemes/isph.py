@@ -21,8 +21,20 @@ are the difference forms <div u>_i = sum_j V_j (u_j - u_i) . L_i gradW_ij and
 ``kernel_correction`` (exact for linear fields: a hydrostatic pressure gives exactly rho0 g).
 Volumes are V = m / rho0 (incompressible).
 
-Walls (dummy particles, Adami et al. 2012 geometry) carry the **consistent Neumann
-condition** of NUMERICS §5.4: at a wall n . grad p = rho0 n . (g + nu lap u - a_wall). Each
+Time integration (``time_integration``): ``midpoint`` (default; Lind et al. 2012, J.
+Comput. Phys. 231:1499) drifts to x^{n+1/2} = x^n + dt/2 u^n, does steps 1-3 there and ends
+with x^{n+1} = x^{n+1/2} + dt/2 u^{n+1}; ``euler`` does them at x^n with x^{n+1} = x^n +
+dt u^{n+1} (the pressure then lags the advection by one step).
+
+Walls, ``walls = active`` (default; Shao & Lo 2003): wall particles with a fluid neighbour
+are PPE unknowns with the source (rho0/dt) <div u*>_w, u*_w = u_wall + dt f_w; the part of
+their support beyond the outer wall layer (and the air part of near-surface fluid rows) is
+filled with ghosts p_g = p_i + grad p* . (x_g - x_i), grad p* = rho0 f (the Neumann datum
+below; ``surface_extrapolation`` picks the fluid-row estimate), which adds
+-grad p* . sum_{j active} a_ij x_ij to the right-hand side: a resting tank is then an
+exact discrete equilibrium (round-off level, test_isph.py). ``walls = mirror``: walls
+(dummy particles, Adami et al. 2012 geometry) carry the **consistent Neumann
+condition** of NUMERICS §5.4 pair-wise: at a wall n . grad p = rho0 n . (g + nu lap u - a_wall). Each
 wall particle w gets the extrapolated acceleration f_w = sum_f f_f W_wf / sum_f W_wf - a_w
 and, seen from fluid particle i, the mirrored pressure and predicted velocity
 
