@@ -567,6 +567,8 @@ class PoissonSolver:
             res = method(op, b, x0=x0, M=M, **kw)
         except SolverError as e:
             error, res = e, e.result
+            if res is None:  # no result to report (e.g. a non-finite right-hand side)
+                raise
         res.info["setup_seconds"] = getattr(M, "setup_seconds", 0.0)
         res.info["preconditioner"] = c["preconditioner"]
         if (
