@@ -71,7 +71,14 @@ from torch import nn
 from .. import free_surface
 from ..boundary import WallPairs, extrapolate_wall
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
-from ..linalg import JacobiPreconditioner, ParticleLaplacian, SolveResult, cg, make_solver
+from ..linalg import (
+    JacobiPreconditioner,
+    ParticleLaplacian,
+    SolverError,
+    SolveResult,
+    cg,
+    make_solver,
+)
 from ..operators import (
     Neighbourhood,
     Pairs,
@@ -476,7 +483,9 @@ class ISPH(nn.Module):
                 res = self.solver.solve(
                     A, b, x0=A.gather(state.p), grid=self.neighbours.nl.grid, x=state.x
                 )
-            except AttributeError:  # PoissonSolver.solve on a SolverError without a result
+            except SolverError as exc:  # no result to fall back from (e.g. non-finite rhs)
+                if exc.result is not None:
+                    raise
                 res = cg(
                     A,
                     b,
