@@ -291,6 +291,7 @@ class Neighbourhood:
         self.build_seconds = 0.0  # wall time spent in builds (synchronised on CUDA)
         self.version = 0  # bumped on every rebuild (caches keyed on it)
         self._last = None  # (x, version, pairs) of the last update
+        self._walls = None  # (version, WallPairs | None)
 
     def rebuild(self, state):
         """Build a new list from ``state.x``; returns the state in the list's order."""
@@ -321,6 +322,19 @@ class Neighbourhood:
         pairs = pair_geometry(state.x, self.nl, self.kernel, self.search)
         self._last = (state.x, self.version, pairs)
         return state, pairs
+
+    def wall_pairs(self, kind: torch.Tensor, pairs: Pairs):
+        """The fluid-wall pairs (:class:`torchsph.boundary.WallPairs`, None without walls) of
+        the current list, built once per rebuild and shared by every scheme."""
+        if self._walls is not None and self._walls[0] == self.version:
+            return self._walls[1]
+        from .boundary import WallPairs
+        from .state import FLUID, WALL
+
+        wall = kind == WALL
+        wp = WallPairs.from_pairs(pairs, wall, kind == FLUID) if bool(wall.any()) else None
+        self._walls = (self.version, wp)
+        return wp
 
     def restore(self, x_ref: torch.Tensor) -> None:
         """Rebuild the list exactly as it was from its build positions (restart)."""

@@ -191,7 +191,6 @@ class ISPH(nn.Module):
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self.last_stats: dict = {}
         self._initialised = False
-        self._wall_cache = (None, None)
 
     @property
     def h(self) -> float:
@@ -214,14 +213,8 @@ class ISPH(nn.Module):
         return dt
 
     # ------------------------------------------------------------------ pieces
-    def _wall_pairs(self, state: ParticleState, pairs: Pairs) -> WallPairs | None:
-        version, wp = self._wall_cache
-        if version == self.neighbours.version and wp is not None:
-            return wp
-        wall = state.kind == WALL
-        wp = WallPairs.from_pairs(pairs, wall, state.kind == FLUID) if bool(wall.any()) else None
-        self._wall_cache = (self.neighbours.version, wp)
-        return wp
+    def _wall_pairs(self, state, pairs):
+        return self.neighbours.wall_pairs(state.kind, pairs)
 
     def _shepard_to_walls(self, f: torch.Tensor, pairs: Pairs, wp: WallPairs, n: int):
         """Kernel average of the fluid field f (N, d) onto the wall particles (N, d)."""

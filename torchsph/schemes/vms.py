@@ -596,7 +596,6 @@ class VMS(nn.Module):
         self.solver_cfg = sol
         self.method = "bicgstab" if sol["method"] == "bicgstab" else "gmres"
         self.mg_options = {k: sol[k] for k in _MG_KEYS}
-        self._wall_cache = (None, None)
         self.last_stats: dict = {}
 
     @property
@@ -648,13 +647,7 @@ class VMS(nn.Module):
 
     # ------------------------------------------------------------------ pieces
     def _wall_pairs(self, state, pairs):
-        version, wp = self._wall_cache
-        if version == self.neighbours.version and wp is not None:
-            return wp
-        wall = state.kind == WALL
-        wp = WallPairs.from_pairs(pairs, wall, state.kind == FLUID) if bool(wall.any()) else None
-        self._wall_cache = (self.neighbours.version, wp)
-        return wp
+        return self.neighbours.wall_pairs(state.kind, pairs)
 
     def dirichlet_mask(self, state: ParticleState, pairs: Pairs) -> torch.Tensor:
         """Free-surface particles (p = 0), or the gauge particle without a free surface."""

@@ -23,7 +23,7 @@ import math
 import torch
 from torch import nn
 
-from ..boundary import WallPairs, extrapolate_wall
+from ..boundary import extrapolate_wall
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
 from ..consistent import OPERATOR_SETS, Operators
 from ..operators import (
@@ -130,7 +130,6 @@ class WCSPH(nn.Module):
             raise ValueError(f"scheme.density = {density!r}: allowed 'continuity', 'summation'")
         self.density = density
         self.shifting, self.u_ref = float(shifting), float(u_ref)
-        self._wall_cache = (None, None)
         # torch.compile (inductor) of the per-pair rate functions: fused gathers and
         # elementwise pair expressions; dynamic shapes (the pair count changes at rebuilds)
         self.compile = bool(compile)
@@ -163,17 +162,8 @@ class WCSPH(nn.Module):
         return dt
 
     # ------------------------------------------------------------------ rates
-    def _wall_pairs(self, state: ParticleState, pairs: Pairs) -> WallPairs | None:
-        version, wp = self._wall_cache
-        if version == self.neighbours.version and wp is not None:
-            return wp
-        wall = state.kind == WALL
-        if not bool(wall.any()):
-            wp = None
-        else:
-            wp = WallPairs.from_pairs(pairs, wall, state.kind == FLUID)
-        self._wall_cache = (self.neighbours.version, wp)
-        return wp
+    def _wall_pairs(self, state, pairs):
+        return self.neighbours.wall_pairs(state.kind, pairs)
 
     def _walls(self, state: ParticleState, pairs: Pairs, rho: torch.Tensor):
         """Pressure (N,), density (N,), viscous velocity (N, d) with wall rows extrapolated."""
