@@ -171,43 +171,57 @@ def fragmented(dx: float, *, seed: int = 0, n_drops: int = 150, dtype=None):
     x, wall = x[keep], wall[keep]
     jit = (torch.rand(x.shape, generator=g, dtype=dtype) * 2 - 1) * 0.1 * dx
     x = torch.where(wall[:, None], x, x + jit)
-    kernel = WendlandC2(2, 1.2 * dx)
-    search = NeighbourSearch(
-        support=kernel.support, lo=[-nw * dx, -nw * dx], hi=[Lx + nw * dx, Ly + 2 * dx]
+    return _free_surface_problem(
+        "fragmented",
+        x,
+        wall,
+        dx,
+        lo=[-nw * dx, -nw * dx],
+        hi=[Lx + nw * dx, Ly + 2 * dx],
+        generator=g,
+        dirichlet=lambda V, kind, pairs, kernel: (kind == 0) & (shepard(V, pairs) < 0.9),
     )
+
+
+def _free_surface_problem(name, x, wall, dx, *, lo, hi, generator, dirichlet, **extra):
+    """Shared tail of the free-surface problems: neighbour list (timed), pair geometry,
+    volumes dx^d, Dirichlet mask ``dirichlet(V, kind, pairs, kernel)``, walls inactive, and
+    the stand-in source f = 1 + 0.5 sin(3 pi x) cos(2 pi y) + 0.2 noise."""
+    dim = x.shape[1]
+    kind = wall.to(torch.int8)
+    kernel = WendlandC2(dim, 1.2 * dx)
+    search = NeighbourSearch(support=kernel.support, lo=lo, hi=hi)
     t0 = time.perf_counter()
     nl = search.build(x)
     t_nl = time.perf_counter() - t0
-    x, wall = x[nl.order], wall[nl.order]
+    x, kind = x[nl.order], kind[nl.order]
     pairs = pair_geometry(x, nl, kernel)
-    V = torch.full((x.shape[0],), dx * dx, dtype=dtype)
-    S = shepard(V, pairs)
-    fluid = ~wall
-    dirichlet = fluid & (S < 0.9)
-    noise = torch.randn(x.shape[0], generator=g, dtype=dtype)
+    V = torch.full((x.shape[0],), dx**dim, dtype=x.dtype)
+    fluid = kind == 0
+    noise = torch.randn(x.shape[0], generator=generator, dtype=x.dtype)
     f = 1.0 + 0.5 * torch.sin(3 * math.pi * x[:, 0]) * torch.cos(2 * math.pi * x[:, 1])
-    f = f + 0.2 * noise
     return dict(
-        name="fragmented",
-        dim=2,
+        name=name,
+        dim=dim,
         x=x,
         nl=nl,
         pairs=pairs,
         V=V,
-        dirichlet=dirichlet,
+        dirichlet=dirichlet(V, kind, pairs, kernel),
         active=fluid,
-        f=f,
+        f=f + 0.2 * noise,
         g=None,
         p_exact=None,
         dx=dx,
         t_neighbours=t_nl,
         n_fluid=int(fluid.sum()),
+        **extra,
     )
 
 
 def snapshot(path: str, frame: int = -1, *, seed: int = 0, dtype=None):
     """A real free-surface snapshot: one frame of a torchsph run file (e.g. a WCSPH dam break
-    after the wall impact). Free surface by the position divergence
+    after the wall impact). Free surface by the kernel number density
     (:func:`torchsph.free_surface.detect`), walls as inactive Neumann dummies; the same
     stand-in source as ``fragmented``."""
     import h5py
@@ -223,38 +237,17 @@ def snapshot(path: str, frame: int = -1, *, seed: int = 0, dtype=None):
         t = float(fr.attrs["t"])
         dx = float(fh.attrs["dx"])
         h_fac = float(fh.attrs["h"]) / dx
-    dim = x.shape[1]
-    kernel = WendlandC2(dim, 1.2 * dx)  # as the other problems
-    lo = (x.min(0).values - dx).tolist()
-    hi = (x.max(0).values + dx).tolist()
-    search = NeighbourSearch(support=kernel.support, lo=lo, hi=hi)
-    t0 = time.perf_counter()
-    nl = search.build(x)
-    t_nl = time.perf_counter() - t0
-    x, kind = x[nl.order], kind[nl.order]
-    pairs = pair_geometry(x, nl, kernel)
-    V = torch.full((x.shape[0],), dx**dim, dtype=dtype)
-    fluid = kind == 0
-    dirichlet = free_surface.detect(V, kind, pairs, method="number_density", w0=kernel.w0())
-    g = torch.Generator().manual_seed(seed)
-    noise = torch.randn(x.shape[0], generator=g, dtype=dtype)
-    f = 1.0 + 0.5 * torch.sin(3 * math.pi * x[:, 0]) * torch.cos(2 * math.pi * x[:, 1])
-    f = f + 0.2 * noise
-    return dict(
-        name=f"snapshot_t{t:.2f}",
-        dim=dim,
-        x=x,
-        nl=nl,
-        pairs=pairs,
-        V=V,
-        dirichlet=dirichlet,
-        active=fluid,
-        f=f,
-        g=None,
-        p_exact=None,
-        dx=dx,
-        t_neighbours=t_nl,
-        n_fluid=int(fluid.sum()),
+    return _free_surface_problem(
+        f"snapshot_t{t:.2f}",
+        x,
+        kind != 0,
+        dx,
+        lo=(x.min(0).values - dx).tolist(),
+        hi=(x.max(0).values + dx).tolist(),
+        generator=torch.Generator().manual_seed(seed),
+        dirichlet=lambda V, kind, pairs, kernel: free_surface.detect(
+            V, kind, pairs, method="number_density", w0=kernel.w0()
+        ),
         h_factor_of_run=h_fac,
     )
 
