@@ -27,6 +27,8 @@ class Scene:
         length: reference length [m] (e.g. water depth H).
         open_hi: per-axis open upper faces (a free surface with no lid: splashes may leave the
             grid upwards without stopping the run); None = all closed.
+        disordering: whether the flow rearranges the particles strongly enough (breaking
+            waves, vortices) that schemes shift them by default (``scheme.shifting=null``).
         info: scene-specific numbers (e.g. tank geometry, probe points).
         analytic: optional callables of (x, t) for validation (``'v'``, ``'p'``).
     """
@@ -45,6 +47,7 @@ class Scene:
     free_surface: bool
     length: float = 1.0
     open_hi: list[bool] | None = None
+    disordering: bool = False
     info: dict = field(default_factory=dict)
     analytic: dict[str, Callable] = field(default_factory=dict)
 

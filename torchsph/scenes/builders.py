@@ -126,6 +126,7 @@ def taylor_green(
     state = state.replace(p=p_exact(x))
     return Scene(
         name="taylor_green",
+        disordering=True,
         state=state,
         dx=dx,
         lo=[0.0, 0.0],
@@ -253,6 +254,7 @@ def dam_break(
     dom_hi = [tank_length + pad] + ([width + pad] if dim == 3 else []) + [2.0 * tank_height]
     return Scene(
         name="dam_break",
+        disordering=True,
         state=state,
         dx=dx,
         lo=dom_lo,

@@ -115,10 +115,11 @@ class ISPH(nn.Module):
             factor; keeps the first steps of a flow starting from rest short).
         surface_method, surface_threshold: free-surface detection (None = default).
         surface_offset: delta / dx of the surface Dirichlet value (see module docstring).
-        shifting: shifting coefficient A (0 = off): dr_i = -A h u_ref dt grad C_i with
-            grad C_i = sum_j V_j [1 + 0.2 (W_ij / W(dx))^4] gradW_ij; at free-surface
-            particles only the tangential part is kept (Lind et al. 2012).
-        u_ref: velocity scale [m/s] (shifting).
+        shifting: shifting coefficient A (0 = off): dr_i = -A h |u|max dt grad C_i with
+            grad C_i = sum_j V_j [1 + 0.2 (W_ij / W(dx))^4] gradW_ij, |dr_i| <= 0.1 dx; at
+            free-surface particles only the tangential part is kept (Lind et al. 2012;
+            |u|max, the current largest fluid speed, as in Sun et al. 2017).
+        u_ref: velocity scale [m/s] (zero-source test of the Poisson equation).
     """
 
     name = "isph"
@@ -332,10 +333,18 @@ class ISPH(nn.Module):
         w_dx = self.neighbours.kernel.w(torch.as_tensor(self.dx, dtype=V.dtype))
         f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
         gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
-        dr = -self.shifting * self.h * self.u_ref * dt * gradC
+        # velocity scale: the largest fluid speed now (Sun et al. 2017 use U_max), so that
+        # a fluid at rest is not shifted by the truncated support at its surface
+        u_max = torch.where(fluid, torch.linalg.vector_norm(state.v, dim=-1), 0.0).amax()
+        dr = -self.shifting * self.h * u_max * dt * gradC
         if surface is not None:
             dr_t = dr - dot(dr, normal)[:, None] * normal
             dr = torch.where(surface[:, None], dr_t, dr)
+        # at most 0.1 dx per step: a truncated support (a surface corner next to a wall) can
+        # give |grad C| >> 1/h and would shift a particle through the wall
+        cap = 0.1 * self.dx
+        mag = torch.linalg.vector_norm(dr, dim=-1, keepdim=True)
+        dr = dr * (cap / mag.clamp(min=cap))
         return torch.where(fluid[:, None], dr, torch.zeros_like(dr))
 
     # ------------------------------------------------------------------ step
@@ -596,8 +605,8 @@ def cross_check(cfg: dict) -> None:
 def from_config(cfg: dict, *, neighbours, scene, solver=None) -> ISPH:
     """ISPH from the validated scheme group (without ``name``) and the solver group."""
     kw = dict(cfg)
-    if kw.get("shifting") is None:
-        kw["shifting"] = 0.0
+    if kw.get("shifting") is None:  # scene default: on where the flow disorders particles
+        kw["shifting"] = 2.0 if scene.disordering else 0.0
     return ISPH(
         neighbours=neighbours,
         solver=make_solver(solver),
