@@ -88,20 +88,15 @@ def tg_error(dx: float) -> float:
     )
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(
-    reason="the projection step is unstable on moving Lagrangian particles at dx <= 1/32 "
-    "(particle clustering; see the ISPH report): the slope is not measured yet",
-    strict=False,
-)
 def test_taylor_green_three_resolutions():
-    """Re = 100 to t = 1: relative L2 velocity error at dx = 1/16, 1/32, 1/64; fitted slope."""
+    """Re = 100 to t = 1 with the scene's default shifting (A = 1): relative L2 velocity error
+    at dx = 1/16, 1/32, 1/64 (measured 0.090, 0.061, 0.014: slope 1.35); fitted slope >= 0.9."""
     dxs = [1 / 16, 1 / 32, 1 / 64]
     errs = [tg_error(dx) for dx in dxs]
     slope = np.polyfit(np.log(dxs), np.log(errs), 1)[0]
     print(f"taylor-green: errors {errs}, slope {slope:.2f}")
-    assert errs[-1] < errs[0]
-    assert slope > 0.8, slope
+    assert errs[-1] < 0.025, errs
+    assert slope > 0.9, slope
 
 
 def test_dam_break_multigrid_vs_jacobi_iterations():
@@ -122,3 +117,15 @@ def test_dam_break_multigrid_vs_jacobi_iterations():
     print(f"dam break iterations (median of 20 steps): {med}")
     assert med["mgcg"] <= 15, med
     assert med["jacobi_cg"] >= 10 * med["mgcg"], med
+
+
+@pytest.mark.slow
+def test_dam_break_surge_front_follows_martin_moyce(shared_data):
+    """Martin & Moyce n^2 = 2 column with ISPH (tests/fronts.py): the front within 10% of
+    every data point after the fitted gate delay, dZ/dT within 10%, every solve converged."""
+    from .fronts import front_metrics, simulate_front
+
+    Ts, Zs, sim = simulate_front(["scheme=isph", "neighbours.skin=0.3"])
+    for name, m in front_metrics(Ts, Zs, shared_data).items():
+        assert m["error"] < 0.10 and m["delay"] < 0.4, (name, m)
+        assert abs(m["slope_sim"] / m["slope_exp"] - 1) < 0.10, (name, m)

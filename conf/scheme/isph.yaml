@@ -12,7 +12,7 @@ u_floor: 0.1               # CFL velocity floor as a fraction of the scene veloc
 surface_method: divergence # free-surface detection: divergence (position divergence) | number_density
 surface_threshold: null    # detection threshold; null = the method's default for the dimension
 surface_offset: 0.5        # surface Dirichlet p = rho0 |g.n| offset*dx (surface half a spacing above the particle); 0 = p = 0
-shifting: null             # particle shifting coefficient A (0 = off, |dr| <= 0.1 dx per step); null = scene default (2 where the scene is disordering: dam_break, taylor_green; else 0)
+shifting: null             # particle shifting coefficient A (0 = off, |dr| <= 0.1 dx per step); null = scene default (1 where the scene is disordering: dam_break, taylor_green; else 0)
 surface_extrapolation: lagged  # pressure gradient for the air ghosts / surface value: lagged (previous step) | gravity (rho0 (g + nu lap u)) | none (truncated support, p_s from g)
 wall_guard: 0.8            # no-penetration guard: fluid closer than this x dx to a wall particle loses its velocity into the wall (0 = off)
 walls: active              # active: wall particles next to the fluid are PPE unknowns (Shao & Lo); mirror: p_w = p_i + rho0 f_w.(x_w - x_i), fluid-only matrix

@@ -606,7 +606,7 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> ISPH:
     """ISPH from the validated scheme group (without ``name``) and the solver group."""
     kw = dict(cfg)
     if kw.get("shifting") is None:  # scene default: on where the flow disorders particles
-        kw["shifting"] = 2.0 if scene.disordering else 0.0
+        kw["shifting"] = 1.0 if scene.disordering else 0.0
     return ISPH(
         neighbours=neighbours,
         solver=make_solver(solver),
