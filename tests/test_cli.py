@@ -56,6 +56,22 @@ def test_console_script_writes_frames(tmp_path):
         assert "scene:" in f.attrs["config"] and "hydrostatic" in f.attrs["config"]
 
 
+@pytest.mark.parametrize("scheme", ["isph", "vms"])
+def test_implicit_scheme_run_writes_solver_series(tmp_path, scheme):
+    """The CLI run of an implicit scheme records one solver row per step (numeric columns:
+    iterations, residual, converged, ...) in /solver."""
+    from torchsph.io import RunFile
+
+    rc, run_dir = _run(tmp_path, scheme, [f"scheme={scheme}", "scene.t_end=0.05"])
+    assert rc == 0
+    (h5,) = run_dir.glob("*.h5")
+    rf = RunFile(h5)
+    solver = rf.series("solver")
+    assert len(solver["t"]) == len(solver["step"]) > 0
+    assert np.all(solver["converged"]) and np.all(solver["iterations"] >= 0)
+    assert np.all(np.diff(solver["t"]) > 0)
+
+
 @pytest.mark.parametrize(
     "override, words",
     [

@@ -358,8 +358,9 @@ class Simulation(nn.Module):
                     else:  # every step
                         next_probe = state.t
                 stats = getattr(self.scheme, "last_stats", None)  # implicit schemes' solves
-                if writer is not None and stats:
-                    writer.write_series("solver", {"t": state.t, "step": step, **stats})
+                if writer is not None and stats:  # numeric columns (not e.g. the method name)
+                    num = {k: v for k, v in stats.items() if not isinstance(v, str)}
+                    writer.write_series("solver", {"t": state.t, "step": step, **num})
                 if check_every and step % check_every == 0:
                     state = self.remove_lost(state, step)
                     self.check(state, step)

@@ -89,6 +89,7 @@ from ..operators import (
     scatter_sum,
     viscous_morris,
 )
+from ..shifting import shift_displacement
 from ..state import FLUID, WALL, ParticleState
 
 
@@ -328,24 +329,18 @@ class ISPH(nn.Module):
         return torch.einsum("nab,nab->n", L, g)
 
     def shift(self, state, pairs, V, dt, surface, normal) -> torch.Tensor:
-        """Particle shifting displacement (N, d) [m] (fluid only; tangential at the surface)."""
-        fluid = state.kind == FLUID
-        w_dx = self.neighbours.kernel.w(torch.as_tensor(self.dx, dtype=V.dtype))
-        f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
-        gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
-        # velocity scale: the largest fluid speed now (Sun et al. 2017 use U_max), so that
-        # a fluid at rest is not shifted by the truncated support at its surface
-        u_max = torch.where(fluid, torch.linalg.vector_norm(state.v, dim=-1), 0.0).amax()
-        dr = -self.shifting * self.h * u_max * dt * gradC
-        if surface is not None:
-            dr_t = dr - dot(dr, normal)[:, None] * normal
-            dr = torch.where(surface[:, None], dr_t, dr)
-        # at most 0.1 dx per step: a truncated support (a surface corner next to a wall) can
-        # give |grad C| >> 1/h and would shift a particle through the wall
-        cap = 0.1 * self.dx
-        mag = torch.linalg.vector_norm(dr, dim=-1, keepdim=True)
-        dr = dr * (cap / mag.clamp(min=cap))
-        return torch.where(fluid[:, None], dr, torch.zeros_like(dr))
+        """Particle shifting displacement (N, d) [m] (torchsph.shifting)."""
+        return shift_displacement(
+            A=self.shifting,
+            state=state,
+            pairs=pairs,
+            V=V,
+            kernel=self.neighbours.kernel,
+            dx=self.dx,
+            dt=dt,
+            surface=surface,
+            normal=normal,
+        )
 
     # ------------------------------------------------------------------ step
     def initialise(self, state: ParticleState) -> ParticleState:

@@ -81,6 +81,7 @@ from ..linalg.krylov import SolverError, bicgstab, gmres
 from ..linalg.multigrid import BackgroundCellMultigrid, _csr, csr_rows
 from ..linalg.poisson import ParticleLaplacian
 from ..operators import Neighbourhood, Pairs, correction_matrix, dot, morris_weights, scatter_sum
+from ..shifting import shift_displacement
 from ..state import FLUID, WALL, ParticleState
 
 
@@ -823,26 +824,28 @@ class VMS(nn.Module):
         return out
 
     def shift(self, state: ParticleState, pairs: Pairs, sysm: BlockSystem, dt: float):
-        """Particle shifting (Lind et al. 2012; Sun et al. 2017 form), (N, d) [m]:
-        dr_i = -A h u_ref dt grad C_i, grad C_i = sum_j V_j [1 + 0.2 (W_ij / W(dx))^4] gradW_ij,
-        tangential only on free-surface particles; its mean speed |dr| / dt is the convective
-        velocity |a| in tau for the next step."""
+        """Particle shifting (torchsph.shifting), (N, d) [m], tangential only on free-surface
+        particles; its mean speed |dr| / dt is the convective velocity |a| in tau for the
+        next step."""
         V = state.m / state.rho
         fluid = state.kind == FLUID
         dx = float(V[fluid].mean()) ** (1.0 / state.dim)
-        w_dx = self.neighbours.kernel.w(torch.as_tensor(dx, dtype=V.dtype))
-        f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
-        gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
-        dr = -self.shifting * self.h * self.u_ref * dt * gradC
-        surf = sysm.dirichlet
-        if self.free_surface and bool(surf.any()):
+        surf = n = None
+        if self.free_surface and bool(sysm.dirichlet.any()):
+            surf = sysm.dirichlet
             gS = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)
             n = -gS / torch.linalg.vector_norm(gS, dim=-1, keepdim=True).clamp(min=1e-300)
-            dr = torch.where(surf[:, None], dr - dot(dr, n)[:, None] * n, dr)
-        lim = 0.1 * dx  # no more than 0.1 dx per step
-        mag = torch.linalg.vector_norm(dr, dim=-1, keepdim=True)
-        dr = dr * (lim / mag.clamp(min=lim))
-        return torch.where(fluid[:, None], dr, torch.zeros_like(dr))
+        return shift_displacement(
+            A=self.shifting,
+            state=state,
+            pairs=pairs,
+            V=V,
+            kernel=self.neighbours.kernel,
+            dx=dx,
+            dt=dt,
+            surface=surf,
+            normal=n,
+        )
 
     def guard(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
         """Kinematic no-penetration guard (as the ISPH scheme's): a fluid particle closer than

@@ -1,0 +1,50 @@
+"""Particle shifting for the incompressible schemes (Lind et al. 2012; Sun et al. 2017).
+
+    dr_i = -A h |u|max dt grad C_i,   grad C_i = sum_j V_j [1 + 0.2 (W_ij / W(dx))^4] gradW_ij,
+
+with |u|max the largest fluid speed now (so a fluid at rest is not shifted by the truncated
+support at its surface), only the tangential part kept on free-surface particles (Lind et al.
+2012), and |dr_i| <= cap dx: a truncated support (a surface corner next to a wall) can give
+|grad C| >> 1/h and would otherwise shift a particle through the wall.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .operators import Pairs, dot
+from .state import FLUID
+
+
+def shift_displacement(
+    *,
+    A: float,
+    state,
+    pairs: Pairs,
+    V: torch.Tensor,
+    kernel,
+    dx: float,
+    dt: float,
+    surface: torch.Tensor | None = None,
+    normal: torch.Tensor | None = None,
+    cap: float = 0.1,
+) -> torch.Tensor:
+    """Shifting displacement (N, d) [m] of the fluid particles (zero on walls).
+
+    Args: A shifting coefficient; state (x, v, kind); pairs; V (N,) volumes [m^3];
+    kernel (``w``, ``h``); dx spacing [m]; dt [s]; surface (N,) bool and normal (N, d) outward
+    unit normals (or None: no free surface); cap: largest |dr| per step in units of dx.
+    """
+    fluid = state.kind == FLUID
+    w_dx = kernel.w(torch.as_tensor(dx, dtype=V.dtype, device=V.device))
+    f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
+    gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
+    u_max = torch.where(fluid, torch.linalg.vector_norm(state.v, dim=-1), 0.0).amax()
+    dr = -A * kernel.h * u_max * dt * gradC
+    if surface is not None:
+        dr_t = dr - dot(dr, normal)[:, None] * normal
+        dr = torch.where(surface[:, None], dr_t, dr)
+    lim = cap * dx
+    mag = torch.linalg.vector_norm(dr, dim=-1, keepdim=True)
+    dr = dr * (lim / mag.clamp(min=lim))
+    return torch.where(fluid[:, None], dr, torch.zeros_like(dr))
