@@ -5,7 +5,9 @@
 with |u|max the largest fluid speed now (so a fluid at rest is not shifted by the truncated
 support at its surface), only the tangential part kept on free-surface particles (Lind et al.
 2012), and |dr_i| <= cap dx: a truncated support (a surface corner next to a wall) can give
-|grad C| >> 1/h and would otherwise shift a particle through the wall.
+|grad C| >> 1/h and would otherwise shift a particle through the wall. Next to walls the
+part of dr_i that points into the wall (along n_w = sum_walls V_w gradW_iw / |...|) is removed:
+shifting only moves particles along or away from a wall.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from __future__ import annotations
 import torch
 
 from .operators import Pairs, dot
-from .state import FLUID
+from .state import FLUID, WALL
 
 
 def shift_displacement(
@@ -44,6 +46,11 @@ def shift_displacement(
     if surface is not None:
         dr_t = dr - dot(dr, normal)[:, None] * normal
         dr = torch.where(surface[:, None], dr_t, dr)
+    wj = (state.kind == WALL)[pairs.j]
+    if bool(wj.any()):
+        g_w = pairs.sum_i(torch.where(wj, V[pairs.j], 0.0)[:, None] * pairs.gradW_ij)
+        n_w = g_w / torch.linalg.vector_norm(g_w, dim=-1, keepdim=True).clamp(min=1e-300)
+        dr = dr - dot(dr, n_w).clamp(min=0.0)[:, None] * n_w
     lim = cap * dx
     mag = torch.linalg.vector_norm(dr, dim=-1, keepdim=True)
     dr = dr * (lim / mag.clamp(min=lim))

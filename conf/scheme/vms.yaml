@@ -22,6 +22,6 @@ alpha: 0.0             # relaxed density invariance (Asai 2012): row-2 source rh
 air_ghosts: true       # free surface: the missing support holds ghosts p_i + grad p*.x (lagged grad p) in L_p
 oss: false             # orthogonal subscales: stabilise with -beta dt (L_p p - D pi^n), pi^n the previous G p
 wall_guard: 0.8        # fluid closer than this x dx to a wall particle loses its velocity into the wall (0 = off)
-shifting: 0.0          # particle shifting coefficient A (0 = off); |a| = mean |dr|/dt then enters tau
+shifting: null         # particle shifting coefficient A (0 = off; torchsph/shifting.py); null = scene default (1 where the scene is disordering: dam_break, taylor_green; else 0); |a| = mean |dr|/dt then enters tau
 velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse

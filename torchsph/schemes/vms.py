@@ -903,7 +903,9 @@ CONFIG_KEYS = {
     "air_ghosts": _bool(),
     "oss": _bool(),
     "wall_guard": _num(*NONNEG),
-    "shifting": _num(lambda v: 0 <= v <= 5, "a number in [0, 5]"),
+    "shifting": _num(
+        lambda v: 0 <= v <= 5, "a number in [0, 5] or null (scene default)", nullable=True
+    ),
     "velocity_block": _str({"auto", "multigrid", "jacobi"}),
     "cahouet_chabard": _bool(),
 }
@@ -926,6 +928,8 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
     kw = dict(cfg)
     kw["u_floor"] = kw.pop("u_floor") * scene.u_ref
     kw["u_ref"] = scene.u_ref
+    if kw.get("shifting") is None:  # scene default: on where the flow disorders particles
+        kw["shifting"] = 1.0 if scene.disordering else 0.0
     return VMS(
         neighbours=neighbours,
         rho0=scene.rho0,
