@@ -7,7 +7,10 @@ support at its surface), only the tangential part kept on free-surface particles
 2012), and |dr_i| <= cap dx: a truncated support (a surface corner next to a wall) can give
 |grad C| >> 1/h and would otherwise shift a particle through the wall. Next to walls the
 part of dr_i that points into the wall (along n_w = sum_walls V_w gradW_iw / |...|) is removed:
-shifting only moves particles along or away from a wall.
+shifting only moves particles along or away from a wall (``wall_tangential``; the VMS scheme
+needs it: without it a dx = 0.02 m dam break leaks a particle through the bottom at t = 0.4 s and
+87 block solves fail; the projection scheme runs better without it: with it the dx = 0.01 m
+dam-break front runs ahead along the bottom and the run fails at t = 0.4 s).
 """
 
 from __future__ import annotations
@@ -30,12 +33,14 @@ def shift_displacement(
     surface: torch.Tensor | None = None,
     normal: torch.Tensor | None = None,
     cap: float = 0.1,
+    wall_tangential: bool = False,
 ) -> torch.Tensor:
     """Shifting displacement (N, d) [m] of the fluid particles (zero on walls).
 
     Args: A shifting coefficient; state (x, v, kind); pairs; V (N,) volumes [m^3];
     kernel (``w``, ``h``); dx spacing [m]; dt [s]; surface (N,) bool and normal (N, d) outward
-    unit normals (or None: no free surface); cap: largest |dr| per step in units of dx.
+    unit normals (or None: no free surface); cap: largest |dr| per step in units of dx;
+    wall_tangential: drop the part of dr that points into a wall.
     """
     fluid = state.kind == FLUID
     w_dx = kernel.w(torch.as_tensor(dx, dtype=V.dtype, device=V.device))
@@ -47,7 +52,7 @@ def shift_displacement(
         dr_t = dr - dot(dr, normal)[:, None] * normal
         dr = torch.where(surface[:, None], dr_t, dr)
     wj = (state.kind == WALL)[pairs.j]
-    if bool(wj.any()):
+    if wall_tangential and bool(wj.any()):
         g_w = pairs.sum_i(torch.where(wj, V[pairs.j], 0.0)[:, None] * pairs.gradW_ij)
         n_w = g_w / torch.linalg.vector_norm(g_w, dim=-1, keepdim=True).clamp(min=1e-300)
         dr = dr - dot(dr, n_w).clamp(min=0.0)[:, None] * n_w

@@ -845,6 +845,7 @@ class VMS(nn.Module):
             dt=dt,
             surface=surf,
             normal=n,
+            wall_tangential=True,
         )
 
     def guard(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
