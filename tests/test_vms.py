@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -271,32 +272,39 @@ def test_narrow_channel_both_walls_in_support_converges():
     assert errs[0] / errs[1] > 3.0, errs
 
 
-def _front_and_energy(s):
-    f = s.kind == 0
-    front = float(s.x[f & (s.x[:, 1] < 0.1), 0].max())
-    return front, float(0.5 * (s.m[f] * (s.v[f] ** 2).sum(1)).sum())
+def _dam_break_history(scheme: str, t_end: float = 1.0, every: float = 0.02):
+    """Coarse Lobovsky dam break (dx = 2 cm): (t, front, kinetic energy) every 20 ms and the
+    per-step solver records."""
+    sim = Simulation.from_config(
+        compose(["scene=dam_break", f"scheme={scheme}", "scene.dx=0.02", "neighbours.skin=0.3"])
+    )
+    s = sim.initial_state()
+    ts, rec, stats, k = np.arange(every, t_end + 1e-9, every), [], [], 0
+    while s.t < t_end - 1e-12:
+        s = sim(s, min(sim.stable_dt(s), ts[k] - s.t))
+        stats.append(dict(sim.scheme.last_stats))
+        if s.t >= ts[k] - 1e-12:
+            f = s.kind == 0
+            front = float(s.x[f & (s.x[:, 1] < 0.1), 0].max())
+            rec.append((s.t, front, float(0.5 * (s.m[f] * (s.v[f] ** 2).sum(1)).sum())))
+            k += 1
+    return np.array(rec), stats
 
 
 @pytest.mark.slow
 def test_dam_break_coarse_agrees_with_isph():
-    """Lobovsky geometry, dx = 2 cm, to t = 0.2 s (t* = 1.14, before the wall impact): the
-    VMS surge front and kinetic energy agree with projection ISPH within 5% (beta ~ 1)."""
-    pytest.importorskip("torchsph.schemes.isph")
-    out = {}
-    for scheme in ("vms", "isph"):
-        ov = ["scene=dam_break", f"scheme={scheme}", "scene.dx=0.02"]
-        sim = Simulation.from_config(
-            compose(ov + (["solver=mg_fgmres"] if scheme == "vms" else []))
-        )
-        s, _ = run_to(sim, 0.2) if scheme == "vms" else (None, None)
-        if scheme == "isph":
-            s = sim.initial_state()
-            while s.t < 0.2 - 1e-12:
-                s = sim(s, min(sim.stable_dt(s), 0.2 - s.t))
-        out[scheme] = _front_and_energy(s)
-    (fv, kv), (fi, ki) = out["vms"], out["isph"]
-    assert abs(fv / fi - 1) < 0.05, out
-    assert abs(kv / ki - 1) < 0.05, out
+    """Lobovsky geometry, dx = 2 cm, through the wall impact (t* = 2.44 at 0.43 s) and the
+    run-up to t = 1 s (t* = 5.7): both schemes run through, every VMS solve converges in <= 30
+    iterations; the surge front before the impact agrees with ISPH within 5% and the kinetic-
+    energy history within 10% RMS of its peak (beta ~ 1 for water; measured 7.1%)."""
+    v, sv = _dam_break_history("vms")
+    i, _ = _dam_break_history("isph")
+    assert all(st["converged"] for st in sv) and max(st["iterations"] for st in sv) <= 30
+    before = v[:, 0] <= 0.4
+    assert np.max(np.abs(v[before, 1] / i[before, 1] - 1)) < 0.05, (v[before, 1], i[before, 1])
+    ke_rms = np.sqrt(np.mean((v[:, 2] - i[:, 2]) ** 2)) / max(v[:, 2].max(), i[:, 2].max())
+    print(f"dam break VMS vs ISPH: KE history RMS difference {ke_rms:.3f} of the peak")
+    assert ke_rms < 0.10, ke_rms
 
 
 @pytest.mark.slow
