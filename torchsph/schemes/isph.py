@@ -10,7 +10,11 @@ Cummins & Rudman 1999 (J. Comput. Phys. 152:584), Shao & Lo 2003 (Adv. Water Res
        p = p_s on free-surface particles (Dirichlet), consistent Neumann at walls (below)
     3. u^{n+1}_i = u*_i - (dt/rho0) <grad p>_i,      x^{n+1}_i = x^n_i + dt u^{n+1}_i
        rho^{n+1}_i = rho^n_i - dt rho^n_i <div u^{n+1}>_i   (continuity; or summation)
-    4. optional particle shifting (Lind et al. 2012; Sun et al. 2017 form).
+    4. particle shifting (torchsph.shifting; Lind et al. 2012, Sun et al. 2017 form), on by
+       default (A = 1) in scenes whose flow disorders the particles (dam break,
+       Taylor-Green): without it the projection step lets particles cluster and the dx = 2 cm
+       dam break blows up at t = 0.12-0.34 s; with it the dx = 1 cm run goes through the
+       impact and the splash (tests/test_isph.py, benchmarks/isph_dambreak_iterations.py).
 
 Operators (NUMERICS §3): the Poisson matrix is the V-weighted Morris Laplacian over the
 fluid (:class:`~torchsph.linalg.ParticleLaplacian`, SPD with Dirichlet rows), solved by the
