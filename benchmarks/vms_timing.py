@@ -3,12 +3,17 @@ geometry), from rest, each scheme at its own adaptive step; also the VMS/ISPH fr
 and kinetic energy at the end (they should agree: beta ~ 1 for water).
 
     .venv/bin/python benchmarks/vms_timing.py --dx 0.02 --t-end 0.1
+
+Writes ``runs/bench/vms_timing.json`` (one record per scheme) and a bar plot of the time
+per step and the wall time to t_end, ``runs/bench/vms_timing.png``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import torch
 
@@ -53,13 +58,34 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     print("scheme | particles | steps | s/step | wall s | front [m] | KE [J/m] | mean its")
+    rows = []
     for scheme in ("vms", "isph", "wcsph"):
         r = run(scheme, a.dx, a.t_end)
+        rows.append(r)
         print(
             f"{r['scheme']} | {r['n']} | {r['steps']} | {r['s_per_step']:.4f} | {r['seconds']:.1f} | "
             f"{r['front']:.4f} | {r['ke']:.3f} | {r['its_mean']:.1f}",
             flush=True,
         )
+    out = Path(__file__).resolve().parents[1] / "runs" / "bench"
+    out.mkdir(parents=True, exist_ok=True)
+    meta = dict(dx=a.dx, t_end=a.t_end, threads=a.threads, runs=rows)
+    (out / "vms_timing.json").write_text(json.dumps(meta, indent=1))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(8, 3))
+    names = [r["scheme"] for r in rows]
+    ax[0].bar(names, [1e3 * r["s_per_step"] for r in rows])
+    ax[0].set_ylabel("ms per step")
+    ax[1].bar(names, [r["seconds"] for r in rows])
+    ax[1].set_ylabel(f"wall s to t = {a.t_end} s")
+    fig.suptitle(f"dam break dx = {a.dx} m, {a.threads} thread(s)")
+    fig.tight_layout()
+    fig.savefig(out / "vms_timing.png", dpi=110)
+    print(f"wrote {out / 'vms_timing.json'} and {out / 'vms_timing.png'}")
 
 
 if __name__ == "__main__":
