@@ -54,7 +54,7 @@ def test_dam_break_records_probe_series(tmp_path):
     assert torch.get_default_dtype() == torch.float32
 
 
-def _validate_run(tmp_path, dx, t_end):
+def _validate_run(tmp_path, dx, t_end, overrides=()):
     from torchsph import validate
 
     run = tmp_path / "run"
@@ -67,6 +67,7 @@ def _validate_run(tmp_path, dx, t_end):
             "output.every=0.1",
             "output.progress=false",
             f"hydra.run.dir={run}",
+            *overrides,
         ]
     )
     assert rc == 0
@@ -88,8 +89,12 @@ def test_validate_lobovsky_coarse_through_impact(tmp_path):
 
 
 @pytest.mark.slow
-def test_validate_lobovsky_dx_001(tmp_path):
-    m, _ = _validate_run(tmp_path, 0.01, 1.4)
+@pytest.mark.parametrize("scheme", ["wcsph", "isph", "vms"])
+def test_validate_lobovsky_dx_001(tmp_path, scheme):
+    """The coarse (dx = 1 cm) case to t* = 8 through the comparison tool, every scheme: the
+    metrics file is complete and the sensor-1 peak is finite and of the right order."""
+    m, _ = _validate_run(tmp_path, 0.01, 1.4, [f"scheme={scheme}", "neighbours.skin=0.3"])
+    assert set(m["sensors"]) == {"S1", "S2", "S3", "S4"}
     s1 = m["sensors"]["S1"]
     assert 1.0 < s1["peak_P*"] < 6.0, s1
     assert all(math.isfinite(v["rms_h/H_mean"]) for v in m["gauges"].values())
