@@ -4,11 +4,15 @@ u = F y (gap - y) / (2 nu) and the pressure spread, for VMS and ISPH (implicit a
 viscosity) on the same particles.
 
     .venv/bin/python benchmarks/vms_narrow_channel.py
+
+Writes ``runs/bench/vms_narrow_channel.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 import torch
 
@@ -41,6 +45,7 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     print("n across | VMS err | VMS dp/(rho F gap) | ISPH(implicit visc) err | ISPH(explicit) err")
+    rows = []
     for n in (3, 6, 12):
         ev, dpv = run("vms", n, 0.5, 10.0)
         ei, _ = run("isph", n, 0.5, 10.0, ["scheme.viscosity=implicit"])
@@ -50,6 +55,12 @@ def main():
             ee, _ = run("isph", n, 0.1 * h * h / 1e-6, 5.0, ["scheme.viscosity=explicit"])
             ee = f"{ee:.4f}"
         print(f"{n} | {ev:.4f} | {dpv:.1e} | {ei:.4f} | {ee}", flush=True)
+        rows.append(dict(n_across=n, vms_error=ev, vms_dp=dpv, isph_implicit_error=ei))
+        rows[-1]["isph_explicit_error"] = None if ee == "-" else float(ee)
+    out = Path(__file__).resolve().parents[1] / "runs" / "bench" / "vms_narrow_channel.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rows, indent=1))
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

@@ -73,3 +73,35 @@ def test_gradcheck_wcsph_step_velocity_and_viscosity():
     v = s0.v.detach().clone().requires_grad_(True)
     nu = torch.tensor(0.01, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(step, (v, nu), fast_mode=True)
+
+
+def test_gradcheck_isph_step_through_the_pressure_solve():
+    """One ISPH projection step (PPE at x^n, hydrostatic tank, perturbed velocities): the
+    pressure solve runs as linear_solve (adjoint multigrid-PCG); d(v, p)/d(v0) matches finite
+    differences of the full step. Solved to 1e-13 so that the differences are not noise."""
+    sim = Simulation.from_config(
+        compose(
+            [
+                "scene=hydrostatic",
+                "scene.dx=0.06",
+                "scheme=isph",
+                "scheme.time_integration=euler",
+                "solver.rtol=1e-13",
+            ]
+        )
+    )
+    scheme = sim.scheme
+    s0 = scheme.initialise(sim.initial_state())
+    g = torch.Generator().manual_seed(3)
+    fluid = (s0.kind == 0)[:, None]
+    v0 = torch.where(fluid, 0.05 * torch.randn(s0.v.shape, generator=g, dtype=s0.dtype), 0.0)
+    dt = 0.5 * scheme.stable_dt(s0)
+
+    def step(v):
+        out = scheme.step(s0.replace(v=v), dt)
+        return out.v, out.p
+
+    v = v0.clone().requires_grad_(True)
+    p = step(v)[1]
+    assert scheme.last_stats["converged"] and p.requires_grad
+    assert torch.autograd.gradcheck(step, (v,), fast_mode=True, atol=1e-6, rtol=1e-4)

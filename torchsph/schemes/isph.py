@@ -83,6 +83,7 @@ from ..linalg import (
     cg,
     make_solver,
 )
+from ..linalg.adjoint import linear_solve
 from ..operators import (
     Neighbourhood,
     Pairs,
@@ -346,6 +347,27 @@ class ISPH(nn.Module):
             normal=normal,
         )
 
+    def _solve_differentiable(self, A: ParticleLaplacian, b: torch.Tensor, state) -> SolveResult:
+        """The pressure solve as :func:`torchsph.linalg.adjoint.linear_solve`: gradients reach
+        the right-hand side (u*, hence velocities, body force, viscosity) through one adjoint
+        solve with the same multigrid-PCG (A is symmetric: A^T = A). The matrix is geometry
+        and is held fixed: no gradient flows into the pair weights (positions)."""
+        x0 = A.gather(state.p).detach()
+        M = self.solver.preconditioner(A, grid=self.neighbours.nl.grid, x=state.x.detach())
+        box: dict = {}
+
+        def run(op, rhs):
+            r = self.solver.solve(A, rhs, x0=None if box else x0, M=M)
+            if not r.converged:
+                raise SolverError(f"isph pressure solve (differentiable): {r.summary()}", r)
+            box.setdefault("forward", r)
+            return r.x
+
+        p = linear_solve(lambda v: A.apply(v), b, solver=run, symmetric=True)
+        res = box["forward"]
+        res.x = p
+        return res
+
     # ------------------------------------------------------------------ step
     def initialise(self, state: ParticleState) -> ParticleState:
         """Density rho0 on the fluid (incompressible), wall pressure extrapolated."""
@@ -468,7 +490,7 @@ class ISPH(nn.Module):
         # a source at round-off level (e.g. an exactly divergence-free start) has nothing to
         # solve for: relative-residual Krylov methods would chase round-off and break down
         b_ref = rho0 * self.u_ref / (dt * self.h) * float(torch.linalg.vector_norm(A.volume))
-        if float(torch.linalg.vector_norm(b)) <= 1e-12 * b_ref:
+        if float(torch.linalg.vector_norm(b.detach())) <= 1e-12 * b_ref:
             res = SolveResult(
                 x=torch.zeros_like(b),
                 iterations=0,
@@ -479,6 +501,8 @@ class ISPH(nn.Module):
                 method="none",
             )
             res.info["preconditioner"] = self.solver.cfg["preconditioner"]
+        elif torch.is_grad_enabled() and b.requires_grad:
+            res = self._solve_differentiable(A, b, state)
         else:
             try:
                 res = self.solver.solve(
