@@ -105,3 +105,36 @@ def test_gradcheck_isph_step_through_the_pressure_solve():
     p = step(v)[1]
     assert scheme.last_stats["converged"] and p.requires_grad
     assert torch.autograd.gradcheck(step, (v,), fast_mode=True, atol=1e-6, rtol=1e-4)
+
+
+def test_gradcheck_vms_step_through_the_block_solve():
+    """One VMS step (hydrostatic tank, perturbed velocities): the block solve runs as
+    linear_solve (adjoint FGMRES with the block preconditioner, A^T by autograd); d(v, p)/d(v0)
+    matches finite differences of the full step (solved to 1e-13)."""
+    sim = Simulation.from_config(
+        compose(
+            [
+                "scene=hydrostatic",
+                "scene.dx=0.06",
+                "scheme=vms",
+                "solver=mg_fgmres",
+                "solver.rtol=1e-13",
+                "scheme.wall_guard=0",
+            ]
+        )
+    )
+    scheme = sim.scheme
+    s0 = scheme.initialise(sim.initial_state())
+    g = torch.Generator().manual_seed(4)
+    fluid = (s0.kind == 0)[:, None]
+    v0 = torch.where(fluid, 0.05 * torch.randn(s0.v.shape, generator=g, dtype=s0.dtype), 0.0)
+    dt = 0.5 * scheme.stable_dt(s0)
+
+    def step(v):
+        out = scheme.step(s0.replace(v=v), dt)
+        return out.v, out.p
+
+    v = v0.clone().requires_grad_(True)
+    p = step(v)[1]
+    assert scheme.last_stats["converged"] and p.requires_grad
+    assert torch.autograd.gradcheck(step, (v,), fast_mode=True, atol=1e-6, rtol=1e-4)

@@ -77,6 +77,7 @@ from torch import nn
 from ..boundary import WallPairs
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
 from ..free_surface import detect
+from ..linalg.adjoint import linear_solve
 from ..linalg.krylov import SolverError, bicgstab, gmres
 from ..linalg.multigrid import BackgroundCellMultigrid, _csr, csr_rows
 from ..linalg.poisson import ParticleLaplacian
@@ -772,7 +773,9 @@ class VMS(nn.Module):
             divergence_factor=c["divergence_factor"],
             raise_on_fail=c["raise_on_fail"],
         )
-        if self.method == "gmres":
+        if torch.is_grad_enabled() and b.requires_grad:
+            res = self._solve_differentiable(sysm, b, kw)
+        elif self.method == "gmres":
             res = gmres(sysm, b, restart=c["restart"], **kw)
         else:
             res = bicgstab(sysm, b, **kw)
@@ -790,6 +793,31 @@ class VMS(nn.Module):
         if not res.converged and not bool(torch.isfinite(res.x).all()):
             raise SolverError(f"vms: block solve failed ({res.reason})", res)
         return sysm, res.x
+
+    def _solve_differentiable(self, sysm, b: torch.Tensor, kw: dict):
+        """The block solve as :func:`torchsph.linalg.adjoint.linear_solve`: gradients reach
+        the right-hand side (velocities, body force) by one adjoint solve A^T lambda = dl/dX
+        with the same Krylov method and block preconditioner (A^T v by autograd of the
+        matrix-free operator). The operator's geometry is held fixed (no gradient into the
+        pair weights)."""
+        box: dict = {}
+        c = self.solver_cfg
+
+        def run(op, rhs):
+            kw1 = dict(kw, x0=None if box else kw["x0"].detach(), raise_on_fail=False)
+            if self.method == "gmres":
+                r = gmres(op, rhs, restart=c["restart"], **kw1)
+            else:
+                r = bicgstab(op, rhs, **kw1)
+            if not r.converged:
+                raise SolverError(f"vms block solve (differentiable): {r.summary()}", r)
+            box.setdefault("forward", r)
+            return r.x
+
+        X = linear_solve(lambda v: sysm.apply(v), b, solver=run, symmetric=False)
+        res = box["forward"]
+        res.x = X
+        return res
 
     # ------------------------------------------------------------------ step
     def initialise(self, state: ParticleState) -> ParticleState:
