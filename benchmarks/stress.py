@@ -102,6 +102,8 @@ def wall_penetrations(state, sim) -> int:
 def run(name, over, t_end, fixed, scheme, max_seconds):
     rec = {"case": name, "scheme": scheme, "completed": False, "t_fail": None, "error": None}
     keys = scheme_module(scheme).CONFIG_KEYS
+    if scheme == "isph" and fixed is not None and fixed[0] == "visc":
+        over = [*over, "scheme.viscosity=implicit"]  # the explicit predictor has a viscous limit
     try:
         sim = Simulation.from_config(compose([*over, f"scheme={scheme}"]))
     except Exception as exc:  # configuration refused: recorded as such
