@@ -23,5 +23,6 @@ air_ghosts: true       # free surface: the missing support holds ghosts p_i + gr
 oss: false             # orthogonal subscales: stabilise with -beta dt (L_p p - D pi^n), pi^n the previous G p
 wall_guard: 0.8        # fluid closer than this x dx to a wall particle loses its velocity into the wall (0 = off)
 shifting: null         # particle shifting coefficient A (0 = off; torchsph/shifting.py); null = scene default (1 where the scene is disordering: dam_break, taylor_green; else 0); |a| = mean |dr|/dt then enters tau
+shifting_walls: null   # tangential: drop the part of a shift that points into a wall | free; null = tangential in disordering scenes (dam break: free leaks a particle through the bottom at dx 0.02), free otherwise (Huppert current: tangential runs the front 6% ahead)
 velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse

@@ -37,8 +37,10 @@ G p, rho g at first), and the missing (air) part of their neighbours' supports h
 p_i + grad p* . x_gi in L_p (a constant flux -2 grad p* . sum_j V_j gradW_ij, the ISPH
 scheme's rule): without these air ghosts a resting tank goes unstable after ~1 s. A domain
 without a free surface pins p = 0 at one fluid particle (the gauge). Optional: relaxed
-density invariance (alpha), orthogonal subscales (oss), particle shifting, and a kinematic
-wall guard (fluid closer than wall_guard dx to a wall loses its velocity into the wall).
+density invariance (alpha), orthogonal subscales (oss), particle shifting (torchsph.shifting;
+on by default in disordering scenes; ``shifting_walls = tangential`` drops the part of a shift
+into a wall), and a kinematic wall guard (fluid closer than wall_guard dx to a wall loses its
+velocity into the wall).
 
 Solver: the block operator is applied matrix-free (one gather-multiply-``index_add_`` pass
 over the fluid-row pairs per application); unknowns are scaled to velocities,
@@ -561,6 +563,7 @@ class VMS(nn.Module):
         air_ghosts: bool = True,
         oss: bool = False,
         wall_guard: float = 0.8,
+        shifting_walls: str = "free",
         shifting: float = 0.0,
         u_ref: float = 1.0,
         velocity_block: str = "auto",
@@ -585,6 +588,11 @@ class VMS(nn.Module):
         self.air_ghosts = bool(air_ghosts)
         self.oss = bool(oss)
         self.wall_guard = float(wall_guard)
+        if shifting_walls not in ("tangential", "free"):
+            raise ValueError(
+                f"scheme.shifting_walls = {shifting_walls!r}: allowed 'tangential', 'free'"
+            )
+        self.shifting_walls = shifting_walls
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self._a_shift = 0.0
         self._S_ref = None
@@ -873,7 +881,7 @@ class VMS(nn.Module):
             dt=dt,
             surface=surf,
             normal=n,
-            wall_tangential=True,
+            wall_tangential=self.shifting_walls == "tangential",
         )
 
     def guard(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
@@ -932,6 +940,7 @@ CONFIG_KEYS = {
     "air_ghosts": _bool(),
     "oss": _bool(),
     "wall_guard": _num(*NONNEG),
+    "shifting_walls": _str({"tangential", "free"}, nullable=True),
     "shifting": _num(
         lambda v: 0 <= v <= 5, "a number in [0, 5] or null (scene default)", nullable=True
     ),
@@ -959,6 +968,8 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
     kw["u_ref"] = scene.u_ref
     if kw.get("shifting") is None:  # scene default: on where the flow disorders particles
         kw["shifting"] = 1.0 if scene.disordering else 0.0
+    if kw.get("shifting_walls") is None:
+        kw["shifting_walls"] = "tangential" if scene.disordering else "free"
     return VMS(
         neighbours=neighbours,
         rho0=scene.rho0,
