@@ -112,3 +112,30 @@ def test_validate_lobovsky_dx_001(tmp_path, scheme):
     s1 = m["sensors"]["S1"]
     assert 1.0 < s1["peak_P*"] < 6.0, s1
     assert all(math.isfinite(v["rms_h/H_mean"]) for v in m["gauges"].values())
+
+
+def test_dry_sensor_does_not_amplify_one_splash_particle():
+    """Shepard normalisation alone returns a lone particle's pressure at any sensor within its
+    support; with the 1/4 floor a dry sensor 1.5 h from one particle at p = 1e4 Pa reads
+    its kernel-weighted share (< 5%), and a particle at the sensor still reads its pressure."""
+    from torchsph.kernels import make_kernel
+    from torchsph.state import ParticleState
+
+    dx = 0.01
+    kernel = make_kernel("quintic_spline", 2, 1.3 * dx)
+    spec = [{"kind": "pressure", "name": "S", "point": [1.0, 0.05], "normal": 0, "face": 0.0}]
+    pr = Probes(spec, kernel=kernel, dx=dx)
+    for dist, lo, hi in ((1.5 * kernel.h, 0.0, 0.05), (0.5 * dx, 0.5, 1.0)):
+        x = torch.tensor([[1.0 - dist, 0.05]], dtype=torch.float64)
+        one = torch.ones(1, dtype=torch.float64)
+        s = ParticleState(
+            x=x,
+            v=torch.zeros_like(x),
+            p=1e4 * one,
+            rho=1000 * one,
+            m=1000 * dx * dx * one,
+            kind=torch.zeros(1, dtype=torch.int8),
+            id=torch.zeros(1, dtype=torch.int64),
+        )
+        r = pr.sample(s)["S"] / 1e4
+        assert lo <= r <= hi, (dist, r)

@@ -2,8 +2,11 @@
 
 - ``pressure``: the fluid pressure at a wall point by Shepard-normalised kernel interpolation
   p(x) = sum_j p_j V_j W(x - x_j) / sum_j V_j W(x - x_j) over fluid particles j, averaged
-  over sample points spread across the sensor face (``face`` wide, in the wall plane). A
-  sensor reads 0 when no fluid is within the support.
+  over sample points spread across the sensor face (``face`` wide, in the wall plane). The
+  denominator is floored at 1/4 (half of a wetted wall point's 1/2): a partly dry sensor counts
+  the missing support as air, so one splash particle at the edge of its support (Shepard alone
+  would return that particle's pressure) gives a small reading. A sensor reads 0 when no fluid
+  is within the support.
 - ``level``: free-surface height at a horizontal position: the length of the vertical line
   through the gauge where the fluid kernel sum sum_j V_j W exceeds one half.
 - ``front``: largest horizontal coordinate of fluid particles below ``height`` (the surge
@@ -24,9 +27,14 @@ from .state import FLUID, ParticleState
 KINDS = ("pressure", "level", "front")
 
 
-def _interp_points(state: ParticleState, pts: torch.Tensor, kernel: Kernel, field):
+def _interp_points(
+    state: ParticleState, pts: torch.Tensor, kernel: Kernel, field, s_min: float = 0.0
+):
     """Shepard-normalised fluid interpolation of ``field`` (N,) at points pts (K, d):
-    returns (value (K,), kernel sum (K,)), using only particles near the points."""
+    value = sum_j V_j W_j f_j / max(sum_j V_j W_j, s_min); returns (value (K,), kernel sum
+    (K,)), using only particles near the points. ``s_min`` > 0 counts a missing part of the
+    support as air (f = 0) once the kernel sum is below it, so that one splash particle at the
+    edge of a dry sensor's support is not amplified to a full reading."""
     fluid = state.kind == FLUID
     lo = pts.min(0).values - kernel.support
     hi = pts.max(0).values + kernel.support
@@ -40,7 +48,7 @@ def _interp_points(state: ParticleState, pts: torch.Tensor, kernel: Kernel, fiel
     r = torch.cdist(pts, xj)
     W = kernel.w(r) * Vj[None, :]
     s = W.sum(1)
-    val = (W * field[idx][None, :]).sum(1) / s.clamp(min=1e-300)
+    val = (W * field[idx][None, :]).sum(1) / s.clamp(min=max(s_min, 1e-300))
     return torch.where(s > 0, val, torch.zeros_like(val)), s
 
 
@@ -104,7 +112,9 @@ class Probes:
         vals = []
         for s in self.specs:
             if s["kind"] == "pressure":
-                v, _ = _interp_points(state, s["pts"], self.kernel, state.p)
+                # a wetted wall point has a fluid kernel sum of about 1/2 (one half-space);
+                # below half of that the sensor is taken as partly dry
+                v, _ = _interp_points(state, s["pts"], self.kernel, state.p, s_min=0.25)
                 vals.append(v.mean())
             elif s["kind"] == "level":
                 _, S = _interp_points(state, s["pts"], self.kernel, state.p)
