@@ -1,5 +1,6 @@
 """Probes: hydrostatic wall pressure and water level in a resting tank; dam-break series."""
 
+import json
 import math
 
 import h5py
@@ -86,6 +87,13 @@ def test_validate_lobovsky_coarse_through_impact(tmp_path):
     assert s1["peak_P*"] > 0.5 and s1["first_impact_t*"] is not None
     # the front reaches the wall near the experiment's t* (2.44) even this coarse
     assert abs(s1["first_impact_t*"] - s1["exp_first_impact_t*"]) < 0.4
+    # --t-star-max compares only the start (e.g. of a run that failed later): before the
+    # impact no sensor has fired
+    from torchsph import validate
+
+    assert validate.main(["lobovsky", str(run), "--t-star-max", "2.0"]) == 0
+    m2 = json.loads((run / "lobovsky_metrics.json").read_text())
+    assert m2["t_star_end"] <= 2.0 and m2["sensors"]["S1"]["first_impact_t*"] is None
 
 
 @pytest.mark.slow

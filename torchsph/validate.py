@@ -91,8 +91,11 @@ def _moving_average(t: np.ndarray, y: np.ndarray, window: float) -> np.ndarray:
     return out
 
 
-def metrics(run: Path, *, data: Path = DATA, window: float = 1e-3) -> dict:
-    """The comparison metrics of a run (see the module docstring)."""
+def metrics(
+    run: Path, *, data: Path = DATA, window: float = 1e-3, t_star_max: float | None = None
+) -> dict:
+    """The comparison metrics of a run (see the module docstring); ``t_star_max`` compares
+    only the part of the run with t* <= t_star_max (e.g. before a run failed)."""
     import h5py
     import yaml
 
@@ -104,6 +107,9 @@ def metrics(run: Path, *, data: Path = DATA, window: float = 1e-3) -> dict:
         cfg = yaml.safe_load(f.attrs["config"])
     sc = cfg["scene"]
     H, g, rho = float(sc["H"]), float(sc["g"]), float(sc["rho0"])
+    if t_star_max is not None:
+        keep = pr["t"] / math.sqrt(H / g) <= t_star_max
+        pr = {k: v[keep] for k, v in pr.items()}
     if abs(H - 0.3) > 0.011:
         raise ValueError(f"scene.H = {H}: the shipped experimental series are for H = 0.3 m")
     ts = math.sqrt(H / g)
@@ -115,6 +121,7 @@ def metrics(run: Path, *, data: Path = DATA, window: float = 1e-3) -> dict:
         "dx": float(sc["dx"]),
         "t_star_end": float(t_star[-1]) if len(t_star) else 0.0,
         "filter_window_s": window,
+        "t_star_max": t_star_max,
         "sensors": {},
         "gauges": {},
     }
@@ -195,9 +202,17 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: the run's)")
     ap.add_argument("--data", type=Path, default=DATA, help="experimental data folder")
     ap.add_argument("--window", type=float, default=1e-3, help="pressure filter window [s]")
+    ap.add_argument(
+        "--t-star-max", type=float, default=None, help="compare only t* <= this (default: all)"
+    )
     a = ap.parse_args(argv)
+    if a.t_star_max is not None and not a.t_star_max > 0:
+        print(
+            f"torchsph.validate: error: --t-star-max = {a.t_star_max}: must be > 0", file=sys.stderr
+        )
+        return 2
     try:
-        m = metrics(a.run, data=a.data, window=a.window)
+        m = metrics(a.run, data=a.data, window=a.window, t_star_max=a.t_star_max)
     except (FileNotFoundError, KeyError, ValueError) as exc:
         print(f"torchsph.validate: error: {exc}", file=sys.stderr)
         return 2
