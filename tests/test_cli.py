@@ -229,3 +229,29 @@ def test_missing_or_corrupt_restart(tmp_path, capsys, content):
     rc, _ = _run(tmp_path, "r", ["scene.t_end=0.01", f"restart={ck}"])
     err = capsys.readouterr().err
     assert rc == 2 and "ck.pt" in err, err
+
+
+def test_interrupt_saves_the_last_completed_step(tmp_path, capsys, monkeypatch):
+    """Ctrl-C (KeyboardInterrupt) mid-run: exit 130, the message names step and time, the last
+    completed step is saved as checkpoint.interrupted.pt and a restart from it finishes."""
+    from torchsph.schemes.wcsph import WCSPH
+
+    calls = {"n": 0}
+    step = WCSPH.step
+
+    def interrupted(self, state, dt):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            raise KeyboardInterrupt
+        return step(self, state, dt)
+
+    monkeypatch.setattr(WCSPH, "step", interrupted)
+    rc, run_dir = _run(tmp_path, "run", ["scene.t_end=0.05"])
+    err = capsys.readouterr().err
+    assert rc == 130, err
+    assert "interrupted at step 5" in err
+    ck = run_dir / "checkpoint.interrupted.pt"
+    assert ck.exists()
+    monkeypatch.setattr(WCSPH, "step", step)
+    rc, _ = _run(tmp_path, "restart", ["scene.t_end=0.05", f"restart={ck}"])
+    assert rc == 0

@@ -187,7 +187,7 @@ def _hydra_main(argv: list[str]) -> int:
 
     from .config import ConfigError
     from .io.checkpoint import CheckpointError
-    from .simulation import SimulationError
+    from .simulation import RunInterrupted, SimulationError
 
     result = {"rc": 0}
 
@@ -202,6 +202,10 @@ def _hydra_main(argv: list[str]) -> int:
             if HydraConfig.get().mode.name == "RUN":
                 raise SystemExit(2) from None
             return
+        except RunInterrupted as exc:
+            print(f"torchsph: {exc}", file=sys.stderr)
+            result["rc"] = 130
+            raise SystemExit(130) from None
         except SimulationError as exc:
             print(f"torchsph: simulation failed: {exc}", file=sys.stderr)
             result["rc"] = 3

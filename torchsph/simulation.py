@@ -28,6 +28,10 @@ class SimulationError(RuntimeError):
     """The run stopped: non-finite fields, particles outside the domain, solver failure."""
 
 
+class RunInterrupted(SimulationError):
+    """The run was interrupted (Ctrl-C / SIGINT); the last completed step was saved."""
+
+
 def make_scheme(
     name: str, *, neighbours: Neighbourhood, scene: Scene, solver: dict | None = None, **kw
 ) -> nn.Module:
@@ -387,6 +391,14 @@ class Simulation(nn.Module):
                     bar.set_postfix_str(post, refresh=False)
                     bar.update(0)
             self.check(state, step)
+        except KeyboardInterrupt:
+            # ``state`` is the last completed step (assigned only after a step returns)
+            msg = f"interrupted at step {step}, t = {state.t:.6g} s"
+            if checkpoint_path is not None and self.domain is None:
+                stop = Path(checkpoint_path).with_suffix(".interrupted.pt")
+                save_checkpoint(stop, payload(state, step))
+                msg += f"; state saved to {stop} (restart={stop} continues)"
+            raise RunInterrupted(msg) from None
         except Exception as exc:
             if checkpoint_path is not None:
                 fail = Path(checkpoint_path).with_suffix(".failed.pt")
