@@ -203,3 +203,31 @@ def test_fragmented_islands_and_solver_config():
     assert res.converged and res.iterations <= 20 and not res.info.get("fallback")
     rj = make_solver({"preconditioner": "jacobi", "maxiter": 5000}).solve(A, b)
     assert rj.converged and float((res.x - rj.x).abs().max()) < 1e-6 * float(rj.x.abs().max())
+
+
+def test_csr_matmul_matches_dense_and_does_not_leak():
+    """csr_matmul = dense product (1e-12), and 30 Galerkin-sized products at 1e4 rows grow the
+    peak RSS by < 150 MB (torch's CSR @ CSR leaked ~40 MB per product here, never freed)."""
+    import resource
+
+    from torchsph.linalg.multigrid import csr_matmul
+
+    def rand_csr(n, m, per_row, seed):
+        g = torch.Generator().manual_seed(seed)
+        rows = torch.arange(n).repeat_interleave(per_row)
+        cols = torch.randint(0, m, (n * per_row,), generator=g)
+        vals = torch.rand(n * per_row, generator=g, dtype=torch.float64)
+        coo = torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, (n, m))
+        return coo.coalesce().to_sparse_csr()
+
+    A, P = rand_csr(300, 300, 7, 0), rand_csr(300, 60, 4, 1)
+    C = csr_matmul(A, P)
+    assert torch.allclose(C.to_dense(), A.to_dense() @ P.to_dense(), rtol=0, atol=1e-12)
+    n = 10_000
+    A, P = rand_csr(n, n, 20, 2), rand_csr(n, 2500, 4, 3)
+    csr_matmul(A, P)  # warm-up
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    for _ in range(30):
+        csr_matmul(A, P)
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    assert grown_mb < 150, grown_mb

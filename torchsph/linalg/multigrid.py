@@ -108,10 +108,17 @@ def csr_transpose(A: torch.Tensor, *, index_dtype=torch.int32) -> torch.Tensor:
 
 
 def csr_matmul(A: torch.Tensor, B: torch.Tensor, *, index_dtype=torch.int32) -> torch.Tensor:
-    """Sparse product A @ B (CSR x CSR -> CSR)."""
+    """Sparse product A @ B (CSR x CSR -> CSR), computed in COO by ``torch.sparse.mm``.
+
+    The direct CSR @ CSR product leaks memory on the CPU build (torch 2.13: about 85 MB per
+    product at 2e4 rows, never freed; a dx = 0.0025 m ISPH dam break was OOM-killed at 19 GB
+    after 3500 multigrid set-ups); the COO product does not (tests/test_multigrid.py)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        C = A @ B
+        if A.layout == torch.sparse_csr and A.device.type == "cpu":
+            C = torch.sparse.mm(A.to_sparse_coo(), B.to_sparse_coo()).coalesce()
+        else:
+            C = A @ B
     if C.layout != torch.sparse_csr:
         C = C.to_sparse_csr()
     return _csr(C.crow_indices(), C.col_indices(), C.values(), tuple(C.shape), index_dtype)
