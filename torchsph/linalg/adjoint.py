@@ -106,3 +106,33 @@ def linear_solve(
     """
     solver = solver or default_solver(symmetric)
     return _LinearSolve.apply(apply, solver, symmetric, b, *params)
+
+
+def solve_with_adjoint(
+    apply: Callable[[torch.Tensor], torch.Tensor],
+    b: torch.Tensor,
+    solve: Callable[[Callable, torch.Tensor, bool], SolveResult],
+    *,
+    symmetric: bool,
+    name: str,
+) -> SolveResult:
+    """A scheme's solve with an adjoint backward: :func:`linear_solve` over the fixed
+    operator ``apply``, with ``solve(op, rhs, first)`` running the scheme's own Krylov method
+    (``first``: the forward solve, which may warm-start). Returns the forward
+    :class:`SolveResult` with ``x`` replaced by the differentiable solution; raises
+    :class:`SolverError` when either solve does not converge."""
+    from .krylov import SolverError
+
+    box: dict = {}
+
+    def run(op, rhs):
+        r = solve(op, rhs, not box)
+        if not r.converged:
+            raise SolverError(f"{name} (differentiable): {r.summary()}", r)
+        box.setdefault("forward", r)
+        return r.x
+
+    x = linear_solve(apply, b, solver=run, symmetric=symmetric)
+    res = box["forward"]
+    res.x = x
+    return res

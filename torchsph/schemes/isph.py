@@ -83,7 +83,7 @@ from ..linalg import (
     cg,
     make_solver,
 )
-from ..linalg.adjoint import linear_solve
+from ..linalg.adjoint import solve_with_adjoint
 from ..operators import (
     Neighbourhood,
     Pairs,
@@ -354,19 +354,13 @@ class ISPH(nn.Module):
         and is held fixed: no gradient flows into the pair weights (positions)."""
         x0 = A.gather(state.p).detach()
         M = self.solver.preconditioner(A, grid=self.neighbours.nl.grid, x=state.x.detach())
-        box: dict = {}
-
-        def run(op, rhs):
-            r = self.solver.solve(A, rhs, x0=None if box else x0, M=M)
-            if not r.converged:
-                raise SolverError(f"isph pressure solve (differentiable): {r.summary()}", r)
-            box.setdefault("forward", r)
-            return r.x
-
-        p = linear_solve(lambda v: A.apply(v), b, solver=run, symmetric=True)
-        res = box["forward"]
-        res.x = p
-        return res
+        return solve_with_adjoint(
+            A.apply,
+            b,
+            lambda op, rhs, first: self.solver.solve(A, rhs, x0=x0 if first else None, M=M),
+            symmetric=True,
+            name="isph pressure solve",
+        )
 
     # ------------------------------------------------------------------ step
     def initialise(self, state: ParticleState) -> ParticleState:

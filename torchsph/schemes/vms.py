@@ -79,7 +79,7 @@ from torch import nn
 from ..boundary import WallPairs
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
 from ..free_surface import detect
-from ..linalg.adjoint import linear_solve
+from ..linalg.adjoint import solve_with_adjoint
 from ..linalg.krylov import SolverError, bicgstab, gmres
 from ..linalg.multigrid import BackgroundCellMultigrid, _csr, csr_rows
 from ..linalg.poisson import ParticleLaplacian
@@ -808,24 +808,15 @@ class VMS(nn.Module):
         with the same Krylov method and block preconditioner (A^T v by autograd of the
         matrix-free operator). The operator's geometry is held fixed (no gradient into the
         pair weights)."""
-        box: dict = {}
         c = self.solver_cfg
 
-        def run(op, rhs):
-            kw1 = dict(kw, x0=None if box else kw["x0"].detach(), raise_on_fail=False)
+        def solve(op, rhs, first):
+            kw1 = dict(kw, x0=kw["x0"].detach() if first else None, raise_on_fail=False)
             if self.method == "gmres":
-                r = gmres(op, rhs, restart=c["restart"], **kw1)
-            else:
-                r = bicgstab(op, rhs, **kw1)
-            if not r.converged:
-                raise SolverError(f"vms block solve (differentiable): {r.summary()}", r)
-            box.setdefault("forward", r)
-            return r.x
+                return gmres(op, rhs, restart=c["restart"], **kw1)
+            return bicgstab(op, rhs, **kw1)
 
-        X = linear_solve(lambda v: sysm.apply(v), b, solver=run, symmetric=False)
-        res = box["forward"]
-        res.x = X
-        return res
+        return solve_with_adjoint(sysm.apply, b, solve, symmetric=False, name="vms block solve")
 
     # ------------------------------------------------------------------ step
     def initialise(self, state: ParticleState) -> ParticleState:
