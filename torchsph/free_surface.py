@@ -41,6 +41,13 @@ def number_density(V: torch.Tensor, pairs: Pairs, w0: float) -> torch.Tensor:
     return pairs.sum_i(V[pairs.j] * pairs.w_ij) + V * w0
 
 
+def outward_normal(V: torch.Tensor, pairs: Pairs) -> torch.Tensor:
+    """Unit outward normals n_i = -grad C_i / |grad C_i|, grad C_i = sum_j V_j gradW_ij (N, d)
+    (the kernel-sum gradient points into the fluid; 0 for a particle with no neighbours)."""
+    gC = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)
+    return -gC / torch.linalg.vector_norm(gC, dim=-1, keepdim=True).clamp(min=1e-30)
+
+
 def detect(
     V: torch.Tensor,
     kind: torch.Tensor,

@@ -7,7 +7,7 @@ support at its surface), only the tangential part kept on free-surface particles
 2012), and |dr_i| <= cap dx: a truncated support (a surface corner next to a wall) can give
 |grad C| >> 1/h and would otherwise shift a particle through the wall. Next to walls the
 part of dr_i that points into the wall (along n_w = sum_walls V_w gradW_iw / |...|) is removed:
-shifting only moves particles along or away from a wall (``wall_tangential``). Measured both
+shifting only moves particles along or away from a wall (given ``wall_pairs``). Measured both
 ways: the VMS dam break needs it (without it a dx = 0.02 m run leaks a particle through the
 bottom at t = 0.4 s and 87 block solves fail); with it fronts run ahead along a wall (ISPH dx =
 0.01 m dam break fails at t = 0.4 s; the VMS Huppert current runs 6.3% ahead of the law, 5%
@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import torch
 
-from .operators import Pairs, dot
-from .state import FLUID, WALL
+from .boundary import WallPairs
+from .operators import Pairs, dot, scatter_sum
+from .state import FLUID
 
 
 def shift_displacement(
@@ -34,14 +35,15 @@ def shift_displacement(
     surface: torch.Tensor | None = None,
     normal: torch.Tensor | None = None,
     cap: float = 0.1,
-    wall_tangential: bool = False,
+    wall_pairs: WallPairs | None = None,
 ) -> torch.Tensor:
     """Shifting displacement (N, d) [m] of the fluid particles (zero on walls).
 
     Args: A shifting coefficient; state (x, v, kind); pairs; V (N,) volumes [m^3];
     kernel (``w``, ``h``); dx spacing [m]; dt [s]; surface (N,) bool and normal (N, d) outward
     unit normals (or None: no free surface); cap: largest |dr| per step in units of dx;
-    wall_tangential: drop the part of dr that points into a wall.
+    wall_pairs: the (wall, fluid) pairs of the list: drop the part of dr that points into a
+    wall (None: keep it).
     """
     fluid = state.kind == FLUID
     w_dx = kernel.w(torch.as_tensor(dx, dtype=V.dtype, device=V.device))
@@ -52,9 +54,9 @@ def shift_displacement(
     if surface is not None:
         dr_t = dr - dot(dr, normal)[:, None] * normal
         dr = torch.where(surface[:, None], dr_t, dr)
-    wj = (state.kind == WALL)[pairs.j]
-    if wall_tangential and bool(wj.any()):
-        g_w = pairs.sum_i(torch.where(wj, V[pairs.j], 0.0)[:, None] * pairs.gradW_ij)
+    if wall_pairs is not None:  # g_w,f = sum_w V_w gradW_fw = -sum_w V_w gradW_wf
+        wp = wall_pairs
+        g_w = scatter_sum(-V[wp.i][:, None] * pairs.gradW_ij[wp.index], wp.j, state.n)
         n_w = g_w / torch.linalg.vector_norm(g_w, dim=-1, keepdim=True).clamp(min=1e-300)
         dr = dr - dot(dr, n_w).clamp(min=0.0)[:, None] * n_w
     lim = cap * dx

@@ -90,6 +90,7 @@ from ..operators import (
     correction_matrix,
     density_summation,
     dot,
+    gradient_sum,
     morris_weights,
     scatter_sum,
     viscous_morris,
@@ -451,8 +452,7 @@ class ISPH(nn.Module):
                 threshold=self.surface_threshold,
                 w0=float(pairs.w0),
             )
-            gC = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)  # grad sum_j V_j W_ij
-            normal = -gC / torch.linalg.vector_norm(gC, dim=-1, keepdim=True).clamp(min=1e-30)
+            normal = free_surface.outward_normal(V, pairs)
             gs = self._surface_gradient(state, f)
             if gs is not None:
                 gp_star = torch.where(fl, gs, gp_star)
@@ -533,7 +533,7 @@ class ISPH(nn.Module):
         if self.pressure_gradient == "sum" and not mirror:
             # sum form sum_j V_j (p_i + p_j) gradW_ij = -D^T (V inner product): with the
             # difference divergence an energy-stable pair (NUMERICS §5.4)
-            grad_p = pairs.sum_i((V[pairs.j] * (p[pairs.i] + p[pairs.j]))[:, None] * pairs.gradW_ij)
+            grad_p = gradient_sum(p, V, pairs)
         else:
             dp = p[pairs.j] - p[pairs.i]
             if mirror:

@@ -78,7 +78,7 @@ from torch import nn
 
 from ..boundary import WallPairs
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
-from ..free_surface import detect
+from ..free_surface import detect, outward_normal
 from ..linalg.adjoint import solve_with_adjoint
 from ..linalg.krylov import SolverError, bicgstab, gmres
 from ..linalg.multigrid import BackgroundCellMultigrid, _csr, csr_rows
@@ -693,7 +693,7 @@ class VMS(nn.Module):
             return (self.rho0 * self.gravity.to(state.dtype)).expand_as(state.v)
         return gp
 
-    def surface_pressure(self, state: ParticleState, pairs: Pairs, gp: torch.Tensor):
+    def surface_pressure(self, state: ParticleState, gp: torch.Tensor, n: torch.Tensor):
         """Dirichlet value on free-surface particles (N,): p_s = fs_offset dx |grad p*|,
         ramped to 0 where grad p* is not inward (cos < 0.5 to the inward normal): the
         pressure half a spacing below the surface (n the outward normal from the kernel-sum
@@ -701,8 +701,6 @@ class VMS(nn.Module):
         V = state.m / state.rho
         if self.fs_offset == 0 or not self.free_surface:
             return torch.zeros_like(V)
-        gS = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)
-        n = -gS / torch.linalg.vector_norm(gS, dim=-1, keepdim=True).clamp(min=1e-300)
         gmag = torch.linalg.vector_norm(gp, dim=-1)
         cos = -dot(n, gp) / gmag.clamp(min=1e-300)
         dxs = V ** (1.0 / state.dim)
@@ -712,12 +710,13 @@ class VMS(nn.Module):
         """The step's :class:`BlockSystem` at the state (positions x^n)."""
         V = state.m / state.rho
         gp = self.grad_p_star(state) if self.free_surface else None
-        return BlockSystem(
+        normal = outward_normal(V, pairs) if self.free_surface else None
+        sysm = BlockSystem(
             pairs,
             V,
             state.kind,
             self.dirichlet_mask(state, pairs),
-            p_dirichlet=self.surface_pressure(state, pairs, gp) if gp is not None else None,
+            p_dirichlet=self.surface_pressure(state, gp, normal) if gp is not None else None,
             grad_p_air=gp if (gp is not None and self.air_ghosts) else None,
             p_prev=state.p if self.free_surface else None,
             pairing=self.pairing,
@@ -734,6 +733,8 @@ class VMS(nn.Module):
             v_wall=state.extra.get("v_wall"),
             wall_pairs=self._wall_pairs(state, pairs),
         )
+        sysm.normal = normal  # outward free-surface normals (N, d) or None (shifting)
+        return sysm
 
     def preconditioner(self, sysm: BlockSystem, pairs: Pairs, state: ParticleState):
         pc = self.solver_cfg["preconditioner"]
@@ -857,11 +858,7 @@ class VMS(nn.Module):
         V = state.m / state.rho
         fluid = state.kind == FLUID
         dx = float(V[fluid].mean()) ** (1.0 / state.dim)
-        surf = n = None
-        if self.free_surface and bool(sysm.dirichlet.any()):
-            surf = sysm.dirichlet
-            gS = pairs.sum_i(V[pairs.j][:, None] * pairs.gradW_ij)
-            n = -gS / torch.linalg.vector_norm(gS, dim=-1, keepdim=True).clamp(min=1e-300)
+        surf = sysm.dirichlet if self.free_surface else None
         return shift_displacement(
             A=self.shifting,
             state=state,
@@ -871,8 +868,8 @@ class VMS(nn.Module):
             dx=dx,
             dt=dt,
             surface=surf,
-            normal=n,
-            wall_tangential=self.shifting_walls == "tangential",
+            normal=sysm.normal,
+            wall_pairs=sysm.wp if self.shifting_walls == "tangential" else None,
         )
 
     def guard(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
