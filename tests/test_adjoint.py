@@ -1,5 +1,6 @@
 """Gradients through implicit solves by the adjoint system, checked by finite differences."""
 
+import pytest
 import torch
 
 from torchsph.cli import compose
@@ -75,57 +76,26 @@ def test_gradcheck_wcsph_step_velocity_and_viscosity():
     assert torch.autograd.gradcheck(step, (v, nu), fast_mode=True)
 
 
-def test_gradcheck_isph_step_through_the_pressure_solve():
-    """One ISPH projection step (PPE at x^n, hydrostatic tank, perturbed velocities): the
-    pressure solve runs as linear_solve (adjoint multigrid-PCG); d(v, p)/d(v0) matches finite
-    differences of the full step. Solved to 1e-13 so that the differences are not noise."""
+@pytest.mark.parametrize(
+    "overrides, seed",
+    [
+        # ISPH: PPE at x^n; the pressure solve is adjoint multigrid-PCG
+        (["scheme=isph", "scheme.time_integration=euler"], 3),
+        # VMS: adjoint FGMRES with the block preconditioner, A^T by autograd
+        (["scheme=vms", "solver=mg_fgmres", "scheme.wall_guard=0"], 4),
+    ],
+    ids=["isph", "vms"],
+)
+def test_gradcheck_implicit_step_through_the_solve(overrides, seed):
+    """One implicit step (hydrostatic tank, perturbed velocities) whose solve runs as
+    linear_solve: d(v, p)/d(v0) matches finite differences of the full step. Solved to 1e-13
+    so that the differences are not noise."""
     sim = Simulation.from_config(
-        compose(
-            [
-                "scene=hydrostatic",
-                "scene.dx=0.06",
-                "scheme=isph",
-                "scheme.time_integration=euler",
-                "solver.rtol=1e-13",
-            ]
-        )
+        compose(["scene=hydrostatic", "scene.dx=0.06", "solver.rtol=1e-13", *overrides])
     )
     scheme = sim.scheme
     s0 = scheme.initialise(sim.initial_state())
-    g = torch.Generator().manual_seed(3)
-    fluid = (s0.kind == 0)[:, None]
-    v0 = torch.where(fluid, 0.05 * torch.randn(s0.v.shape, generator=g, dtype=s0.dtype), 0.0)
-    dt = 0.5 * scheme.stable_dt(s0)
-
-    def step(v):
-        out = scheme.step(s0.replace(v=v), dt)
-        return out.v, out.p
-
-    v = v0.clone().requires_grad_(True)
-    p = step(v)[1]
-    assert scheme.last_stats["converged"] and p.requires_grad
-    assert torch.autograd.gradcheck(step, (v,), fast_mode=True, atol=1e-6, rtol=1e-4)
-
-
-def test_gradcheck_vms_step_through_the_block_solve():
-    """One VMS step (hydrostatic tank, perturbed velocities): the block solve runs as
-    linear_solve (adjoint FGMRES with the block preconditioner, A^T by autograd); d(v, p)/d(v0)
-    matches finite differences of the full step (solved to 1e-13)."""
-    sim = Simulation.from_config(
-        compose(
-            [
-                "scene=hydrostatic",
-                "scene.dx=0.06",
-                "scheme=vms",
-                "solver=mg_fgmres",
-                "solver.rtol=1e-13",
-                "scheme.wall_guard=0",
-            ]
-        )
-    )
-    scheme = sim.scheme
-    s0 = scheme.initialise(sim.initial_state())
-    g = torch.Generator().manual_seed(4)
+    g = torch.Generator().manual_seed(seed)
     fluid = (s0.kind == 0)[:, None]
     v0 = torch.where(fluid, 0.05 * torch.randn(s0.v.shape, generator=g, dtype=s0.dtype), 0.0)
     dt = 0.5 * scheme.stable_dt(s0)
