@@ -37,6 +37,10 @@ def test_config_keys_and_bad_value():
     assert sim.scheme.name == "isph"
     with pytest.raises(ConfigError, match="scheme.walls"):
         make("hydrostatic", ["scheme.walls=bogus"], dx=0.05)
+    with pytest.raises(ConfigError, match="scheme.operators = 'fourth'"):
+        make("hydrostatic", ["scheme.operators=fourth"], dx=0.05)
+    with pytest.raises(ValueError, match="walls = 'active'"):
+        make("hydrostatic", ["scheme.operators=corrected", "scheme.walls=mirror"], dx=0.05)
 
 
 def test_hydrostatic_tank_2s():
@@ -90,13 +94,38 @@ def tg_error(dx: float) -> float:
 
 def test_taylor_green_three_resolutions():
     """Re = 100 to t = 1 with the scene's default shifting (A = 1): relative L2 velocity error
-    at dx = 1/16, 1/32, 1/64 (measured 0.090, 0.061, 0.014: slope 1.35); fitted slope >= 0.9."""
+    at dx = 1/16, 1/32, 1/64 (measured 0.090, 0.013, 0.014 with the correction-matrix
+    condition guard; 0.090, 0.061, 0.014 without it); fitted slope >= 0.9."""
     dxs = [1 / 16, 1 / 32, 1 / 64]
     errs = [tg_error(dx) for dx in dxs]
     slope = np.polyfit(np.log(dxs), np.log(errs), 1)[0]
     print(f"taylor-green: errors {errs}, slope {slope:.2f}")
     assert errs[-1] < 0.025, errs
     assert slope > 0.9, slope
+
+
+@pytest.mark.parametrize(
+    "ops, bound", [("standard", 0.04), ("corrected", 0.045), ("second_order", 0.035)]
+)
+def test_taylor_green_operator_sets(ops, bound):
+    """Each operator set (scheme.operators) with the shifted velocity Taylor-corrected
+    (scheme.shifting_correction): Re = 100, dx = 1/32, t = 1; measured relative L2 errors
+    0.028 / 0.032 / 0.022; the second-order set's consistent rows counted (no fallback)."""
+    sim = make(
+        "taylor_green",
+        ["scheme.shifting_correction=true", f"scheme.operators={ops}"],
+        dx=1 / 32,
+        t_end=1.0,
+    )
+    state, stats = run(sim, 1.0)
+    ve = sim.scene.analytic["v"](state.x, state.t)
+    err = float(
+        (state.v - ve).norm(dim=1).pow(2).mean().sqrt() / ve.norm(dim=1).pow(2).mean().sqrt()
+    )
+    print(f"taylor-green {ops}: {err:.4f}")
+    assert err < bound, err
+    if ops != "standard":
+        assert all(s["operator_fallback"] == 0 for s in stats)
 
 
 def test_dam_break_multigrid_vs_jacobi_iterations():

@@ -73,3 +73,27 @@ def test_morris_laplacian_of_quadratic_on_lattice():
     rel = (lap[inner] / 4.0 - 1.0).abs().max().item()
     assert rel < 0.01, rel  # quintic, h = 1.3 dx: within 1 %
     assert shepard(state.volume, pairs)[inner].sub(1).abs().max() < 1e-3
+
+
+def test_correction_condition_guard_flags_squeezed_supports_only():
+    """A lattice stretched to 2.2 dx in x and squeezed to 0.45 dx in y (the state of the
+    particles at the hyperbolic points of a Taylor-Green vortex at t ~ 0.13) has
+    kappa = ||B|| ||B^-1|| / d = 42 with det B = 0.024 (above the determinant test's 1e-3):
+    cond_max = 10 flags every row, the determinant test alone none; a 0.3 dx-disordered
+    isotropic lattice is never flagged."""
+    dx = 0.02
+    state, pairs = _pairs(_cloud(30, dx, 0.3, torch.float64), dx)
+    assert not bool(correction_matrix(state.volume, pairs, cond_max=10.0)[1].any())
+    sx, sy, nx, ny = 2.2, 0.45, 12, 60
+    ax = (torch.arange(nx, dtype=torch.float64) + 0.5) * sx * dx
+    ay = (torch.arange(ny, dtype=torch.float64) + 0.5) * sy * dx
+    x = torch.stack(torch.meshgrid(ax, ay, indexing="ij"), -1).reshape(-1, 2)
+    k = make_kernel("quintic_spline", 2, 1.3 * dx)
+    hi = [nx * sx * dx, ny * sy * dx]
+    nb = Neighbourhood(NeighbourSearch(support=k.support, lo=[0, 0], hi=hi, periodic=[True] * 2), k)
+    st, pr = nb.update(make_state(x, rho0=1000.0, dx=dx))
+    V = torch.full((st.n,), sx * sy * dx * dx, dtype=torch.float64)
+    L0, fb0 = correction_matrix(V, pr)
+    _, fb1 = correction_matrix(V, pr, cond_max=10.0)
+    assert not bool(fb0.any()) and bool(fb1.all())
+    assert float(L0[:, 0, 0].min()) > 50.0  # the inverse the guard avoids: x-gradients x 59

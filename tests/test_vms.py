@@ -353,3 +353,43 @@ def test_float32_runs():
     err = float((s.v[f] - sim.scene.analytic["v"](s.x, s.t)[f]).abs().max())
     assert err / sim.scene.info["u_max"] < 0.02
     assert max(its) <= 30
+
+
+def test_gauge_leaves_no_point_source():
+    """Periodic box (no free surface, p pinned at one particle): the solved step satisfies
+    every continuity row up to one uniform constant, the pinned row included. Without the
+    projection of the continuity rows onto zero V-weighted mean the pinned row absorbs the
+    whole imbalance of the (non-conservative) corrected divergence: a point source that blew
+    the Taylor-Green vortex up next to the gauge particle (error 0.77 at dx = 1/16)."""
+    sim = make(["scene=taylor_green", "scene.dx=0.1", "scene.disorder=0.2"])
+    s, pairs = sim.neighbours.update(sim.initial_state())
+    sysm = sim.scheme.system(s, pairs, dt=0.02)
+    b = sysm.rhs(s.v)
+    X = torch.linalg.solve(sysm.to_dense(), b.reshape(-1)).view_as(b)
+    d = sysm.d
+    sysm.gauge = False  # raw rows, pinned row as a continuity row too
+    pin = sysm.dir_f.clone()
+    sysm.dir_f = torch.zeros_like(pin)
+    r = (sysm.apply(X) - sysm.rhs(s.v))[:, d]
+    spread = float((r - r.mean()).abs().max())
+    assert spread < 1e-10 * float(b[:, d].abs().max()), spread
+    # the imbalance itself is not small: the constant is what the pin would have taken
+    assert float(r.abs().mean()) * sysm.nf > 1e3 * spread
+
+
+def test_taylor_green_converges():
+    """Re = 100 to t = 1 (shifting A = 1): relative L2 velocity error 0.076 / 0.017 at
+    dx = 1/16, 1/32 (measured; before the gauge projection and the correction-matrix
+    condition guard the run blew up: 0.77 / 1.15)."""
+    errs = []
+    for dx in (1 / 16, 1 / 32):
+        sim = make(["scene=taylor_green", f"scene.dx={dx}"])
+        s = sim.initial_state()
+        while s.t < 1.0 - 1e-12:
+            s = sim(s, min(sim.stable_dt(s), 1.0 - s.t))
+        ve = sim.scene.analytic["v"](s.x, s.t)
+        errs.append(
+            float((s.v - ve).norm(dim=1).pow(2).mean().sqrt() / ve.norm(dim=1).pow(2).mean().sqrt())
+        )
+    print(f"vms taylor-green errors {errs}")
+    assert errs[0] < 0.1 and errs[1] < 0.03, errs

@@ -204,11 +204,14 @@ class Operators:
         iterations: gradient/Hessian fixed-point passes of the second-order set; 0 = the
             exact fixed point by one joint per-particle solve.
         mask: (N,) bool, particles j that contribute to corrections (e.g. fluid only).
+        cond_max: Bonet-Lok rows above this condition number fall back (``correction_matrix``).
     Attributes: ``fallback`` (N,) rows of the Hessian solve that fell back (or None);
     ``n_fallback`` their count (host int, computed once).
     """
 
-    def __init__(self, name: str, V, pairs: Pairs, *, iterations: int = 0, mask=None):
+    def __init__(
+        self, name: str, V, pairs: Pairs, *, iterations: int = 0, mask=None, cond_max=None
+    ):
         if name not in OPERATOR_SETS:
             raise ValueError(f"operators = {name!r}: allowed {list(OPERATOR_SETS)}")
         self.name, self.V, self.pairs, self.iterations = name, V, pairs, int(iterations)
@@ -216,7 +219,7 @@ class Operators:
         self.hs = None
         if name != "standard":
             Vm = V if mask is None else V * mask.to(V.dtype)
-            self.L, self.L_fallback = correction_matrix(Vm, pairs)
+            self.L, self.L_fallback = correction_matrix(Vm, pairs, cond_max=cond_max)
             if name == "corrected":
                 self.hs = FatehiManzari.build(V, pairs, self.L, mask=mask)
             else:

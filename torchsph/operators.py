@@ -165,12 +165,22 @@ def divergence(u: torch.Tensor, V: torch.Tensor, pairs: Pairs, L: torch.Tensor |
 
 
 def correction_matrix(
-    V: torch.Tensor, pairs: Pairs, *, mask: torch.Tensor | None = None, rcond: float = 1e-3
+    V: torch.Tensor,
+    pairs: Pairs,
+    *,
+    mask: torch.Tensor | None = None,
+    rcond: float = 1e-3,
+    cond_max: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Kernel-gradient correction L_i = [sum_j V_j gradW_ij (x) (x_j - x_i)]^-1 (Bonet-Lok).
 
-    Rows whose moment matrix is ill-conditioned (truncated support near a free surface:
-    |det B_i| below ``rcond``, the full-support value being 1) fall back to the identity. ``mask`` (N,) bool limits which particles j contribute (e.g. fluid only).
+    Rows whose moment matrix B_i is ill-conditioned fall back to the identity (the plain
+    kernel gradient): |det B_i| below ``rcond`` (truncated support near a free surface, the
+    full-support value being 1), or, given ``cond_max``, a Frobenius condition number
+    kappa_i = ||B_i||_F ||B_i^-1||_F / d above it (1 for an isotropic support; a support
+    squeezed into near-lines, as at the hyperbolic points of a Taylor-Green vortex, reaches
+    kappa ~ 50 and its inverse amplifies round-off and noise into a blow-up).
+    ``mask`` (N,) bool limits which particles j contribute (e.g. fluid only).
 
     Returns (L (N, d, d), fallback (N,) bool).
     """
@@ -183,6 +193,9 @@ def correction_matrix(
         a, b, c, e = B[:, 0, 0], B[:, 0, 1], B[:, 1, 0], B[:, 1, 1]
         det = a * e - b * c
         bad = ~(det.abs() > rcond) | ~torch.isfinite(det)
+        if cond_max is not None:  # ||B||_F ||B^-1||_F = ||B||_F^2 / |det B| for 2 x 2
+            kappa = (a * a + b * b + c * c + e * e) / (2.0 * det.abs().clamp(min=1e-300))
+            bad = bad | (kappa > cond_max)
         det = torch.where(bad, torch.ones_like(det), det)
         Linv = torch.stack([torch.stack([e, -b], -1), torch.stack([-c, a], -1)], -2)
         Linv = Linv / det[:, None, None]
@@ -190,7 +203,12 @@ def correction_matrix(
     det = torch.linalg.det(B) if B.shape[0] else B.new_zeros(0)
     bad = ~(det.abs() > rcond) | ~torch.isfinite(det)
     B = torch.where(bad[:, None, None], eye, B)
-    return torch.linalg.inv(B), bad
+    L = torch.linalg.inv(B)
+    if cond_max is not None:
+        kappa = torch.linalg.matrix_norm(B) * torch.linalg.matrix_norm(L) / d
+        bad = bad | (kappa > cond_max)
+        L = torch.where(bad[:, None, None], eye, L)
+    return L, bad
 
 
 # ---------------------------------------------------------------------- second derivatives

@@ -13,8 +13,11 @@ surface_method: divergence # free-surface detection: divergence (position diverg
 surface_threshold: null    # detection threshold; null = the method's default for the dimension
 surface_offset: 0.5        # surface Dirichlet p = rho0 |g.n| offset*dx (surface half a spacing above the particle); 0 = p = 0
 shifting: null             # particle shifting coefficient A (0 = off, |dr| <= 0.1 dx per step); null = scene default (1 where the scene is disordering: dam_break, taylor_green; else 0)
+shifting_correction: false # Taylor-correct the velocity to the shifted position, u += (grad u) . dr (Lind et al. 2012)
+operators: standard        # standard: Morris viscous Laplacian, (corrected) difference gradient/divergence | corrected: + Fatehi-Manzari viscous Laplacian | second_order: + full-inverse (Asai et al. 2023) gradient and divergence; the PPE matrix stays the SPD Morris Laplacian
 surface_extrapolation: lagged  # pressure gradient for the air ghosts / surface value: lagged (previous step) | gravity (rho0 (g + nu lap u)) | none (truncated support, p_s from g)
 wall_guard: 0.8            # no-penetration guard: fluid closer than this x dx to a wall particle loses its velocity into the wall (0 = off)
 walls: active              # active: wall particles next to the fluid are PPE unknowns (Shao & Lo); mirror: p_w = p_i + rho0 f_w.(x_w - x_i), fluid-only matrix
 pressure_gradient: difference  # difference: (corrected) difference form, exact for linear p | sum: sum_j V_j (p_i + p_j) gradW (= -D^T; needs p >= 0: tensile-unstable for negative p)
 time_integration: midpoint # midpoint: x^{n+1/2} = x^n + dt/2 u^n, PPE and correction there, x^{n+1} = x^{n+1/2} + dt/2 u^{n+1} (Lind et al. 2012) | euler: PPE at x^n, x^{n+1} = x^n + dt u^{n+1}
+correction_cond_max: 10.0  # Bonet-Lok rows whose Frobenius condition number ||B|| ||B^-1|| \/ d exceeds this use the plain kernel gradient (supports squeezed into lines, e.g. Taylor-Green hyperbolic points); null = determinant test only

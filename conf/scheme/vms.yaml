@@ -26,3 +26,4 @@ shifting: null         # particle shifting coefficient A (0 = off; torchsph/shif
 shifting_walls: null   # tangential: drop the part of a shift that points into a wall | free; null = tangential in disordering scenes (dam break: free leaks a particle through the bottom at dx 0.02), free otherwise (Huppert current: tangential runs the front 6% ahead)
 velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse
+correction_cond_max: 10.0  # Bonet-Lok rows whose Frobenius condition number ||B|| ||B^-1|| \/ d exceeds this use the plain kernel gradient (supports squeezed into lines, e.g. Taylor-Green hyperbolic points); null = determinant test only

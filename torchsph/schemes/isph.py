@@ -75,6 +75,7 @@ from torch import nn
 from .. import free_surface
 from ..boundary import WallPairs, extrapolate_wall
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
+from ..consistent import OPERATOR_SETS, Operators
 from ..linalg import (
     JacobiPreconditioner,
     ParticleLaplacian,
@@ -95,6 +96,7 @@ from ..operators import (
     scatter_sum,
     viscous_morris,
 )
+from ..operators import gradient as operators_gradient
 from ..shifting import shift_displacement
 from ..state import FLUID, WALL, ParticleState
 
@@ -158,9 +160,21 @@ class ISPH(nn.Module):
         pressure_gradient: str = "difference",
         wall_guard: float = 0.8,
         shifting: float = 0.0,
+        shifting_correction: bool = False,
+        operators: str = "standard",
+        correction_cond_max: float | None = 10.0,
         u_ref: float = 1.0,
     ):
         super().__init__()
+        if operators not in OPERATOR_SETS:
+            raise ValueError(f"scheme.operators = {operators!r}: allowed {list(OPERATOR_SETS)}")
+        if operators != "standard" and walls == "mirror":
+            raise ValueError(
+                f"scheme.operators = {operators!r} needs scheme.walls = 'active' (the mirrored "
+                "wall pressure is per pair, not a field the consistent operators can take)"
+            )
+        self.operators = operators
+        self.cond_max = None if correction_cond_max is None else float(correction_cond_max)
         if density not in ("continuity", "summation"):
             raise ValueError(f"scheme.density = {density!r}: allowed 'continuity', 'summation'")
         if viscosity not in ("explicit", "implicit"):
@@ -197,6 +211,7 @@ class ISPH(nn.Module):
             )
         self.pressure_gradient = pressure_gradient
         self.shifting, self.u_ref = float(shifting), float(u_ref)
+        self.shifting_correction = bool(shifting_correction)
         self.last_stats: dict = {}
         self._initialised = False
 
@@ -231,14 +246,21 @@ class ISPH(nn.Module):
         fs = scatter_sum(f[wp.j] * w[:, None], wp.i, n)
         return fs / torch.where(S > 0, S, torch.ones_like(S))[:, None], S > 0
 
-    def viscous(self, state: ParticleState, pairs: Pairs, wp, v: torch.Tensor) -> torch.Tensor:
-        """nu <lap u>_i (N, d) [m/s^2] (Morris et al. 1997), walls by Adami's no-slip ghost."""
+    def viscous(
+        self, state: ParticleState, pairs: Pairs, wp, v: torch.Tensor, ops=None
+    ) -> torch.Tensor:
+        """nu <lap u>_i (N, d) [m/s^2]: Morris et al. (1997), or the operator set's Laplacian of
+        each component (``ops``); walls by Adami's no-slip ghost velocities."""
         fluid = state.kind == FLUID
         rho = torch.full_like(state.m, self.rho0)
         mu = self.nu * self.rho0
         g = self.gravity.to(state.dtype)
+
+        def consistent(vv):
+            return self.nu * torch.stack([ops.laplacian(vv[:, a]) for a in range(state.dim)], -1)
+
         if wp is None:
-            return viscous_morris(v, state.m, rho, mu, pairs)
+            return viscous_morris(v, state.m, rho, mu, pairs) if ops is None else consistent(v)
         _, v_visc = extrapolate_wall(
             p=torch.zeros_like(state.m),
             rho=rho,
@@ -250,6 +272,8 @@ class ISPH(nn.Module):
             v_wall=state.extra.get("v_wall"),
             no_slip=self.no_slip,
         )
+        if ops is not None:
+            return consistent(v_visc)
         mask = None
         if not self.no_slip:
             mask = (fluid[pairs.i] & fluid[pairs.j]).to(v.dtype)
@@ -326,8 +350,11 @@ class ISPH(nn.Module):
         g = pairs.sum_i((V[pairs.j] * dq)[:, None] * pairs.gradW_ij)
         return g if L is None else torch.einsum("nab,nb->na", L, g)
 
-    def _div(self, u: torch.Tensor, V: torch.Tensor, pairs: Pairs, L) -> torch.Tensor:
-        """<div u>_i = sum_j V_j (u_j - u_i) . (L_i gradW_ij) over all neighbours (N,)."""
+    def _div(self, u: torch.Tensor, V: torch.Tensor, pairs: Pairs, L, ops=None) -> torch.Tensor:
+        """<div u>_i = sum_j V_j (u_j - u_i) . (L_i gradW_ij) over all neighbours (N,); with the
+        second-order set the trace of the FI gradients of the components."""
+        if ops is not None and ops.name == "second_order":
+            return sum(ops.gradient(u[:, a])[:, a] for a in range(u.shape[1]))
         du = u[pairs.j] - u[pairs.i]
         if L is None:
             return pairs.sum_i(V[pairs.j] * dot(du, pairs.gradW_ij))
@@ -347,6 +374,13 @@ class ISPH(nn.Module):
             surface=surface,
             normal=normal,
         )
+
+    def _shift_velocity(self, u, dr, V, pairs, L, ops) -> torch.Tensor:
+        """(grad u)_i . dr_i (N, d): the velocity change of a particle shifted by dr."""
+        if ops is not None and ops.name == "second_order":
+            return torch.stack([dot(ops.gradient(u[:, a]), dr) for a in range(u.shape[1])], -1)
+        Lc = L if L is not None else correction_matrix(V, pairs, cond_max=self.cond_max)[0]
+        return torch.einsum("nka,na->nk", operators_gradient(u, V, pairs, Lc), dr)
 
     def _solve_differentiable(self, A: ParticleLaplacian, b: torch.Tensor, state) -> SolveResult:
         """The pressure solve as :func:`torchsph.linalg.adjoint.linear_solve`: gradients reach
@@ -393,10 +427,14 @@ class ISPH(nn.Module):
         if v_wall is None:
             v_wall = torch.zeros_like(state.v)
         self.last_stats = {}
+        ops = None
+        if self.operators != "standard":  # consistent set, geometry built once per step
+            ops = Operators(self.operators, V, pairs, cond_max=self.cond_max)
+            self.last_stats["operator_fallback"] = ops.n_fallback
 
         # 1. predictor
         if self.nu > 0 and self.viscosity == "explicit":
-            f = g + self.viscous(state, pairs, wp, state.v)
+            f = g + self.viscous(state, pairs, wp, state.v, ops)
             u_star = state.v + dt * f
         elif self.nu > 0:
             u_star = self.implicit_viscous(state, pairs, V, state.v + dt * g, v_wall)
@@ -417,8 +455,15 @@ class ISPH(nn.Module):
             u_star = torch.where(wall[:, None], v_wall + dt * fw, u_star)
 
         # 2. pressure Poisson equation
-        L = correction_matrix(V, pairs)[0] if self.kernel_correction else None
-        s = (rho0 / dt) * self._div(u_star, V, pairs, L)
+        if ops is not None:
+            L = ops.L
+        else:
+            L = (
+                correction_matrix(V, pairs, cond_max=self.cond_max)[0]
+                if self.kernel_correction
+                else None
+            )
+        s = (rho0 / dt) * self._div(u_star, V, pairs, L, ops)
         if self.alpha > 0:
             rho = state.rho
             if self.density == "summation":
@@ -534,6 +579,8 @@ class ISPH(nn.Module):
             # sum form sum_j V_j (p_i + p_j) gradW_ij = -D^T (V inner product): with the
             # difference divergence an energy-stable pair (NUMERICS §5.4)
             grad_p = gradient_sum(p, V, pairs)
+        elif ops is not None and ops.name == "second_order":
+            grad_p = ops.gradient(p)
         else:
             dp = p[pairs.j] - p[pairs.i]
             if mirror:
@@ -553,7 +600,12 @@ class ISPH(nn.Module):
         else:
             rho_new = torch.where(fluid, density_summation(state.m, pairs), state.rho)
         if self.shifting > 0:
-            x_new = x_new + self.shift(state, pairs, V, dt, surface, normal)
+            dr = self.shift(state, pairs, V, dt, surface, normal)
+            x_new = x_new + dr
+            if self.shifting_correction:  # u(x + dr) = u + (grad u) . dr (Lind et al. 2012)
+                u_new = torch.where(
+                    fl, u_new + self._shift_velocity(u_new, dr, V, pairs, L, ops), u_new
+                )
         if mirror:  # wall pressure for output / probes: Adami average of the mirrors
             p, _ = extrapolate_wall(
                 p=p,
@@ -596,6 +648,9 @@ CONFIG_KEYS = {
     "shifting": _num(
         lambda v: 0 <= v <= 10, "a number in [0, 10] or null (scene default)", nullable=True
     ),
+    "shifting_correction": _bool(),
+    "operators": _str(set(OPERATOR_SETS)),
+    "correction_cond_max": _num(lambda v: v >= 1, "a number >= 1 or null", nullable=True),
 }
 
 

@@ -189,6 +189,8 @@ class BlockSystem:
         pairing: str = "adjoint",
         dry_walls: bool = True,
         grad_p_air: torch.Tensor | None = None,
+        gauge: bool = False,
+        cond_max: float | None = None,
     ):
         N, d = pairs.n, pairs.dim
         dev, dtype = V.device, V.dtype
@@ -207,6 +209,11 @@ class BlockSystem:
         pd = torch.zeros(N, device=dev, dtype=dtype) if p_dirichlet is None else p_dirichlet
         self.p_dir = torch.where(self.dirichlet, pd, torch.zeros_like(pd))  # (N,) [Pa]
         self.V = V
+        # gauge (no free surface): the continuity rows are projected onto zero V-weighted mean,
+        # so the pinned row's own equation is implied by the others (no point source there)
+        self.gauge = bool(gauge)
+        self._Vf = V[self.fidx]
+        self._Vf_sum = self._Vf.sum()
         if pairing not in ("adjoint", "consistent"):
             raise ValueError(f"pairing = {pairing!r}: allowed 'adjoint', 'consistent'")
         self.pairing = pairing
@@ -216,7 +223,7 @@ class BlockSystem:
         # ---- correction matrices (fluid rows; walls identity)
         self.L = None
         if correction:
-            L, _ = correction_matrix(V, pairs)
+            L, _ = correction_matrix(V, pairs, cond_max=cond_max)
             eye = torch.eye(d, device=dev, dtype=dtype).expand(N, d, d)
             self.L = torch.where(self.fluid[:, None, None], L, eye)
         # ---- fluid-row pairs inside the support
@@ -328,8 +335,17 @@ class BlockSystem:
         b = self.beta
         r1 = U - self.cv * lap_u + (self.dt / self.rho) * grad
         r2 = (self.h / self.rho) * ((1.0 - b) * self.rho * div - b * self.dt * lap_p)
-        r2 = torch.where(self.dir_f, q, r2)
+        r2 = torch.where(self.dir_f, q, self._project(r2))
         return torch.cat([r1, r2[:, None]], dim=1)
+
+    def _project(self, r2: torch.Tensor) -> torch.Tensor:
+        """r2 - <r2>_V over the fluid rows when gauged (else r2): the discrete continuity
+        rows sum to zero only on a lattice, and a pinned row would otherwise absorb the
+        whole imbalance as a point source (the Taylor-Green vortex then blows up next to
+        the gauge particle; the ISPH scheme makes its source compatible the same way)."""
+        if not self.gauge:
+            return r2
+        return r2 - (self._Vf * r2).sum() / self._Vf_sum
 
     def apply(self, X: torch.Tensor) -> torch.Tensor:
         """The linear block operator on X (n_f, d + 1)."""
@@ -378,7 +394,7 @@ class BlockSystem:
         if div_pi is not None:
             src = src - b * self.dt * div_pi
         b2 = (self.h / self.rho) * src
-        b2 = torch.where(self.dir_f, self.p_dir[self.fidx] / self.p_scale, b2)
+        b2 = torch.where(self.dir_f, self.p_dir[self.fidx] / self.p_scale, self._project(b2))
         c0 = self._rows(Un.new_zeros(Un.shape), zq, const=True)
         return torch.cat([b1, b2[:, None]], dim=1) - c0
 
@@ -565,6 +581,7 @@ class VMS(nn.Module):
         wall_guard: float = 0.8,
         shifting_walls: str = "free",
         shifting: float = 0.0,
+        correction_cond_max: float | None = 10.0,
         u_ref: float = 1.0,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
@@ -593,6 +610,7 @@ class VMS(nn.Module):
                 f"scheme.shifting_walls = {shifting_walls!r}: allowed 'tangential', 'free'"
             )
         self.shifting_walls = shifting_walls
+        self.cond_max = None if correction_cond_max is None else float(correction_cond_max)
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self._a_shift = 0.0
         self._S_ref = None
@@ -732,6 +750,8 @@ class VMS(nn.Module):
             no_slip=self.no_slip,
             v_wall=state.extra.get("v_wall"),
             wall_pairs=self._wall_pairs(state, pairs),
+            gauge=not self.free_surface,
+            cond_max=self.cond_max,
         )
         sysm.normal = normal  # outward free-surface normals (N, d) or None (shifting)
         return sysm
@@ -929,6 +949,7 @@ CONFIG_KEYS = {
     "oss": _bool(),
     "wall_guard": _num(*NONNEG),
     "shifting_walls": _str({"tangential", "free"}, nullable=True),
+    "correction_cond_max": _num(lambda v: v >= 1, "a number >= 1 or null", nullable=True),
     "shifting": _num(
         lambda v: 0 <= v <= 5, "a number in [0, 5] or null (scene default)", nullable=True
     ),
