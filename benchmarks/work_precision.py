@@ -5,7 +5,9 @@ Cases (analytic references in the scenes):
 - ``poiseuille``: body-force channel start-up to t = 0.2 s (series solution), relative L2.
 
 For each run: the scheme's own stable time step (or ``--dt-factor`` x it), the wall time of
-the time loop only (set-up excluded). Writes runs/bench/work_precision.json (records ``case,
+the time loop only (set-up excluded). ISPH runs with ``scheme.shifting_correction=true``.
+A finer spacing is skipped when the previous one of its line took more than
+``--max-seconds`` / 8 (a halved spacing costs about 8x in 2D). Writes runs/bench/work_precision.json (records ``case,
 scheme, operators, dx, dt, n_particles, steps, seconds, l2_error``) and a log-log PNG of error
 against seconds (one line per case/scheme/operator set), prints the table, the fitted order
 per line, and for the target errors 1e-1, 1e-2, 1e-3 the fastest configuration reaching them.
@@ -37,7 +39,7 @@ from torchsph.simulation import Simulation  # noqa: E402
 OUT = ROOT / "runs" / "bench" / "work_precision.json"
 CASES = {
     "taylor_green": {"dxs": [0.1, 0.05, 0.025, 0.0125], "quick": [0.1, 0.05], "t": 1.0},
-    "poiseuille": {"dxs": [1e-4, 5e-5, 2.5e-5], "quick": [1e-4, 5e-5], "t": 0.2},
+    "poiseuille": {"dxs": [1e-4, 5e-5, 2.5e-5, 1.25e-5], "quick": [1e-4, 5e-5], "t": 0.2},
 }
 
 
@@ -59,6 +61,8 @@ def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64"):
     over = [f"scene={case}", f"scene.dx={dx}", f"scheme={scheme}", f"runtime.dtype={dtype}"]
     if ops != "standard":
         over.append(f"scheme.operators={ops}")
+    if scheme == "isph":  # shifted particles carry their velocity over: u += (grad u) . dr
+        over.append("scheme.shifting_correction=true")
     sim = Simulation.from_config(compose(over))
     s = sim.initial_state()
     steps, dts = 0, []
@@ -150,6 +154,7 @@ def main(argv=None):
     ap.add_argument("--dt-factor", type=float, default=1.0)
     ap.add_argument("--dxs", type=float, nargs="+", default=None, help="override the spacings")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-seconds", type=float, default=600.0, help="budget of one run")
     ap.add_argument("--out", type=Path, default=OUT)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -160,13 +165,18 @@ def main(argv=None):
         spec = CASES[case]
         for scheme in schemes:
             for ops in operator_sets(scheme):
+                last = 0.0
                 for dx in a.dxs or (spec["quick"] if a.quick else spec["dxs"]):
+                    if 8.0 * last > a.max_seconds:
+                        print(f"skip {case}/{scheme}/{ops} dx {dx}: over --max-seconds", flush=True)
+                        continue
                     try:
                         r = run_case(case, scheme, ops, dx, spec["t"], a.dt_factor)
                     except (ConfigError, RuntimeError, ValueError) as exc:
                         print(f"skip {case}/{scheme}/{ops} dx {dx}: {exc}", flush=True)
                         continue
                     records.append(r)
+                    last = r["seconds"]
                     print(
                         f"{case} {scheme}/{ops} dx {dx:g}: {r['steps']} steps, "
                         f"{r['seconds']:.2f} s, L2 {r['l2_error']:.3e}",
