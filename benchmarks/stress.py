@@ -6,7 +6,7 @@ value, over rho g H or rho U^2), particles found inside walls, linear-solver ite
 (implicit schemes). Writes runs/bench/stress.json and stress.png; prints a table.
 
 Cases: long hydrostatic tank; time-step sweep (CFL 0.1 .. 10: a fixed dt = CFL dx / U);
-viscosity sweep (Poiseuille at nu dt / dx^2 = 1e-3 .. 1e4); initial disorder 0 .. 0.4 dx;
+viscosity sweep (Poiseuille at nu dt / dx^2 = 1e-3 .. 1e4, at most 2000 steps); initial disorder 0 .. 0.4 dx;
 Taylor-Green at Re = 1e3 and 1e4; dam break through the first and second wall impacts.
 
     .venv/bin/python benchmarks/stress.py [--quick] [--schemes wcsph isph vms]
@@ -118,8 +118,9 @@ def run(name, over, t_end, fixed, scheme, max_seconds):
         kind, val = fixed
         if kind == "cfl":
             dt_fixed = val * dx / U
-        else:  # viscous number nu dt / dx^2
+        else:  # viscous number nu dt / dx^2: at most 2000 steps (stability, not the transient)
             dt_fixed = val * dx * dx / sc.nu
+            t_end = min(t_end, 2000 * dt_fixed)
         if scheme == "wcsph" or "dt" not in keys:
             pass  # explicit: the fixed dt is imposed anyway to find where it fails
     rec["dt"] = dt_fixed
@@ -215,6 +216,7 @@ def main(argv=None):
     ap.add_argument("--only", nargs="+", default=None, help="case name prefixes")
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--trace", action="store_true")
+    ap.add_argument("--merge", action="store_true", help="update --out in place (with --only)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     budget = a.max_seconds or (15.0 if a.quick else 900.0)
@@ -240,6 +242,10 @@ def main(argv=None):
                 flush=True,
             )
     a.out.parent.mkdir(parents=True, exist_ok=True)
+    if a.merge and a.out.exists():  # replace the re-run (case, scheme) records, keep the rest
+        new = {(r["case"], r["scheme"]) for r in records}
+        old = [r for r in json.loads(a.out.read_text()) if (r["case"], r["scheme"]) not in new]
+        records = old + records
     a.out.write_text(json.dumps(records, indent=2))
     plot(records, a.out.with_suffix(".png"))
     print(f"wrote {a.out} and {a.out.with_suffix('.png')}")

@@ -393,3 +393,19 @@ def test_taylor_green_converges():
         )
     print(f"vms taylor-green errors {errs}")
     assert errs[0] < 0.1 and errs[1] < 0.03, errs
+
+
+def test_midpoint_keeps_a_low_viscosity_vortex_stable():
+    """Taylor-Green Re = 1e3, dx = 0.05, CFL 0.25: with the system at x^n (the report's
+    Euler positions) the vortex blows up at t = 0.31 s (stress suite: max |v| 7e3 U); at the
+    midpoint configuration it runs to t = 1 (a transient to max |v| = 3.8 U at t ~ 0.3 s,
+    then back to 1.06 U)."""
+    sim = make(
+        ["scene=taylor_green", "scene.dx=0.05", "scene.Re=1000", "scheme.time_integration=midpoint"]
+    )
+    s = sim.initial_state()
+    vmax = 0.0
+    while s.t < 1.0 - 1e-12:
+        s = sim(s, min(sim.stable_dt(s), 1.0 - s.t))
+        vmax = max(vmax, float(s.v.norm(dim=1).max()))
+    assert vmax < 5.0 and float(s.v.norm(dim=1).max()) < 1.2, vmax

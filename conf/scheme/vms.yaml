@@ -27,3 +27,4 @@ shifting_walls: null   # tangential: drop the part of a shift that points into a
 velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse
 correction_cond_max: 10.0  # Bonet-Lok rows whose Frobenius condition number ||B|| ||B^-1|| \/ d exceeds this use the plain kernel gradient (supports squeezed into lines, e.g. Taylor-Green hyperbolic points); null = determinant test only
+time_integration: euler  # euler: system at x^n, x^{n+1} = x^n + dt u^{n+1} (the report) | midpoint: system at x^n + dt/2 u^n, then + dt/2 u^{n+1} (stable for low-viscosity vortices at CFL 0.25: Taylor-Green Re 1e3)

@@ -28,7 +28,9 @@ class Scene:
         open_hi: per-axis open upper faces (a free surface with no lid: splashes may leave the
             grid upwards without stopping the run); None = all closed.
         disordering: whether the flow rearranges the particles strongly enough (breaking
-            waves, vortices) that schemes shift them by default (``scheme.shifting=null``).
+            waves, vortices), or they start disordered (``scene.disorder > 0``), so that
+            schemes shift them by default (``scheme.shifting=null``; without it the
+            projection schemes blow up from a 0.3-0.4 dx initial disorder at t = 0.3-0.4 s).
         info: scene-specific numbers (e.g. tank geometry, probe points).
         analytic: optional callables of (x, t) for validation (``'v'``, ``'p'``).
     """

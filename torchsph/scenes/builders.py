@@ -79,6 +79,7 @@ def hydrostatic(
         length=H,
         info={"H": H, "W": W},
         analytic={"p": p_exact},
+        disordering=disorder > 0,  # a disordered start needs shifting to regain order
     )
 
 

@@ -582,6 +582,7 @@ class VMS(nn.Module):
         shifting_walls: str = "free",
         shifting: float = 0.0,
         correction_cond_max: float | None = 10.0,
+        time_integration: str = "euler",
         u_ref: float = 1.0,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
@@ -611,6 +612,11 @@ class VMS(nn.Module):
             )
         self.shifting_walls = shifting_walls
         self.cond_max = None if correction_cond_max is None else float(correction_cond_max)
+        if time_integration not in ("euler", "midpoint"):
+            raise ValueError(
+                f"scheme.time_integration = {time_integration!r}: allowed 'euler', 'midpoint'"
+            )
+        self.time_integration = time_integration
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self._a_shift = 0.0
         self._S_ref = None
@@ -846,7 +852,13 @@ class VMS(nn.Module):
         return state
 
     def step(self, state: ParticleState, dt: float) -> ParticleState:
-        """One implicit step: solve the block system at x^n, then x^{n+1} = x^n + dt u^{n+1}."""
+        """One implicit step: solve the block system at x^n, then x^{n+1} = x^n + dt u^{n+1}
+        (``euler``); ``midpoint``: at x^{n+1/2} = x^n + dt/2 u^n, then x^{n+1} = x^{n+1/2} +
+        dt/2 u^{n+1} (Lind et al. 2012, the ISPH default)."""
+        half = self.time_integration == "midpoint"
+        if half:
+            fl0 = (state.kind == FLUID)[:, None]
+            state = state.replace(x=state.x + 0.5 * dt * torch.where(fl0, state.v, 0.0 * state.v))
         state, pairs = self.neighbours.update(state)
         sysm, X = self.solve(state, pairs, dt)
         d = state.dim
@@ -858,7 +870,8 @@ class VMS(nn.Module):
         if self.wall_guard > 0 and sysm.has_walls:
             v_new = self.guard(state, pairs, v_new)
         p_new = sysm.pressure(X[:, d])
-        x_new = state.x + dt * v_new
+        step_x = torch.where(fluid[:, None], 0.5 * dt, dt) if half else dt  # walls: full step
+        x_new = state.x + step_x * v_new
         if self.shifting > 0:
             dr = self.shift(state, pairs, sysm, dt)
             x_new = x_new + dr
@@ -950,6 +963,7 @@ CONFIG_KEYS = {
     "wall_guard": _num(*NONNEG),
     "shifting_walls": _str({"tangential", "free"}, nullable=True),
     "correction_cond_max": _num(lambda v: v >= 1, "a number >= 1 or null", nullable=True),
+    "time_integration": _str({"euler", "midpoint"}),
     "shifting": _num(
         lambda v: 0 <= v <= 5, "a number in [0, 5] or null (scene default)", nullable=True
     ),
