@@ -179,6 +179,9 @@ def run(name, over, t_end, fixed, scheme, max_seconds):
         ve = sc.analytic["v"](s.x, s.t)
         den = ve[f].pow(2).sum(-1).mean().sqrt().clamp(min=1e-300)
         rec["l2_error"] = float((s.v - ve)[f].pow(2).sum(-1).mean().sqrt() / den)
+        if rec["completed"] and rec["l2_error"] > 1.0:  # ran to the end with garbage
+            rec["completed"] = False
+            rec["error"] = f"diverged: relative L2 velocity error {rec['l2_error']:.3g} > 1"
     if sc.name == "hydrostatic" and bool(torch.isfinite(s.p).all()):
         depth = f & (s.x[:, -1] < sc.info["H"] - 3 * dx)
         rec["hydrostatic_p_error"] = float(
