@@ -99,8 +99,10 @@ def wall_penetrations(state, sim) -> int:
     return 0
 
 
-def run(name, over, t_end, fixed, scheme, max_seconds):
-    rec = {"case": name, "scheme": scheme, "completed": False, "t_fail": None, "error": None}
+def run(name, over, t_end, fixed, scheme, max_seconds, extra=(), label=None):
+    rec = {"case": name, "scheme": label or scheme, "completed": False, "t_fail": None}
+    rec["error"] = None
+    over = [*over, *extra]
     keys = scheme_module(scheme).CONFIG_KEYS
     if scheme == "isph" and fixed is not None and fixed[0] == "visc":
         over = [*over, "scheme.viscosity=implicit"]  # the explicit predictor has a viscous limit
@@ -220,6 +222,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--trace", action="store_true")
     ap.add_argument("--merge", action="store_true", help="update --out in place (with --only)")
+    ap.add_argument("--set", nargs="+", default=[], help="extra overrides for every run")
+    ap.add_argument("--label", default="", help="suffix of the scheme name in the records")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     budget = a.max_seconds or (15.0 if a.quick else 900.0)
@@ -232,11 +236,12 @@ def main(argv=None):
         if a.only and not any(name.startswith(o) for o in a.only):
             continue
         for scheme in a.schemes or available():
-            r = run(name, over, t_end, fixed, scheme, budget)
+            label = f"{scheme}{a.label}" if a.label else None
+            r = run(name, over, t_end, fixed, scheme, budget, a.set, label)
             records.append(r)
             fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
             print(
-                f"{name:20s} {scheme:6s} {'y' if r['completed'] else 'n':>3s} "
+                f"{name:20s} {r['scheme']:6s} {'y' if r['completed'] else 'n':>3s} "
                 f"{fmt(r.get('t_reached'), '7.3f')} {fmt(r.get('max_v_over_U'), '7.2e')} "
                 f"{fmt(r.get('mass_drift'), '9.1e')} {fmt(r.get('pressure_noise'), '8.1e')} "
                 f"{fmt(r.get('wall_penetrations'), 'd'):>5s} {fmt(r.get('median_iterations'), 'd'):>4s} "
