@@ -26,5 +26,5 @@ shifting: null         # particle shifting coefficient A (0 = off; torchsph/shif
 shifting_walls: null   # tangential: drop the part of a shift that points into a wall | free; null = tangential in disordering scenes (dam break: free leaks a particle through the bottom at dx 0.02), free otherwise (Huppert current: tangential runs the front 6% ahead)
 velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse
-correction_cond_max: 10.0  # Bonet-Lok rows whose Frobenius condition number ||B|| ||B^-1|| \/ d exceeds this use the plain kernel gradient (supports squeezed into lines, e.g. Taylor-Green hyperbolic points); null = determinant test only
+correction_cond_max: null  # Bonet-Lok rows whose condition number ||B|| ||B^-1|| / d exceeds this use the plain kernel gradient (supports squeezed into lines: Taylor-Green hyperbolic points); 0 = determinant test only; null = 10 without a free surface, 0 with one (with the guard the dam break's kinetic energy departs from ISPH: 14% RMS instead of 7%)
 time_integration: euler  # euler: system at x^n, x^{n+1} = x^n + dt u^{n+1} (the report) | midpoint: system at x^n + dt/2 u^n, then + dt/2 u^{n+1} (stable for low-viscosity vortices at CFL 0.25: Taylor-Green Re 1e3)

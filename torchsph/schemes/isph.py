@@ -174,7 +174,7 @@ class ISPH(nn.Module):
                 "wall pressure is per pair, not a field the consistent operators can take)"
             )
         self.operators = operators
-        self.cond_max = None if correction_cond_max is None else float(correction_cond_max)
+        self.cond_max = float(correction_cond_max) if correction_cond_max else None
         if density not in ("continuity", "summation"):
             raise ValueError(f"scheme.density = {density!r}: allowed 'continuity', 'summation'")
         if viscosity not in ("explicit", "implicit"):
@@ -650,7 +650,9 @@ CONFIG_KEYS = {
     ),
     "shifting_correction": _bool(),
     "operators": _str(set(OPERATOR_SETS)),
-    "correction_cond_max": _num(lambda v: v >= 1, "a number >= 1 or null", nullable=True),
+    "correction_cond_max": _num(
+        lambda v: v == 0 or v >= 1, "0 (off), a number >= 1, or null", nullable=True
+    ),
 }
 
 
@@ -679,6 +681,8 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> ISPH:
     kw = dict(cfg)
     if kw.get("shifting") is None:  # scene default: on where the flow disorders particles
         kw["shifting"] = 1.0 if scene.disordering else 0.0
+    if "correction_cond_max" in kw and kw["correction_cond_max"] is None:
+        kw["correction_cond_max"] = 0.0 if scene.free_surface else 10.0
     return ISPH(
         neighbours=neighbours,
         solver=make_solver(solver),

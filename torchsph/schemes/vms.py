@@ -611,7 +611,7 @@ class VMS(nn.Module):
                 f"scheme.shifting_walls = {shifting_walls!r}: allowed 'tangential', 'free'"
             )
         self.shifting_walls = shifting_walls
-        self.cond_max = None if correction_cond_max is None else float(correction_cond_max)
+        self.cond_max = float(correction_cond_max) if correction_cond_max else None
         if time_integration not in ("euler", "midpoint"):
             raise ValueError(
                 f"scheme.time_integration = {time_integration!r}: allowed 'euler', 'midpoint'"
@@ -962,7 +962,9 @@ CONFIG_KEYS = {
     "oss": _bool(),
     "wall_guard": _num(*NONNEG),
     "shifting_walls": _str({"tangential", "free"}, nullable=True),
-    "correction_cond_max": _num(lambda v: v >= 1, "a number >= 1 or null", nullable=True),
+    "correction_cond_max": _num(
+        lambda v: v == 0 or v >= 1, "0 (off), a number >= 1, or null", nullable=True
+    ),
     "time_integration": _str({"euler", "midpoint"}),
     "shifting": _num(
         lambda v: 0 <= v <= 5, "a number in [0, 5] or null (scene default)", nullable=True
@@ -993,6 +995,8 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
         kw["shifting"] = 1.0 if scene.disordering else 0.0
     if kw.get("shifting_walls") is None:
         kw["shifting_walls"] = "tangential" if scene.disordering else "free"
+    if "correction_cond_max" in kw and kw["correction_cond_max"] is None:
+        kw["correction_cond_max"] = 0.0 if scene.free_surface else 10.0
     return VMS(
         neighbours=neighbours,
         rho0=scene.rho0,
