@@ -128,6 +128,13 @@ class ISPH(nn.Module):
             grad C_i = sum_j V_j [1 + 0.2 (W_ij / W(dx))^4] gradW_ij, |dr_i| <= 0.1 dx; at
             free-surface particles only the tangential part is kept (Lind et al. 2012;
             |u|max, the current largest fluid speed, as in Sun et al. 2017).
+        shifting_correction: carry a shifted particle's velocity to its new position,
+            u += (grad u) . dr (Lind et al. 2012).
+        operators: 'standard' | 'corrected' | 'second_order' (torchsph.consistent): the
+            viscous Laplacian, div u*, grad p and the shifting correction; the Poisson matrix
+            stays the SPD Morris Laplacian.
+        correction_cond_max: Bonet-Lok rows above this condition number use the plain kernel
+            gradient (``operators.correction_matrix``); None/0: determinant test only.
         u_ref: velocity scale [m/s] (zero-source test of the Poisson equation).
     """
 

@@ -544,6 +544,9 @@ class VMS(nn.Module):
             S the kernel sum; 0 = the classic p = 0 on the particles, an O(dx) pressure shift).
         velocity_block: 'auto' | 'multigrid' | 'jacobi' (auto: multigrid when the implicit
             viscous weight (1-beta) nu dt sum|a| exceeds 1). cahouet_chabard: Schur mass term.
+        correction_cond_max: Bonet-Lok rows above this condition number use the plain kernel
+            gradient (``operators.correction_matrix``); None/0: determinant test only.
+        time_integration: 'euler' (system at x^n, the report) | 'midpoint' (at x^n + dt/2 u^n).
         solver: the validated solver group (method cg is run as gmres; preconditioner
             multigrid | jacobi | none chooses the Schur block; rtol, atol, maxiter, restart,
             divergence_factor, raise_on_fail and the multigrid options are used).
