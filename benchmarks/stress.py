@@ -74,7 +74,8 @@ def cases(quick: bool):
 
 def pressure_noise(state, sim) -> float:
     s, pairs = sim.neighbours.update(state)
-    V = s.m / s.rho
+    V = s.m / sim.scene.rho0  # not m / rho: the projection scheme's continuity density is a
+    # diagnostic that can go negative in a splash (ISPH dam break, dx = 0.02, t = 1.4 s)
     f = s.kind == FLUID
     num = pairs.sum_i(V[pairs.j] * pairs.w_ij * s.p[pairs.j]) + V * pairs.w0 * s.p
     den = pairs.sum_i(V[pairs.j] * pairs.w_ij) + V * pairs.w0

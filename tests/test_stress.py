@@ -23,3 +23,23 @@ def test_stress_quick_cfl_sweep_implicit_schemes(tmp_path):
     for r in recs:
         assert r["completed"], r
         assert r["wall_penetrations"] == 0, r
+
+
+def test_stress_set_label_merge(tmp_path):
+    """--set adds overrides, --label renames the scheme in the records, --merge replaces only
+    the re-run (case, scheme) records of an existing file."""
+    spec = importlib.util.spec_from_file_location("stress", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "s.json"
+    base = ["--quick", "--only", "dt_cfl_0.1", "--schemes", "isph", "--out", str(out)]
+    first = mod.main(base)
+    assert [r["scheme"] for r in first] == ["isph"] and first[0]["completed"]
+    mod.main([*base, "--set", "scheme.shifting=1", "--label", "_shifted", "--merge"])
+    mod.main([*base, "--merge"])
+    import json
+
+    recs = json.loads(out.read_text())
+    assert sorted(r["scheme"] for r in recs) == ["isph", "isph_shifted"]
+    bad = mod.main([*base, "--set", "scheme.shifting=99", "--out", str(tmp_path / "b.json")])
+    assert not bad[0]["completed"] and "scheme.shifting" in bad[0]["error"]
