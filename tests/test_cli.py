@@ -255,3 +255,30 @@ def test_interrupt_saves_the_last_completed_step(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(WCSPH, "step", step)
     rc, _ = _run(tmp_path, "restart", ["scene.t_end=0.05", f"restart={ck}"])
     assert rc == 0
+
+
+def test_sigterm_saves_the_last_completed_step(tmp_path, capsys, monkeypatch):
+    """SIGTERM mid-run (a scheduler's stop, or kill on a background run, where SIGINT is
+    ignored) stops like Ctrl-C: exit 130, the signal named, checkpoint.interrupted.pt saved."""
+    import os
+    import signal
+
+    from torchsph.schemes.wcsph import WCSPH
+
+    calls = {"n": 0}
+    step = WCSPH.step
+
+    def terminated(self, state, dt):
+        calls["n"] += 1
+        if calls["n"] == 6:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return step(self, state, dt)
+
+    monkeypatch.setattr(WCSPH, "step", terminated)
+    before = signal.getsignal(signal.SIGTERM)
+    rc, run_dir = _run(tmp_path, "run", ["scene.t_end=0.05"])
+    err = capsys.readouterr().err
+    assert rc == 130, err
+    assert "interrupted (SIGTERM) at step" in err
+    assert (run_dir / "checkpoint.interrupted.pt").exists()
+    assert signal.getsignal(signal.SIGTERM) == before  # handler restored

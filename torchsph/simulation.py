@@ -7,6 +7,8 @@ takes keyword arguments.
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -347,6 +349,19 @@ class Simulation(nn.Module):
                 },
             )
 
+        # SIGTERM (schedulers, kill) and an inherited-ignored SIGINT (a run started in the
+        # background) stop the run like Ctrl-C: the last completed step is saved
+        handlers = {}
+        if threading.current_thread() is threading.main_thread():
+
+            def _stop(signum, frame):
+                raise KeyboardInterrupt(signal.Signals(signum).name)
+
+            sigs = [signal.SIGTERM]
+            if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+                sigs.append(signal.SIGINT)
+            for sig in sigs:
+                handlers[sig] = signal.signal(sig, _stop)
         try:
             while state.t < t_end - eps and step < n_max:
                 dt = self.stable_dt(state)
@@ -391,9 +406,10 @@ class Simulation(nn.Module):
                     bar.set_postfix_str(post, refresh=False)
                     bar.update(0)
             self.check(state, step)
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             # ``state`` is the last completed step (assigned only after a step returns)
-            msg = f"interrupted at step {step}, t = {state.t:.6g} s"
+            why = f" ({exc.args[0]})" if exc.args else ""
+            msg = f"interrupted{why} at step {step}, t = {state.t:.6g} s"
             if checkpoint_path is not None and self.domain is None:
                 stop = Path(checkpoint_path).with_suffix(".interrupted.pt")
                 save_checkpoint(stop, payload(state, step))
@@ -413,6 +429,8 @@ class Simulation(nn.Module):
                 raise
             raise SimulationError(f"step {step}, t = {state.t:.6g} s: {exc}") from exc
         finally:
+            for sig, h in handlers.items():
+                signal.signal(sig, h)
             if bar is not None:
                 bar.close()
         if writer is not None and (writer.n_frames == 0 or writer.times[-1] < state.t - eps):
