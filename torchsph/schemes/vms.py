@@ -36,7 +36,8 @@ fs_offset dx |grad p*| (the surface half a spacing beyond them; grad p* the prev
 G p, rho g at first), and the missing (air) part of their neighbours' supports holds ghosts
 p_i + grad p* . x_gi in L_p (a constant flux -2 grad p* . sum_j V_j gradW_ij, the ISPH
 scheme's rule): without these air ghosts a resting tank goes unstable after ~1 s. A domain
-without a free surface pins p = 0 at one fluid particle (the gauge). Optional: relaxed
+without a free surface pins p = 0 at one fluid particle (the gauge) and projects the continuity
+rows onto zero V-weighted mean, so the pinned row takes no point source. Optional: relaxed
 density invariance (alpha), orthogonal subscales (oss), particle shifting (torchsph.shifting;
 on by default in disordering scenes; ``shifting_walls = tangential`` drops the part of a shift
 into a wall), and a kinematic wall guard (fluid closer than wall_guard dx to a wall loses its
