@@ -101,8 +101,13 @@ def wall_penetrations(state, sim) -> int:
 
 
 def run(name, over, t_end, fixed, scheme, max_seconds, extra=(), label=None):
-    rec = {"case": name, "scheme": label or scheme, "completed": False, "t_fail": None}
-    rec["error"] = None
+    rec = {
+        "case": name,
+        "scheme": label or scheme,
+        "completed": False,
+        "t_fail": None,
+        "error": None,
+    }
     over = [*over, *extra]
     keys = scheme_module(scheme).CONFIG_KEYS
     if scheme == "isph" and fixed is not None and fixed[0] == "visc":

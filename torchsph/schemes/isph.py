@@ -99,6 +99,7 @@ from ..operators import (
 from ..operators import gradient as operators_gradient
 from ..shifting import shift_displacement
 from ..state import FLUID, WALL, ParticleState
+from . import scene_defaults
 
 
 class ISPH(nn.Module):
@@ -686,10 +687,7 @@ def cross_check(cfg: dict) -> None:
 def from_config(cfg: dict, *, neighbours, scene, solver=None) -> ISPH:
     """ISPH from the validated scheme group (without ``name``) and the solver group."""
     kw = dict(cfg)
-    if kw.get("shifting") is None:  # scene default: on where the flow disorders particles
-        kw["shifting"] = 1.0 if scene.disordering else 0.0
-    if "correction_cond_max" in kw and kw["correction_cond_max"] is None:
-        kw["correction_cond_max"] = 0.0 if scene.free_surface else 10.0
+    scene_defaults(kw, scene)
     return ISPH(
         neighbours=neighbours,
         solver=make_solver(solver),

@@ -87,6 +87,7 @@ from ..linalg.poisson import ParticleLaplacian
 from ..operators import Neighbourhood, Pairs, correction_matrix, dot, morris_weights, scatter_sum
 from ..shifting import shift_displacement
 from ..state import FLUID, WALL, ParticleState
+from . import scene_defaults
 
 
 # ---------------------------------------------------------------------- operator pair
@@ -213,8 +214,7 @@ class BlockSystem:
         # gauge (no free surface): the continuity rows are projected onto zero V-weighted mean,
         # so the pinned row's own equation is implied by the others (no point source there)
         self.gauge = bool(gauge)
-        self._Vf = V[self.fidx]
-        self._Vf_sum = self._Vf.sum()
+        self._Vf = V[self.fidx] if self.gauge else None
         if pairing not in ("adjoint", "consistent"):
             raise ValueError(f"pairing = {pairing!r}: allowed 'adjoint', 'consistent'")
         self.pairing = pairing
@@ -346,7 +346,7 @@ class BlockSystem:
         the gauge particle; the ISPH scheme makes its source compatible the same way)."""
         if not self.gauge:
             return r2
-        return r2 - (self._Vf * r2).sum() / self._Vf_sum
+        return r2 - (self._Vf * r2).sum() / self._Vf.sum()
 
     def apply(self, X: torch.Tensor) -> torch.Tensor:
         """The linear block operator on X (n_f, d + 1)."""
@@ -995,12 +995,9 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
     kw = dict(cfg)
     kw["u_floor"] = kw.pop("u_floor") * scene.u_ref
     kw["u_ref"] = scene.u_ref
-    if kw.get("shifting") is None:  # scene default: on where the flow disorders particles
-        kw["shifting"] = 1.0 if scene.disordering else 0.0
+    scene_defaults(kw, scene)
     if kw.get("shifting_walls") is None:
         kw["shifting_walls"] = "tangential" if scene.disordering else "free"
-    if "correction_cond_max" in kw and kw["correction_cond_max"] is None:
-        kw["correction_cond_max"] = 0.0 if scene.free_surface else 10.0
     return VMS(
         neighbours=neighbours,
         rho0=scene.rho0,
