@@ -36,6 +36,7 @@ def shift_displacement(
     normal: torch.Tensor | None = None,
     cap: float = 0.1,
     wall_pairs: WallPairs | None = None,
+    u_max: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Shifting displacement (N, d) [m] of the fluid particles (zero on walls).
 
@@ -43,13 +44,14 @@ def shift_displacement(
     kernel (``w``, ``h``); dx spacing [m]; dt [s]; surface (N,) bool and normal (N, d) outward
     unit normals (or None: no free surface); cap: largest |dr| per step in units of dx;
     wall_pairs: the (wall, fluid) pairs of the list: drop the part of dr that points into a
-    wall (None: keep it).
+    wall (None: keep it); u_max: |u|max when it is known globally (None: over ``state``).
     """
     fluid = state.kind == FLUID
     w_dx = kernel.w(torch.as_tensor(dx, dtype=V.dtype, device=V.device))
     f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
     gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
-    u_max = torch.where(fluid, torch.linalg.vector_norm(state.v, dim=-1), 0.0).amax()
+    if u_max is None:
+        u_max = torch.where(fluid, torch.linalg.vector_norm(state.v, dim=-1), 0.0).amax()
     dr = -A * kernel.h * u_max * dt * gradC
     if surface is not None:
         dr_t = dr - dot(dr, normal)[:, None] * normal

@@ -120,6 +120,11 @@ class ParticleLaplacian:
         isolated: "pin" | "error" | "ignore" (see the module docstring).
         pin_value: the value given to pinned particles (default 0).
         index_dtype: CSR index type (int32 is faster; int64 for > 2^31 entries).
+        isolated_roots: optional ``f(lab, touch, index) -> roots``: which unknowns to pin,
+            given the local component label (n,), Dirichlet contact (n,) bool and particle
+            row (n,) of each unknown (distributed runs: components cross ranks, see
+            ``torchsph.distributed.solve.floating_roots``); default: the root of each local
+            component without contact.
 
     Attributes:
         N: particles; n: unknowns; index: (n,) particle index of each unknown;
@@ -139,6 +144,7 @@ class ParticleLaplacian:
         isolated: str = "pin",
         pin_value: float = 0.0,
         index_dtype: torch.dtype = torch.int32,
+        isolated_roots=None,
     ):
         t0 = time.perf_counter()
         if isolated not in ("pin", "error", "ignore"):
@@ -172,9 +178,12 @@ class ParticleLaplacian:
             lab = connected_components(self._row_u, self._col_u, self.n)
             touch = torch.zeros(self.n, dtype=torch.int64, device=dev)
             touch[self._lift_row] = 1
-            comp_touch = torch.zeros(self.n, dtype=torch.int64, device=dev)
-            comp_touch = comp_touch.index_add_(0, lab, touch) > 0
-            roots = (lab == torch.arange(self.n, device=dev)) & ~comp_touch
+            if isolated_roots is not None:
+                roots = isolated_roots(lab, touch > 0, self.index)
+            else:
+                comp_touch = torch.zeros(self.n, dtype=torch.int64, device=dev)
+                comp_touch = comp_touch.index_add_(0, lab, touch) > 0
+                roots = (lab == torch.arange(self.n, device=dev)) & ~comp_touch
             self.n_isolated = int(roots.sum())
             if self.n_isolated:
                 if isolated == "error":

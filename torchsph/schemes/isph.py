@@ -140,6 +140,12 @@ class ISPH(nn.Module):
     """
 
     name = "isph"
+    # distributed runs (torchsph.distributed): the run loop sets ``domain``; the step refreshes
+    # ghost values of its intermediate fields (u*, surface data, u^{n+1}) and of every Krylov
+    # vector, so the halo needs only the dependent passes between two refreshes (3 supports)
+    domain_aware = True
+    domain = None
+    halo_depth = 3
 
     def __init__(
         self,
@@ -244,6 +250,56 @@ class ISPH(nn.Module):
         return dt
 
     # ------------------------------------------------------------------ pieces
+    # ------------------------------------------------------------------ distributed helpers
+    def _sync(self, *fields: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Ghost rows of per-particle fields (N, ...) replaced by the owners' values (one
+        message for all; bool fields travel as 0/1). Identity on one process."""
+        if self.domain is None:
+            return fields
+        ref = next(f for f in fields if f.is_floating_point())
+        cols = [f.reshape(f.shape[0], -1).to(ref.dtype) for f in fields]
+        out = self.domain.halo_update(torch.cat(cols, dim=1))
+        res, k = [], 0
+        for f, c in zip(fields, cols, strict=True):
+            v = out[:, k : k + c.shape[1]].reshape(f.shape)
+            res.append(v > 0.5 if f.dtype == torch.bool else v.to(f.dtype))
+            k += c.shape[1]
+        return tuple(res)
+
+    def _owned(self, rows: torch.Tensor | None = None) -> torch.Tensor | None:
+        if self.domain is None:
+            return None
+        m = self.domain.owned_mask()
+        return m if rows is None else m[rows]
+
+    def _gsum(self, t: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """Sum over owned entries of all ranks (the local sum on one process), along dim 0."""
+        if self.domain is None:
+            return t.sum(0)
+        w = self._owned(rows).to(t.dtype)
+        return self.domain.allreduce((t * w.reshape(-1, *([1] * (t.dim() - 1)))).sum(0))
+
+    def _gnorm(self, t: torch.Tensor, rows: torch.Tensor | None = None) -> float:
+        return float(torch.sqrt(self._gsum(t * t, rows)))
+
+    def _krylov(self, A, rows):
+        """(operator, reducer, owned mask) of a distributed solve over the unknowns ``rows``
+        of A (halo refresh before every product, owned-row reductions)."""
+        from ..distributed.solve import HaloOperator
+
+        own = self._owned(rows)
+        return HaloOperator(A, self.domain, rows), self.domain.reducer(own), own
+
+    def _laplacian(self, state, pairs, a, V, **kw) -> ParticleLaplacian:
+        """ParticleLaplacian on this rank's pairs; floating components found globally."""
+        if self.domain is not None and kw.get("isolated", "pin") != "ignore":
+            from ..distributed.solve import floating_roots
+
+            kw["isolated_roots"] = lambda lab, touch, rows: floating_roots(
+                self.domain, lab, touch, rows, state.id
+            )
+        return ParticleLaplacian(pairs.i, pairs.j, a, V, **kw)
+
     def _wall_pairs(self, state, pairs):
         return self.neighbours.wall_pairs(state.kind, pairs)
 
@@ -300,6 +356,7 @@ class ISPH(nn.Module):
         )
         c = self._dt * self.nu
         Vu = A.volume
+        domain, rows = self.domain, A.index
 
         class Op:
             shape = A.shape
@@ -307,18 +364,29 @@ class ISPH(nn.Module):
             device = A.device
 
             def __call__(self, x):
+                if domain is not None:  # ghost values from their owners
+                    x = domain.halo_update(x, rows)
                 return Vu * x + c * A.apply(x)
 
             apply = __call__
 
         diag = Vu + c * A.diagonal()
+        red = None if domain is None else domain.reducer(self._owned(rows))
         out = u_rhs.clone()
         its = 0
         for k in range(state.dim):
             b = Vu * A.gather(u_rhs[:, k]) + c * A.lift(v_wall[:, k])
-            res = cg(Op(), b, x0=A.gather(u_rhs[:, k]), M=JacobiPreconditioner(diag), rtol=1e-10)
+            res = cg(
+                Op(),
+                b,
+                x0=A.gather(u_rhs[:, k]),
+                M=JacobiPreconditioner(diag),
+                rtol=1e-10,
+                reducer=red,
+            )
             its += res.iterations
-            out[:, k] = A.scatter(res.x, g=v_wall[:, k])
+            xk = res.x if domain is None else domain.halo_update(res.x, rows)
+            out[:, k] = A.scatter(xk, g=v_wall[:, k])
         self.last_stats["viscous_iterations"] = its
         return torch.where(fluid[:, None], out, u_rhs)
 
@@ -381,7 +449,16 @@ class ISPH(nn.Module):
             dt=dt,
             surface=surface,
             normal=normal,
+            u_max=self._umax(state),
         )
+
+    def _umax(self, state):
+        """Global largest fluid speed (None on one process: the shifting computes it)."""
+        if self.domain is None:
+            return None
+        fl = state.kind == FLUID
+        s = torch.where(fl, torch.linalg.vector_norm(state.v, dim=-1), 0.0)
+        return self.domain.allreduce(s.amax().reshape(1), "max")[0]
 
     def _shift_velocity(self, u, dr, V, pairs, L, ops) -> torch.Tensor:
         """(grad u)_i . dr_i (N, d): the velocity change of a particle shifted by dr."""
@@ -389,6 +466,37 @@ class ISPH(nn.Module):
             return torch.stack([dot(ops.gradient(u[:, a]), dr) for a in range(u.shape[1])], -1)
         Lc = L if L is not None else correction_matrix(V, pairs, cond_max=self.cond_max)[0]
         return torch.einsum("nka,na->nk", operators_gradient(u, V, pairs, Lc), dr)
+
+    def _solve_distributed(self, A, b, state, b_norm: float) -> SolveResult:
+        """The pressure solve across ranks: halo-refreshed products, owned-row reductions and
+        the configured preconditioner on this rank's rows (multigrid: block Jacobi over ranks
+        of the local V-cycles; Jacobi: the serial iterates up to round-off)."""
+        from ..distributed.solve import OwnedPreconditioner
+
+        op, red, own = self._krylov(A, A.index)
+        M = self.solver.preconditioner(A, grid=self.neighbours.nl.grid, x=state.x)
+        M = OwnedPreconditioner(M, own)
+        solver = self.solver
+        old, solver.reducer = solver.reducer, red
+        try:
+            res = solver.solve(op, b, x0=A.gather(state.p), M=M)
+        except SolverError as exc:
+            if exc.result is not None:
+                raise
+            res = cg(
+                op,
+                b,
+                M=JacobiPreconditioner(A.diagonal()),
+                rtol=solver.cfg["rtol"],
+                atol=1e-10 * b_norm,
+                maxiter=solver.cfg["fallback_maxiter"],
+                reducer=red,
+            )
+            res.info["fallback"] = True
+            res.info["preconditioner"] = "jacobi"
+        finally:
+            solver.reducer = old
+        return res
 
     def _solve_differentiable(self, A: ParticleLaplacian, b: torch.Tensor, state) -> SolveResult:
         """The pressure solve as :func:`torchsph.linalg.adjoint.linear_solve`: gradients reach
@@ -461,6 +569,11 @@ class ISPH(nn.Module):
                 fw = fw - a_wall
             f = torch.where(wall[:, None], fw, f)
             u_star = torch.where(wall[:, None], v_wall + dt * fw, u_star)
+        if self.domain is not None:  # owners' u*, f (and wall contact) on the ghosts
+            if has is None:
+                f, u_star = self._sync(f, u_star)
+            else:
+                f, u_star, has = self._sync(f, u_star, has)
 
         # 2. pressure Poisson equation
         if ops is not None:
@@ -517,6 +630,8 @@ class ISPH(nn.Module):
             else:
                 p_s = rho0 * self.surface_offset * self.dx * (-(normal @ g))
             p_s = torch.where(surface, p_s.clamp(min=0.0), torch.zeros_like(p_s))
+            if self.domain is not None:  # owners' surface data on the ghosts
+                surface, normal, p_s = self._sync(surface, normal, p_s)
         else:
             p_s = None
         # missing part of the support (air, beyond the outer wall layer) as ghosts
@@ -528,16 +643,17 @@ class ISPH(nn.Module):
         rhs_f = torch.where(active, rhs_f - ghost, torch.zeros_like(rhs_f))
         if not self.free_surface:  # pure Neumann: compatible source (zero V-weighted mean)
             Va = torch.where(active, V, torch.zeros_like(V))
-            rhs_f = rhs_f - (Va * rhs_f).sum() / Va.sum()
+            mean = self._gsum(torch.stack([Va * rhs_f, Va], dim=1))
+            rhs_f = rhs_f - mean[0] / mean[1]
             rhs_f = torch.where(active, rhs_f, torch.zeros_like(rhs_f))
-        A = ParticleLaplacian(
-            pairs.i, pairs.j, a, V, dirichlet=surface, active=active, isolated="pin"
-        )
+        A = self._laplacian(state, pairs, a, V, dirichlet=surface, active=active, isolated="pin")
         b = A.rhs(rhs_f, p_s)
         # a source at round-off level (e.g. an exactly divergence-free start) has nothing to
         # solve for: relative-residual Krylov methods would chase round-off and break down
-        b_ref = rho0 * self.u_ref / (dt * self.h) * float(torch.linalg.vector_norm(A.volume))
-        if float(torch.linalg.vector_norm(b.detach())) <= 1e-12 * b_ref:
+        rows = A.index
+        nrm = torch.sqrt(self._gsum(torch.stack([A.volume**2, b.detach() ** 2], dim=1), rows))
+        b_ref, b_norm = (rho0 * self.u_ref / (dt * self.h)) * float(nrm[0]), float(nrm[1])
+        if b_norm <= 1e-12 * b_ref:
             res = SolveResult(
                 x=torch.zeros_like(b),
                 iterations=0,
@@ -549,7 +665,11 @@ class ISPH(nn.Module):
             )
             res.info["preconditioner"] = self.solver.cfg["preconditioner"]
         elif torch.is_grad_enabled() and b.requires_grad:
+            if self.domain is not None:
+                raise NotImplementedError("ISPH: differentiable solves run on one process")
             res = self._solve_differentiable(A, b, state)
+        elif self.domain is not None:
+            res = self._solve_distributed(A, b, state, b_norm)
         else:
             try:
                 res = self.solver.solve(
@@ -568,7 +688,7 @@ class ISPH(nn.Module):
                 )
                 res.info["fallback"] = True
                 res.info["preconditioner"] = "jacobi"
-        p = A.scatter(res.x, g=p_s)
+        p = A.scatter(res.x if self.domain is None else self.domain.halo_update(res.x, rows), g=p_s)
         self.last_stats.update(
             iterations=int(res.iterations),
             residual=float(res.relative_residual),
@@ -598,6 +718,8 @@ class ISPH(nn.Module):
         u_new = torch.where(fl, u_star - (dt / rho0) * grad_p, v_wall)
         if wp is not None and self.wall_guard > 0:
             u_new = self._guard(state, pairs, wp, V, u_new, v_wall)
+        if self.domain is not None and (self.shifting_correction or self.density == "continuity"):
+            (u_new,) = self._sync(u_new)  # their neighbours' u^{n+1}
         x_new = state.x + (0.5 * dt if self.time_integration == "midpoint" else dt) * torch.where(
             fl, u_new, torch.zeros_like(u_new)
         )
