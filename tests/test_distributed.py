@@ -8,6 +8,7 @@ id) to a file and the test compares it with the serial run computed in the test 
 from __future__ import annotations
 
 import datetime
+import math
 import os
 import shutil
 import socket
@@ -32,6 +33,16 @@ POIS3D = (
     ["scene=poiseuille", "scene.dim=3", "scene.dx=1e-4", "scheme.shifting=0"],
     2,
 )
+# the implicit schemes: a block-Jacobi (rank-local) preconditioner takes other iterates than
+# the serial one, so the solves run to 1e-13 and the runs agree to round-off times the
+# conditioning; with Jacobi-PCG the distributed CG takes the serial iterates (same counts)
+TIGHT = ["solver.rtol=1e-13"]
+ISPH_DAM = ("isph_dam2d", ["scene.dx=0.02", "scheme=isph", *TIGHT], 12)
+VMS_DAM = ("vms_dam2d", ["scene.dx=0.02", "scheme=vms", *TIGHT], 12)
+ISPH_JAC = ("isph_dam2d_jacobi", ["scene.dx=0.02", "scheme=isph", "solver=jacobi_cg"], 12)
+ISPH_POIS3D = ("isph_poiseuille3d", [*POIS3D[1], "scheme=isph", *TIGHT], 3)
+VMS_POIS3D = ("vms_poiseuille3d", [*POIS3D[1], "scheme=vms", *TIGHT], 3)
+IMPLICIT = [ISPH_DAM, VMS_DAM, ISPH_JAC, ISPH_POIS3D, VMS_POIS3D]
 COMMON = ["output.progress=false", "runtime.threads=1"]
 
 
@@ -65,9 +76,9 @@ def _case_steps(tmp, rank, case):
     sim, state = _run(ov, steps)
     full = sim.domain.gather(state)
     if rank == 0:
-        torch.save(
-            {"state": state_to_dict(full), "stats": dict(sim.domain.stats)}, tmp / f"{name}.pt"
-        )
+        out = {"state": state_to_dict(full), "stats": dict(sim.domain.stats)}
+        out["solver"] = dict(getattr(sim.scheme, "last_stats", None) or {})
+        torch.save(out, tmp / f"{name}.pt")
 
 
 def _case_rebalance(tmp, rank):
@@ -150,6 +161,50 @@ def _case_poisson(tmp, rank):
         torch.save({"p": full.p, "id": full.id, "iterations": its}, tmp / "poisson.pt")
 
 
+def _floating(sim, local, pairs, domain=None):
+    """-lap p = f on a closed tank (no Dirichlet particle): the one component is pinned at
+    its smallest global id (found across ranks), Jacobi-PCG."""
+    from torchsph.distributed.solve import floating_roots
+    from torchsph.linalg import JacobiPreconditioner, ParticleLaplacian, cg
+
+    fluid = local.kind == 0
+    V = local.m / local.rho
+    A = ParticleLaplacian.from_pairs(
+        pairs,
+        V,
+        active=fluid,
+        isolated="pin",
+        isolated_roots=lambda lab, t, rows: floating_roots(domain, lab, t, rows, local.id),
+    )
+    f = torch.cos(4.0 * local.x[:, 0]) + local.x[:, 1]
+    b = A.rhs(f)
+    op, red = A, None
+    if domain is not None:
+        from torchsph.distributed.solve import HaloOperator
+
+        op = HaloOperator(A, domain, A.index)
+        red = domain.reducer(domain.owned_mask()[A.index])
+    res = cg(op, b, M=JacobiPreconditioner(A.diagonal()), rtol=1e-12, maxiter=5000, reducer=red)
+    assert res.converged, res.summary()
+    x = res.x if domain is None else domain.halo_update(res.x, A.index)
+    pinned = local.id[A.pinned]
+    return A.scatter(x), pinned
+
+
+def _case_floating(tmp, rank):
+    sim = _sim(POISSON)
+    d = sim.domain
+    local = d.exchange(sim.initial_state())
+    local, pairs = sim.neighbours.update(local)
+    p, pinned = _floating(sim, local, pairs, d)
+    full = d.gather(d.strip(local.replace(p=p)))
+    parts = [None] * d.world  # pinned ids on every rank (owner and ghost copies)
+    torch.distributed.all_gather_object(parts, sorted(set(pinned.tolist())))
+    if rank == 0:
+        pins = sorted(set().union(*map(set, parts)))
+        torch.save({"p": full.p, "id": full.id, "pinned": pins}, tmp / "floating.pt")
+
+
 def _case_checkpoint(tmp, rank):
     """A checkpoint of a run after half of DAM's steps (to restart with 1 rank)."""
     from torchsph.io.checkpoint import save_checkpoint
@@ -197,7 +252,9 @@ def _spawn(world, tmp, cases):
 @pytest.fixture(scope="module")
 def two_ranks(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dist2")
-    _spawn(2, tmp, [DAM, POIS3D, "halo", "poisson", "checkpoint", "rebalance"])
+    _spawn(
+        2, tmp, [DAM, POIS3D, *IMPLICIT, "halo", "poisson", "floating", "checkpoint", "rebalance"]
+    )
     return tmp
 
 
@@ -293,6 +350,43 @@ def test_poisson_cg_equals_serial(two_ranks):
     err = float((ref - out["p"]).abs().max() / ref.abs().max())
     assert err <= 1e-10, err
     assert abs(out["iterations"] - its) <= 1
+
+
+@pytest.mark.parametrize("case", IMPLICIT, ids=lambda c: c[0])
+def test_implicit_two_ranks_equal_serial(two_ranks, case):
+    """ISPH and VMS (2D dam break with a free surface; 3D Poiseuille, periodic along x, no
+    free surface: the gauge and pinning by global id) on 2 ranks equal the serial run."""
+    out = torch.load(two_ranks / f"{case[0]}.pt")
+    st = out["state"]
+    sim, serial = _run(case[1], case[2])
+    assert st["t"] == pytest.approx(serial.t, rel=1e-14)
+    _assert_close(serial, st, fields=("x", "v", "rho"))
+    # pressure against its physical scale rho |g| L (the 3D channel's p is round-off)
+    p_scale = (
+        sim.scheme.rho0
+        * math.hypot(*sim.scene.gravity)
+        * max(hi - lo for lo, hi in zip(sim.scene.lo, sim.scene.hi, strict=True))
+    )
+    s = serial.sorted_by_id()
+    err = float((s.p - st["p"]).abs().max()) / max(float(s.p.abs().max()), p_scale)
+    assert err <= 1e-10, f"p: {err:.3e}"
+    if "jacobi" in case[0]:  # the serial iterates: the same iteration count
+        assert out["solver"]["iterations"] == sim.scheme.last_stats["iterations"] > 5
+    assert out["stats"]["halo_bytes"] > 0
+
+
+def test_floating_component_pinned_by_global_id(two_ranks):
+    out = torch.load(two_ranks / "floating.pt")
+    sim = _sim(POISSON)
+    st, pairs = sim.neighbours.update(sim.initial_state())
+    p, pinned = _floating(sim, st, pairs)
+    fluid_ids = st.id[st.kind == 0]
+    assert pinned.tolist() == [int(fluid_ids.min())]  # one component, its smallest id
+    assert out["pinned"] == pinned.tolist()
+    order = torch.argsort(st.id)
+    ref = p[order]
+    err = float((ref - out["p"]).abs().max() / ref.abs().max())
+    assert err <= 1e-10, err
 
 
 def test_restart_two_rank_checkpoint_with_one_rank(two_ranks):

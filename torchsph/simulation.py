@@ -168,6 +168,11 @@ class Simulation(nn.Module):
             state = d.strip(self.scheme.initialise(d.exchange(state)))  # exact first rates
         local = d.exchange(state)
         if local.n == 0:  # nothing here (yet): keep time with the other ranks
+            if getattr(self.scheme, "domain_aware", False):  # its solves are collective
+                raise SimulationError(
+                    f"rank {d.rank} of {d.world} holds no particles: {self.scheme.name} solves "
+                    "need every rank; run on fewer ranks"
+                )
             return d.strip(local.replace(t=local.t + dt))
         return d.strip(self.scheme.step(local, dt))
 

@@ -39,7 +39,9 @@ class HaloOperator:
     def __init__(self, A, domain, rows=None, volume=None, c: float = 1.0):
         self.A, self.domain, self.rows = A, domain, rows
         self.volume, self.c = volume, float(c)
-        self.shape, self.dtype, self.device = A.shape, A.dtype, A.device
+        self.shape = getattr(A, "shape", None)
+        self.dtype = getattr(A, "dtype", None)
+        self.device = getattr(A, "device", None)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         xh = self.domain.halo_update(x, self.rows)
@@ -76,23 +78,27 @@ def floating_roots(domain, lab, touch, rows, ids, max_rounds: int = 1000) -> tor
     """Unknowns to pin: the smallest-id particle of every *global* component without Dirichlet.
 
     Args:
-        domain: the :class:`~.domain.Domain`.
+        domain: the :class:`~.domain.Domain` (None: one process, local components).
         lab: (n,) local component label (a representative unknown) of each unknown.
         touch: (n,) bool, unknown couples to a Dirichlet particle.
         rows: (n,) local particle row of each unknown.
         ids: (N_local,) global particle ids.
     Returns:
-        (n,) bool over the unknowns (the same particle is pinned on its owner and as a ghost).
+        (n,) bool over the unknowns (the same particle is pinned on its owner and as a ghost):
+        the choice depends on the ids only, so every rank count pins the same particles.
     """
     n = int(lab.numel())
     gid = ids[rows].to(torch.float64)  # exact below 2**53
     t = touch.to(torch.float64)
-    for _ in range(max_rounds):
+    for _ in range(1 if domain is None else max_rounds):
         cmin = torch.full((n,), float("inf"), dtype=torch.float64, device=gid.device)
         cmin = cmin.scatter_reduce(0, lab, gid, reduce="amin")
         cmax = torch.zeros(n, dtype=torch.float64, device=gid.device)
         cmax = cmax.scatter_reduce(0, lab, t, reduce="amax")
         g2, t2 = cmin[lab], cmax[lab]
+        if domain is None:  # one process: the local components are the components
+            gid, t = g2, t2
+            break
         h = domain.halo_update(torch.stack([g2, t2], dim=1), rows)
         g3, t3 = torch.minimum(g2, h[:, 0]), torch.maximum(t2, h[:, 1])
         changed = ((g3 != gid) | (t3 != t)).any().to(torch.float64).reshape(1)

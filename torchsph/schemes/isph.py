@@ -291,8 +291,9 @@ class ISPH(nn.Module):
         return HaloOperator(A, self.domain, rows), self.domain.reducer(own), own
 
     def _laplacian(self, state, pairs, a, V, **kw) -> ParticleLaplacian:
-        """ParticleLaplacian on this rank's pairs; floating components found globally."""
-        if self.domain is not None and kw.get("isolated", "pin") != "ignore":
+        """ParticleLaplacian on this rank's pairs; a component without Dirichlet particle (a
+        droplet, a closed box) is pinned at its smallest global id, found across ranks."""
+        if kw.get("isolated", "pin") != "ignore":  # pin by global id (any rank count)
             from ..distributed.solve import floating_roots
 
             kw["isolated_roots"] = lambda lab, touch, rows: floating_roots(

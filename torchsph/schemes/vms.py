@@ -166,6 +166,8 @@ class BlockSystem:
             (free surface / gauge: p = 0). v_wall: (N, d) wall velocities or None.
         rho, nu, dt, beta, gravity (d,), h: constants. correction: use Bonet-Lok L_i.
         no_slip: no-slip (ghost velocity) or free-slip walls.
+        domain: the :class:`~torchsph.distributed.domain.Domain` of a distributed run (rows
+            of owned and ghost fluid particles; the gauge mean is taken over owned rows).
     """
 
     def __init__(
@@ -193,10 +195,13 @@ class BlockSystem:
         grad_p_air: torch.Tensor | None = None,
         gauge: bool = False,
         cond_max: float | None = None,
+        domain=None,
     ):
         N, d = pairs.n, pairs.dim
         dev, dtype = V.device, V.dtype
         self.N, self.d = N, d
+        self.domain = domain  # distributed: global sums of the gauge projection
+        self.owned_f = None
         self.rho, self.nu, self.dt, self.beta, self.h = rho, nu, dt, beta, h
         self.g = gravity.to(device=dev, dtype=dtype)
         self.fluid = kind == FLUID
@@ -207,6 +212,8 @@ class BlockSystem:
         self.pos[self.fidx] = torch.arange(nf, device=dev)
         self.dirichlet = dirichlet & self.fluid
         self.dir_f = self.dirichlet[self.fidx]  # (n_f,) Dirichlet rows
+        if domain is not None:
+            self.owned_f = domain.owned_mask()[self.fidx].to(dtype)
         self.unk_f = (~self.dir_f).to(dtype)
         pd = torch.zeros(N, device=dev, dtype=dtype) if p_dirichlet is None else p_dirichlet
         self.p_dir = torch.where(self.dirichlet, pd, torch.zeros_like(pd))  # (N,) [Pa]
@@ -346,7 +353,11 @@ class BlockSystem:
         the gauge particle; the ISPH scheme makes its source compatible the same way)."""
         if not self.gauge:
             return r2
-        return r2 - (self._Vf * r2).sum() / self._Vf.sum()
+        if self.domain is None:
+            return r2 - (self._Vf * r2).sum() / self._Vf.sum()
+        Vo = self._Vf * self.owned_f  # owned fluid rows of all ranks
+        m = self.domain.allreduce(torch.stack([(Vo * r2).sum(), Vo.sum()]))
+        return r2 - m[0] / m[1]
 
     def apply(self, X: torch.Tensor) -> torch.Tensor:
         """The linear block operator on X (n_f, d + 1)."""
@@ -528,6 +539,11 @@ class BlockPreconditioner:
 class VMS(nn.Module):
     """Monolithic velocity-pressure implicit SPH with VMS stabilisation (see module doc).
 
+    Distributed runs (``domain`` set by the run loop): the block vector lives on the owned
+    and ghost fluid rows, ghost rows are refreshed from their owners before every product,
+    reductions count owned rows, the block preconditioner acts on this rank's rows; global
+    quantities (gauge particle and mean, |u|max, S_ref) are reduced over ranks.
+
     Args:
         neighbours: the :class:`Neighbourhood`. rho0 [kg/m^3], nu [m^2/s], gravity (d,).
         free_surface: whether the scene has one (Dirichlet p = 0 on detected particles).
@@ -640,6 +656,21 @@ class VMS(nn.Module):
     def h(self) -> float:
         return self.neighbours.kernel.h
 
+    domain_aware = True
+    domain = None
+    halo_depth = 3
+
+    def _allreduce(self, t: torch.Tensor, op: str = "sum") -> torch.Tensor:
+        return t if self.domain is None else self.domain.allreduce(t, op)
+
+    def _fluid_mean(self, f: torch.Tensor, fluid: torch.Tensor) -> torch.Tensor:
+        """Mean of f over the (owned) fluid particles of all ranks."""
+        w = fluid.to(f.dtype)
+        if self.domain is not None:
+            w = w * self.domain.owned_mask().to(f.dtype)
+        s = self._allreduce(torch.stack([(w * f).sum(), w.sum()]))
+        return s[0] / s[1].clamp(min=1)
+
     def element_length(self) -> float:
         if self.h_e_fixed is not None:
             return float(self.h_e_fixed)
@@ -697,6 +728,9 @@ class VMS(nn.Module):
                 V, state.kind, pairs, method=self.fs_method, threshold=self.fs_threshold, w0=w0
             )
         ids = torch.where(fluid, state.id, torch.full_like(state.id, 2**62))
+        if self.domain is not None:  # the smallest fluid id of all ranks, wherever it is local
+            gmin = self.domain.allreduce(ids.amin().reshape(1), "min")
+            return ids == gmin
         out = torch.zeros_like(fluid)
         out[torch.argmin(ids)] = True
         return out
@@ -710,8 +744,22 @@ class VMS(nn.Module):
         V = state.m / state.rho
         S = V * float(self.neighbours.kernel.w0()) + pairs.sum_i(V[pairs.j] * pairs.w_ij)
         if self._S_ref is None:
-            self._S_ref = float(S[state.kind == FLUID].median())
+            self._S_ref = self._median(S[self._owned_fluid(state)])
         return self.alpha * (S / self._S_ref - 1.0).clamp(min=0.0)
+
+    def _owned_fluid(self, state) -> torch.Tensor:
+        fluid = state.kind == FLUID
+        return fluid if self.domain is None else fluid & self.domain.owned_mask()
+
+    def _median(self, f: torch.Tensor) -> float:
+        """Median of the values of all ranks (one gather, first step only)."""
+        if self.domain is None:
+            return float(f.median())
+        import torch.distributed as dist
+
+        parts = [None] * self.domain.world
+        dist.all_gather_object(parts, f.cpu(), group=self.domain.group)
+        return float(torch.cat(parts).median())
 
     def grad_p_star(self, state: ParticleState) -> torch.Tensor:
         """Pressure-gradient estimate grad p* (N, d) at x^n: the previous step's G p
@@ -762,6 +810,7 @@ class VMS(nn.Module):
             wall_pairs=self._wall_pairs(state, pairs),
             gauge=not self.free_surface,
             cond_max=self.cond_max,
+            domain=self.domain,
         )
         sysm.normal = normal  # outward free-surface normals (N, d) or None (shifting)
         return sysm
@@ -770,7 +819,8 @@ class VMS(nn.Module):
         pc = self.solver_cfg["preconditioner"]
         vel = self.velocity_block
         if vel == "auto":
-            big = float(sysm.cv * sysm.diag_Lv.max()) if sysm.nf else 0.0
+            big = sysm.cv * sysm.diag_Lv.max() if sysm.nf else sysm.V.new_zeros(())
+            big = float(self._allreduce(big.reshape(1), "max")[0])
             vel = "multigrid" if (pc == "multigrid" and big > 1.0) else "jacobi"
         return BlockPreconditioner(
             sysm,
@@ -812,12 +862,23 @@ class VMS(nn.Module):
             divergence_factor=c["divergence_factor"],
             raise_on_fail=c["raise_on_fail"],
         )
+        op = sysm
+        if self.domain is not None:
+            from ..distributed.solve import HaloOperator, OwnedPreconditioner
+
+            op = HaloOperator(sysm, self.domain, sysm.fidx)
+            kw["M"] = OwnedPreconditioner(M, sysm.owned_f > 0)
+            kw["reducer"] = self.domain.reducer(sysm.owned_f > 0)
         if torch.is_grad_enabled() and b.requires_grad:
+            if self.domain is not None:
+                raise NotImplementedError("VMS: differentiable solves run on one process")
             res = self._solve_differentiable(sysm, b, kw)
         elif self.method == "gmres":
-            res = gmres(sysm, b, restart=c["restart"], **kw)
+            res = gmres(op, b, restart=c["restart"], **kw)
         else:
-            res = bicgstab(sysm, b, **kw)
+            res = bicgstab(op, b, **kw)
+        if self.domain is not None:  # the owners' values on the ghost rows
+            res.x = self.domain.halo_update(res.x, sysm.fidx)
         self.last_stats = {
             "iterations": res.iterations,
             "residual": res.relative_residual,
@@ -829,7 +890,8 @@ class VMS(nn.Module):
             "velocity_multigrid": int(M.velocity == "multigrid"),
             "n_dirichlet": int(sysm.dir_f.sum()),
         }
-        if not res.converged and not bool(torch.isfinite(res.x).all()):
+        finite = torch.isfinite(res.x).all().to(b.dtype).reshape(1)
+        if not res.converged and float(self._allreduce(finite, "min")[0]) == 0.0:
             raise SolverError(f"vms: block solve failed ({res.reason})", res)
         return sysm, res.x
 
@@ -879,7 +941,8 @@ class VMS(nn.Module):
         if self.shifting > 0:
             dr = self.shift(state, pairs, sysm, dt)
             x_new = x_new + dr
-            self._a_shift = float(torch.linalg.vector_norm(dr[sysm.fidx], dim=-1).mean()) / dt
+            speed = torch.linalg.vector_norm(dr, dim=-1)
+            self._a_shift = float(self._fluid_mean(speed, state.kind == FLUID)) / dt
         out = state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
         if self.free_surface or self.oss:
             zu = X.new_zeros((sysm.nf, d))
@@ -894,7 +957,7 @@ class VMS(nn.Module):
         next step."""
         V = state.m / state.rho
         fluid = state.kind == FLUID
-        dx = float(V[fluid].mean()) ** (1.0 / state.dim)
+        dx = float(self._fluid_mean(V, fluid)) ** (1.0 / state.dim)
         surf = sysm.dirichlet if self.free_surface else None
         return shift_displacement(
             A=self.shifting,
@@ -907,7 +970,16 @@ class VMS(nn.Module):
             surface=surf,
             normal=sysm.normal,
             wall_pairs=sysm.wp if self.shifting_walls == "tangential" else None,
+            u_max=self._umax(state),
         )
+
+    def _umax(self, state):
+        """Global largest fluid speed (None on one process: the shifting computes it)."""
+        if self.domain is None:
+            return None
+        fl = state.kind == FLUID
+        s = torch.where(fl, torch.linalg.vector_norm(state.v, dim=-1), 0.0)
+        return self.domain.allreduce(s.amax().reshape(1), "max")[0]
 
     def guard(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
         """Kinematic no-penetration guard (as the ISPH scheme's): a fluid particle closer than
