@@ -205,6 +205,42 @@ def _case_floating(tmp, rank):
         torch.save({"p": full.p, "id": full.id, "pinned": pins}, tmp / "floating.pt")
 
 
+def _case_transpose(tmp, rank):
+    """halo_accumulate is the transpose of halo_update: sum_r <H x, y>_local = sum_r <x, H^T y>
+    over owned rows; and the Schwarz preconditioner of the Poisson matrix is symmetric."""
+    from torchsph.distributed.solve import SchwarzPreconditioner, overlap_mask
+    from torchsph.linalg import BackgroundCellMultigrid, ParticleLaplacian
+
+    sim = _sim(POISSON)
+    d = sim.domain
+    local = d.exchange(sim.initial_state())
+    local, pairs = sim.neighbours.update(local)
+    own = d.owned_mask().to(torch.float64)
+    g = torch.Generator().manual_seed(rank)
+    x = torch.randn(local.n, 3, generator=g, dtype=torch.float64)
+    y = torch.randn(local.n, 3, generator=g, dtype=torch.float64)
+    lhs = d.allreduce((d.halo_update(x * own[:, None]) * y).sum().reshape(1))
+    rhs = d.allreduce((x * own[:, None] * d.halo_accumulate(y)).sum().reshape(1))
+    fluid = local.kind == 0
+    top = local.x[:, -1] > 0.3 - 1.5 * sim.scene.dx
+    V = local.m / local.rho
+    kw = dict(active=fluid, isolated="ignore")
+    A = ParticleLaplacian.from_pairs(pairs, V, dirichlet=fluid & top, **kw)
+    keep = overlap_mask(d.owned_mask(), pairs.i, pairs.j, 2)
+    As = ParticleLaplacian.from_pairs(pairs, V, dirichlet=(fluid & top) | ~keep, **kw)
+    M = SchwarzPreconditioner(
+        BackgroundCellMultigrid(As, sim.neighbours.nl.grid, local.x), As.index, A.index, d
+    )
+    wo = own[A.index]
+    r1 = torch.randn(A.n, generator=g, dtype=torch.float64) * wo
+    r2 = torch.randn(A.n, generator=g, dtype=torch.float64) * wo
+    s12 = d.allreduce(torch.stack([(M(r1) * r2 * wo).sum(), (r1 * M(r2) * wo).sum()]))
+    s11 = d.allreduce((M(r1) * r1 * wo).sum().reshape(1))
+    if rank == 0:
+        out = {"lhs": lhs, "rhs": rhs, "s12": s12, "s11": s11, "ghosts": d.n_ghost}
+        torch.save(out, tmp / "transpose.pt")
+
+
 def _case_checkpoint(tmp, rank):
     """A checkpoint of a run after half of DAM's steps (to restart with 1 rank)."""
     from torchsph.io.checkpoint import save_checkpoint
@@ -253,7 +289,19 @@ def _spawn(world, tmp, cases):
 def two_ranks(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("dist2")
     _spawn(
-        2, tmp, [DAM, POIS3D, *IMPLICIT, "halo", "poisson", "floating", "checkpoint", "rebalance"]
+        2,
+        tmp,
+        [
+            DAM,
+            POIS3D,
+            *IMPLICIT,
+            "halo",
+            "poisson",
+            "floating",
+            "transpose",
+            "checkpoint",
+            "rebalance",
+        ],
     )
     return tmp
 
@@ -387,6 +435,15 @@ def test_floating_component_pinned_by_global_id(two_ranks):
     ref = p[order]
     err = float((ref - out["p"]).abs().max() / ref.abs().max())
     assert err <= 1e-10, err
+
+
+def test_halo_accumulate_is_the_transpose_and_schwarz_is_spd(two_ranks):
+    out = torch.load(two_ranks / "transpose.pt")
+    assert out["ghosts"] > 0
+    assert float(out["lhs"][0]) == pytest.approx(float(out["rhs"][0]), rel=1e-12)
+    s12 = out["s12"]
+    assert float(s12[0]) == pytest.approx(float(s12[1]), rel=1e-10)  # <M r1, r2> = <r1, M r2>
+    assert float(out["s11"][0]) > 0
 
 
 def test_restart_two_rank_checkpoint_with_one_rank(two_ranks):

@@ -23,3 +23,7 @@ prolongation: bilinear  # bilinear (multilinear from cell centres) | constant (a
 coarse_solver: cholesky # cholesky (dense, up to max_dense unknowns) | jacobi
 coarse_sweeps: 50       # Jacobi sweeps on the coarsest level when not factorised
 max_dense: 5000         # largest coarsest level factorised densely
+distributed_overlap: 2  # > 1 rank: pair layers of ghost unknowns in each rank's Schwarz block
+                        # (0: block Jacobi with Dirichlet cuts; at most 2, the halo's depth)
+distributed_coarse: 0   # > 1 rank: most cell aggregates of a replicated global coarse correction
+                        # (two-level hybrid Schwarz; 0: off)

@@ -567,6 +567,32 @@ class Domain:
             out[ghost_rows] = recv
         return out
 
+    def halo_accumulate(self, field: torch.Tensor, rows: torch.Tensor | None = None):
+        """The transpose of :meth:`halo_update`: every ghost row's value is sent back to its
+        owner and added to the owned row; ghost rows of the result are zero (one all-to-all).
+        ``rows`` as in :meth:`halo_update`."""
+        if self.single:
+            return field
+        if rows is not None:
+            full = field.new_zeros((self.n_local, *field.shape[1:]))
+            full[rows] = field
+            return self.halo_accumulate(full)[rows]
+        idx, sc, rc = self._plan
+        inv = self._inverse()
+        if inv is None:
+            owned_rows = idx
+            ghost_rows = torch.arange(self.n_owned, self.n_local, device=field.device)
+        else:
+            owned_rows, ghost_rows = inv[idx], inv[self.n_owned :]
+        send = field[ghost_rows]
+        tail = send.shape[1:]
+        back = self._all_to_all(send.reshape(send.shape[0], -1), rc, sc).reshape(-1, *tail)
+        self.stats["halo_bytes"] += back.numel() * back.element_size()
+        self.stats["messages"] += sum(1 for r, c in enumerate(sc) if c and r != self.rank)
+        out = field.clone()
+        out[ghost_rows] = 0
+        return out.index_add_(0, owned_rows, back)
+
     # ------------------------------------------------------------------ gather
     def gather(self, state: ParticleState, dst: int = 0, extra_fields: dict | None = None):
         """All owned particles on rank ``dst`` sorted by global id (None elsewhere); with

@@ -108,3 +108,154 @@ def floating_roots(domain, lab, touch, rows, ids, max_rounds: int = 1000) -> tor
     else:
         raise RuntimeError(f"floating_roots: no fixed point after {max_rounds} rounds")
     return (t == 0) & (ids[rows].to(torch.float64) == gid)
+
+
+class ReplicatedCoarse(Preconditioner):
+    """Additive global coarse correction ``P A_c^{-1} P^T`` over aggregates of background cells,
+    the coarse matrix replicated (and Cholesky-factorised) on every rank.
+
+    The rank-local multigrid alone is block Jacobi over ranks: nothing carries the smooth
+    error across a cut, and CG pays for it in iterations (the 2-rank dam break at dx = 0.02 m:
+    14 instead of 1). Aggregates are blocks of ``k^d`` cells of the global search grid, with
+    the smallest power of two ``k`` that leaves at most ``target`` blocks; P is piecewise
+    constant (an unknown belongs to its block). ``A_c = P^T A P`` is summed from the owned rows
+    of every rank (one ``all_gather`` at set-up); an application costs one ``all_reduce`` of
+    the coarse vector. Symmetric positive definite, so ``M_local + coarse`` keeps CG valid.
+
+    Args:
+        A: the local operator over the unknowns (a :class:`~torchsph.linalg.ParticleLaplacian`:
+            its CSR rows of owned unknowns are exact).
+        domain: the :class:`~.domain.Domain`. rows: (n,) local particle row of each unknown.
+        x: (N_local, d) positions [m]. target: most aggregates.
+    """
+
+    def __init__(self, A, domain, rows, x, target: int = 1024):
+        import math
+        import time
+
+        import torch.distributed as dist
+
+        t0 = time.perf_counter()
+        self.domain = domain
+        dev = x.device
+        shape = list(domain.shape)
+        k = 1
+        while math.prod(-(-s // k) for s in shape) > target and k < max(shape):
+            k *= 2
+        cshape = [-(-s // k) for s in shape]
+        nc = math.prod(cshape)
+        cells = domain._cells(x[rows]) // k
+        cid = torch.zeros(rows.numel(), dtype=torch.int64, device=dev)
+        for a in range(len(cshape)):
+            cid = cid * cshape[a] + cells[:, a]
+        own = domain.owned_mask()[rows]
+        C = A.to_csr()
+        crow, col, val = (
+            C.crow_indices().to(torch.int64),
+            C.col_indices().to(torch.int64),
+            C.values(),
+        )
+        r = torch.repeat_interleave(torch.arange(rows.numel(), device=dev), crow[1:] - crow[:-1])
+        keep = own[r]
+        key = cid[r[keep]] * nc + cid[col[keep]]
+        uk, inv = torch.unique(key, return_inverse=True)
+        uv = torch.zeros(uk.numel(), dtype=val.dtype, device=dev).index_add_(0, inv, val[keep])
+        # every rank's (key, value) lists, padded to the longest
+        cnt = torch.tensor([uk.numel()], dtype=torch.int64, device=dev)
+        cnts = [torch.zeros_like(cnt) for _ in range(domain.world)]
+        dist.all_gather(cnts, cnt, group=domain.group)
+        m = int(max(int(c) for c in cnts))
+        pk = torch.full((m,), -1, dtype=torch.int64, device=dev)
+        pk[: uk.numel()] = uk
+        pv = torch.zeros(m, dtype=val.dtype, device=dev)
+        pv[: uk.numel()] = uv
+        ks = [torch.empty_like(pk) for _ in range(domain.world)]
+        vs = [torch.empty_like(pv) for _ in range(domain.world)]
+        dist.all_gather(ks, pk, group=domain.group)
+        dist.all_gather(vs, pv, group=domain.group)
+        K, Vv = torch.cat(ks), torch.cat(vs)
+        ok = K >= 0
+        K, Vv = K[ok], Vv[ok]
+        occ = torch.unique(torch.cat([K // nc, K % nc]))  # aggregates holding unknowns
+        self.m = int(occ.numel())
+        ri, ci = torch.searchsorted(occ, K // nc), torch.searchsorted(occ, K % nc)
+        Ac = torch.zeros(self.m, self.m, dtype=val.dtype, device=dev)
+        Ac.index_put_((ri, ci), Vv, accumulate=True)
+        self.chol = torch.linalg.cholesky(Ac)
+        self.pos = torch.searchsorted(occ, cid)
+        self.own = own
+        self.k, self.setup_seconds = k, time.perf_counter() - t0
+
+    def __call__(self, r: torch.Tensor) -> torch.Tensor:
+        w = torch.where(self.own, r, torch.zeros_like(r))
+        rc = torch.zeros(self.m, dtype=r.dtype, device=r.device).index_add_(0, self.pos, w)
+        rc = self.domain.allreduce(rc)
+        zc = torch.cholesky_solve(rc[:, None], self.chol)[:, 0]
+        return zc[self.pos]
+
+    def info(self) -> dict:
+        return {"kind": "replicated-coarse", "aggregates": self.m, "block_cells": self.k}
+
+
+class HybridPreconditioner(Preconditioner):
+    """Symmetric multiplicative two-level preconditioner (coarse, local, coarse):
+
+        z1 = C r;  z2 = z1 + M (r - A z1);  z = z2 + C (r - A z2)
+
+    (the balancing form of Mandel 1993): symmetric positive definite for SPD A, C and M, and
+    unlike the additive sum it does not count the smooth modes twice. Two extra operator
+    products (halo exchanges) per application."""
+
+    def __init__(self, M, coarse, op):
+        self.M, self.C, self.op = M, coarse, op
+        self.setup_seconds = getattr(M, "setup_seconds", 0.0) + getattr(
+            coarse, "setup_seconds", 0.0
+        )
+
+    def __call__(self, r: torch.Tensor) -> torch.Tensor:
+        z = self.C(r)
+        z = z + self.M(r - self.op(z))
+        return z + self.C(r - self.op(z))
+
+    def info(self) -> dict:
+        return {"kind": "hybrid", "local": self.M.info(), "coarse": self.C.info()}
+
+
+def overlap_mask(owned: torch.Tensor, i: torch.Tensor, j: torch.Tensor, layers: int):
+    """(N,) bool: the owned particles and the ghosts within ``layers`` pair hops of them."""
+    S = owned.clone()
+    for _ in range(int(layers)):
+        S = S.clone().index_fill_(0, j[S[i]], True)
+    return S
+
+
+class SchwarzPreconditioner(Preconditioner):
+    """Additive Schwarz over ranks with overlap: ``z = sum_r R_r^T M_r R_r r``.
+
+    Rank r's subdomain S_r is its owned unknowns plus the ghost unknowns within ``layers``
+    pair hops; ``M_r`` approximates the inverse of ``A_r = R_r A R_r^T`` (the true rows of A
+    restricted to S_r, Dirichlet 0 outside: the caller builds it from the local pairs, whose
+    ghost rows are exact that far inside the halo). Application: refresh the ghost residuals
+    (:meth:`Domain.halo_update`), apply M_r, send the ghost part of the correction back to the
+    owners (:meth:`Domain.halo_accumulate`). Symmetric positive definite (CG), no extra
+    operator products; ``layers = 0`` is block Jacobi with Dirichlet cuts.
+
+    Args:
+        M_local: preconditioner over the unknowns of A_r. sub_rows: (n_r,) local particle row
+        of each unknown of A_r (sorted). rows: (n,) local particle row of each unknown of A
+        (sorted; ``sub_rows`` is a subset). domain: the :class:`~.domain.Domain`.
+    """
+
+    def __init__(self, M_local, sub_rows: torch.Tensor, rows: torch.Tensor, domain):
+        self.M, self.domain, self.rows = M_local, domain, rows
+        self.sub = torch.searchsorted(rows, sub_rows)
+        self.setup_seconds = getattr(M_local, "setup_seconds", 0.0)
+
+    def __call__(self, r: torch.Tensor) -> torch.Tensor:
+        rh = self.domain.halo_update(r, self.rows)
+        z = torch.zeros_like(r)
+        z[self.sub] = self.M(rh[self.sub])
+        return self.domain.halo_accumulate(z, self.rows)
+
+    def info(self) -> dict:
+        return {"kind": "schwarz", "local": self.M.info() if hasattr(self.M, "info") else {}}

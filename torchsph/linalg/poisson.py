@@ -414,6 +414,8 @@ DEFAULTS = {
     "coarse_solver": "cholesky",
     "coarse_sweeps": 50,
     "max_dense": 5000,
+    "distributed_coarse": 0,
+    "distributed_overlap": 2,
 }
 
 
@@ -504,6 +506,14 @@ def validate_config(cfg) -> dict:
     c["coarse_solver"] = _choice("coarse_solver", c["coarse_solver"], COARSE_SOLVERS)
     c["coarse_sweeps"] = _as_int("coarse_sweeps", c["coarse_sweeps"], 1, "an integer >= 1")
     c["max_dense"] = _as_int("max_dense", c["max_dense"], 1, "an integer >= 1")
+    c["distributed_coarse"] = _as_int(
+        "distributed_coarse", c["distributed_coarse"], 0, "an integer >= 0 (0: off)"
+    )
+    c["distributed_overlap"] = _as_int(
+        "distributed_overlap", c["distributed_overlap"], 0, "an integer in [0, 2]"
+    )
+    if c["distributed_overlap"] > 2:
+        raise _err("distributed_overlap", c["distributed_overlap"], "an integer in [0, 2]")
     if (
         c["method"] == "cg"
         and c["preconditioner"] == "multigrid"

@@ -468,15 +468,38 @@ class ISPH(nn.Module):
         Lc = L if L is not None else correction_matrix(V, pairs, cond_max=self.cond_max)[0]
         return torch.einsum("nka,na->nk", operators_gradient(u, V, pairs, Lc), dr)
 
-    def _solve_distributed(self, A, b, state, b_norm: float) -> SolveResult:
+    def _solve_distributed(self, A, b, state, b_norm: float, sub=None) -> SolveResult:
         """The pressure solve across ranks: halo-refreshed products, owned-row reductions and
-        the configured preconditioner on this rank's rows (multigrid: block Jacobi over ranks
-        of the local V-cycles; Jacobi: the serial iterates up to round-off)."""
-        from ..distributed.solve import OwnedPreconditioner
+        the configured preconditioner over ranks (multigrid: additive Schwarz of the local
+        V-cycles with ``distributed_overlap`` layers, plus the replicated global coarse
+        correction when ``distributed_coarse`` > 0; Jacobi: the serial iterates up to
+        round-off). ``sub(keep)``: the Poisson matrix on the unknowns in ``keep`` (N,)."""
+        from ..distributed.solve import (
+            HybridPreconditioner,
+            OwnedPreconditioner,
+            ReplicatedCoarse,
+            SchwarzPreconditioner,
+            overlap_mask,
+        )
 
         op, red, own = self._krylov(A, A.index)
-        M = self.solver.preconditioner(A, grid=self.neighbours.nl.grid, x=state.x)
-        M = OwnedPreconditioner(M, own)
+        cfg = self.solver.cfg
+        grid = self.neighbours.nl.grid
+        if cfg["preconditioner"] == "multigrid":
+            keep = overlap_mask(
+                self.domain.owned_mask(), self._pi, self._pj, cfg["distributed_overlap"]
+            )
+            As = sub(keep)
+            M = SchwarzPreconditioner(
+                self.solver.preconditioner(As, grid=grid, x=state.x), As.index, A.index, self.domain
+            )
+            if cfg["distributed_coarse"] > 0:
+                coarse = ReplicatedCoarse(
+                    A, self.domain, A.index, state.x, target=cfg["distributed_coarse"]
+                )
+                M = HybridPreconditioner(M, coarse, op)
+        else:
+            M = OwnedPreconditioner(self.solver.preconditioner(A, grid=grid, x=state.x), own)
         solver = self.solver
         old, solver.reducer = solver.reducer, red
         try:
@@ -670,7 +693,21 @@ class ISPH(nn.Module):
                 raise NotImplementedError("ISPH: differentiable solves run on one process")
             res = self._solve_differentiable(A, b, state)
         elif self.domain is not None:
-            res = self._solve_distributed(A, b, state, b_norm)
+            nz = torch.nonzero(a != 0).flatten()  # the matrix graph: pairs inside the support
+            self._pi, self._pj = pairs.i[nz], pairs.j[nz]
+
+            def sub(keep):  # the same matrix on the unknowns in keep, Dirichlet 0 elsewhere
+                return ParticleLaplacian(
+                    pairs.i,
+                    pairs.j,
+                    a,
+                    V,
+                    dirichlet=A.dirichlet | ~keep,
+                    active=A.active,
+                    isolated="ignore",
+                )
+
+            res = self._solve_distributed(A, b, state, b_norm, sub)
         else:
             try:
                 res = self.solver.solve(
