@@ -7,13 +7,15 @@ Each configuration is a fresh process group started with ``torchrun`` (1 rank: a
 the serial code path). Every rank runs ``--warmup`` steps, then ``--steps`` timed steps of the
 dam break; rank 0 records ``scheme, ranks, n_particles, seconds_per_step,
 comm_seconds_per_step, halo_bytes_per_step`` (plus ghosts and owned particles per rank) in
-``runs/bench/scaling.json``, draws ``runs/bench/scaling.png`` and prints a table.
+``runs/bench/scaling.json`` (records of the other schemes kept), draws
+``runs/bench/scaling_<scheme>.png`` and prints a table.
 
 Strong scaling: the same ``--dx`` on every rank count. Weak scaling: dx shrinks with the rank
 count so that particles per rank stay fixed (dx_P = dx / P^(1/d)).
 
-The scheme is WCSPH: the implicit schemes (ISPH, VMS) do not run distributed yet (they need
-``Domain.halo_update`` and a ``DistributedReducer`` inside their solves).
+Schemes: ``--scheme isph`` (default: the projection's pressure solve, multigrid-PCG serially,
+additive Schwarz of the local V-cycles over ranks), ``wcsph``, ``vms``; the mean Krylov
+iterations per step are recorded (``iterations_per_step``).
 """
 
 from __future__ import annotations
@@ -50,8 +52,18 @@ def worker(args) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sim = Simulation.from_config(compose(ov))
+    its = []
+    step = sim.scheme.step
+
+    def counted(st, dt):
+        out = step(st, dt)
+        its.append(float((getattr(sim.scheme, "last_stats", None) or {}).get("iterations", 0)))
+        return out
+
+    sim.scheme.step = counted
     state = sim.initial_state()
     state, _ = sim.run(state, n_steps=args.warmup, check_every=0)
+    its.clear()
     d = sim.domain
     if d is not None:
         for k in d.stats:
@@ -68,6 +80,7 @@ def worker(args) -> None:
         "dx": args.dx,
         "ranks": comm.world_size(),
         "steps": args.steps,
+        "iterations_per_step": sum(its) / max(len(its), 1),
     }
     if d is None:
         rec.update(
@@ -153,6 +166,7 @@ def plot(records, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axs = plt.subplots(1, 2, figsize=(9, 3.6))
+    fig.suptitle(f"{records[0]['scheme']} dam break", fontsize=10)
     for ax, kind in zip(axs, ("strong", "weak")):
         rs = [r for r in records if r["kind"] == kind]
         if not rs:
@@ -182,7 +196,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--scene", default="dam_break")
-    ap.add_argument("--scheme", default="wcsph")
+    ap.add_argument("--scheme", default="isph", help="isph | wcsph | vms")
     ap.add_argument("--dim", type=int, default=2)
     ap.add_argument("--timeout", type=float, default=900, help="seconds per configuration")
     ap.add_argument("--outdir", default=str(REPO / "runs" / "bench"))
@@ -205,18 +219,22 @@ def main(argv=None) -> int:
                 f"{kind:6s} ranks {P}: {rec['n_particles']:7d} particles, "
                 f"{rec['seconds_per_step'] * 1e3:8.1f} ms/step, comm "
                 f"{rec['comm_seconds_per_step'] * 1e3:7.1f} ms/step, halo "
-                f"{rec['halo_bytes_per_step'] / 1e3:8.1f} kB/step",
+                f"{rec['halo_bytes_per_step'] / 1e3:8.1f} kB/step, "
+                f"{rec['iterations_per_step']:.1f} its/step",
                 flush=True,
             )
     for f in outdir.glob(".scaling_*.json"):
         f.unlink()
-    (outdir / "scaling.json").write_text(json.dumps(records, indent=1))
-    plot(records, outdir / "scaling.png")
+    path = outdir / "scaling.json"  # other schemes' records are kept
+    old = json.loads(path.read_text()) if path.exists() else []
+    keep = [r for r in old if r.get("scheme") != args.scheme]
+    path.write_text(json.dumps(keep + records, indent=1))
+    plot(records, outdir / f"scaling_{args.scheme}.png")
     hdr = (
         "| kind | ranks | particles | s/step | cpu s/step (max rank) | comm s/step | "
-        "halo kB/step | msgs/step | ghosts/rank | efficiency |"
+        "halo kB/step | msgs/step | ghosts/rank | its/step | efficiency |"
     )
-    print("\n" + hdr + "\n|" + "---|" * 10)
+    print("\n" + hdr + "\n|" + "---|" * 11)
     base = {}
     for r in records:
         b = base.setdefault(r["kind"], r)
@@ -228,9 +246,10 @@ def main(argv=None) -> int:
             f"| {r['kind']} | {r['ranks']} | {r['n_particles']} | {r['seconds_per_step']:.4f} | "
             f"{r['cpu_seconds_per_step']:.4f} | "
             f"{r['comm_seconds_per_step']:.4f} | {r['halo_bytes_per_step'] / 1e3:.1f} | "
-            f"{r['messages_per_step']:.0f} | {r['ghosts_per_rank_mean']:.0f} | {eff:.2f} |"
+            f"{r['messages_per_step']:.0f} | {r['ghosts_per_rank_mean']:.0f} | "
+            f"{r['iterations_per_step']:.1f} | {eff:.2f} |"
         )
-    print(f"\nwrote {outdir / 'scaling.json'} and {outdir / 'scaling.png'}")
+    print(f"\nwrote {path} and {outdir / f'scaling_{args.scheme}.png'}")
     return 0
 
 
