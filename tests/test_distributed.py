@@ -485,8 +485,8 @@ def _check_run_file(path: Path, n_expected: int):
 CLI_ARGS = ["scene.dx=0.02", "output.max_steps=6", "output.every=0.0005", "runtime.threads=1"]
 
 
-def _cli(launcher: list[str], tmp: Path, name: str) -> Path:
-    args = [*launcher, "-m", "torchsph", *CLI_ARGS, f"hydra.run.dir={tmp / name}"]
+def _cli(launcher: list[str], tmp: Path, name: str, extra=()) -> Path:
+    args = [*launcher, "-m", "torchsph", *CLI_ARGS, *extra, f"hydra.run.dir={tmp / name}"]
     r = subprocess.run(args, cwd=tmp, env=_env(), capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     outs = [ln for ln in r.stdout.splitlines() if ln.startswith("output: ")]
@@ -514,19 +514,22 @@ def _same_run_files(a: Path, b: Path):
                 continue
             assert sorted(fa[grp]) == sorted(fb[grp]), grp
             for col in fb[grp]:
+                if "seconds" in col:  # timings
+                    continue
                 y = fb[grp][col][()]
                 np.testing.assert_allclose(fa[grp][col][()], y, rtol=1e-10, atol=1e-12, err_msg=col)
 
 
-def test_torchrun_cli_writes_one_run_file(tmp_path):
+@pytest.mark.parametrize("scheme", [[], ["scheme=isph", "solver=jacobi_cg"]], ids=["wcsph", "isph"])
+def test_torchrun_cli_writes_one_run_file(tmp_path, scheme):
     """torchrun -m torchsph: one HDF5 file, the serial layout, frames/diagnostics/probes equal
-    to the serial run's."""
+    to the serial run's (ISPH with Jacobi-PCG: the serial iterates)."""
     torchrun = Path(sys.executable).with_name("torchrun")
-    h5 = _cli([str(torchrun), "--nproc_per_node=2"], tmp_path, "tr")
+    h5 = _cli([str(torchrun), "--nproc_per_node=2"], tmp_path, "tr", scheme)
     sim = _sim(CLI_ARGS[:1])
     _check_run_file(h5, sim.scene.state.n)
     assert not list((tmp_path / "tr").glob("*.rank*"))
-    serial = _cli([sys.executable], tmp_path, "serial")
+    serial = _cli([sys.executable], tmp_path, "serial", scheme)
     _same_run_files(h5, serial)
 
 

@@ -282,6 +282,12 @@ class ISPH(nn.Module):
     def _gnorm(self, t: torch.Tensor, rows: torch.Tensor | None = None) -> float:
         return float(torch.sqrt(self._gsum(t * t, rows)))
 
+    def _counts(self, A) -> dict:
+        """Unknowns, Dirichlet and pinned particles of the pressure matrix (all ranks' owned)."""
+        c = torch.stack([A.unknown, A.dirichlet, A.pinned]).to(torch.float64)
+        n = self._gsum(c.T).tolist()
+        return {"unknowns": int(n[0]), "dirichlet": int(n[1]), "isolated": int(n[2])}
+
     def _krylov(self, A, rows):
         """(operator, reducer, owned mask) of a distributed solve over the unknowns ``rows``
         of A (halo refresh before every product, owned-row reductions)."""
@@ -734,9 +740,7 @@ class ISPH(nn.Module):
             setup_seconds=float(res.info.get("setup_seconds", 0.0)),
             converged=bool(res.converged),
             fallback=bool(res.info.get("fallback", False)),
-            unknowns=int(A.n),
-            dirichlet=int(A.dirichlet.sum()),
-            isolated=int(A.n_isolated),
+            **self._counts(A),
             preconditioner=str(res.info.get("preconditioner", "")),
         )
 

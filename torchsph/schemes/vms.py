@@ -663,6 +663,13 @@ class VMS(nn.Module):
     def _allreduce(self, t: torch.Tensor, op: str = "sum") -> torch.Tensor:
         return t if self.domain is None else self.domain.allreduce(t, op)
 
+    def _count(self, mask: torch.Tensor) -> float:
+        """Particles in ``mask`` (N,) over the owned rows of all ranks."""
+        w = mask.to(torch.float64)
+        if self.domain is not None:
+            w = w * self.domain.owned_mask().to(torch.float64)
+        return float(self._allreduce(w.sum().reshape(1))[0])
+
     def _fluid_mean(self, f: torch.Tensor, fluid: torch.Tensor) -> torch.Tensor:
         """Mean of f over the (owned) fluid particles of all ranks."""
         w = fluid.to(f.dtype)
@@ -888,7 +895,7 @@ class VMS(nn.Module):
             "setup_seconds": M.setup_seconds,
             "beta": sysm.beta,
             "velocity_multigrid": int(M.velocity == "multigrid"),
-            "n_dirichlet": int(sysm.dir_f.sum()),
+            "n_dirichlet": int(self._count(sysm.dirichlet)),
         }
         finite = torch.isfinite(res.x).all().to(b.dtype).reshape(1)
         if not res.converged and float(self._allreduce(finite, "min")[0]) == 0.0:
