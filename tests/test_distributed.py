@@ -533,6 +533,45 @@ def test_torchrun_cli_writes_one_run_file(tmp_path, scheme):
     _same_run_files(h5, serial)
 
 
+def test_torchrun_per_rank_files_and_assembling_xdmf(tmp_path):
+    """output.per_rank: one file per rank (owned particles only), an XDMF over both; the
+    frames' union sorted by id equals the serial (gathered) run file."""
+    import xml.etree.ElementTree as ET
+
+    import h5py
+    import numpy as np
+
+    torchrun = Path(sys.executable).with_name("torchrun")
+    args = [str(torchrun), "--nproc_per_node=2", "-m", "torchsph", *CLI_ARGS]
+    args += ["output.per_rank=true", f"hydra.run.dir={tmp_path / 'pr'}"]
+    r = subprocess.run(args, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    xdmf = Path([ln for ln in r.stdout.splitlines() if ln.startswith("output: ")][0][8:])
+    assert xdmf.suffix == ".xdmf"
+    files = sorted(xdmf.parent.glob("*.rank*.h5"))
+    assert [f.name.split(".")[-2] for f in files] == ["rank0", "rank1"]
+    refs = {el.text.split(":")[0] for el in ET.parse(xdmf).iter("DataItem")}
+    assert refs == {f.name for f in files}
+    serial = _cli([sys.executable], tmp_path, "serial")
+    with h5py.File(serial) as fs:
+        frames = sorted(fs["frames"])
+        hs = [h5py.File(f) for f in files]
+        try:
+            assert all(sorted(h["frames"]) == frames for h in hs)
+            for k in (frames[0], frames[-1]):
+                ids = np.concatenate([h["frames"][k]["id"][()] for h in hs])
+                assert all(h["frames"][k]["id"].shape[0] > 0 for h in hs)
+                order, ref = np.argsort(ids), np.argsort(fs["frames"][k]["id"][()])
+                for name in ("x", "v", "p", "rho"):
+                    a = np.concatenate([h["frames"][k][name][()] for h in hs])[order]
+                    b = fs["frames"][k][name][()][ref]
+                    np.testing.assert_allclose(a, b, rtol=0, atol=RTOL * max(np.abs(b).max(), 1))
+            assert "diagnostics" in hs[0] and "diagnostics" not in hs[1]
+        finally:
+            for h in hs:
+                h.close()
+
+
 @pytest.mark.skipif(
     shutil.which("mpiexec", path=str(Path(sys.executable).parent)) is None,
     reason="mpich/mpi4py not installed in the environment (pip install 'torchsph[mpi]')",

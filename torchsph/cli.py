@@ -29,7 +29,7 @@ def run_from_config(cfg, run_dir: Path) -> Path:
     import torch
     from omegaconf import OmegaConf
 
-    from .config import validate
+    from .config import ConfigError, validate
     from .io.checkpoint import load_checkpoint
     from .io.writer import RunWriter
     from .simulation import DTYPES, Simulation
@@ -77,7 +77,20 @@ def run_from_config(cfg, run_dir: Path) -> Path:
         "kernel": c["kernel"]["name"],
         "h": sim.neighbours.kernel.h,
     }
-    if not rank0:
+    per_rank = out["per_rank"] and sim.domain is not None
+    if per_rank and c["restart"]:
+        raise ConfigError(
+            "output.per_rank = true with restart = true: not supported (the rank count may "
+            "change at a restart); restart with output.per_rank=false"
+        )
+    if per_rank:  # every rank its own file, rank 0 the assembling XDMF
+        from .distributed.output import RankFilesWriter
+
+        meta["rank"] = sim.domain.rank
+        mine = run_dir / f"{stem}.rank{sim.domain.rank}.h5"
+        writer = RunWriter(mine, config_yaml=resolved, metadata=meta, fields=state_fields)
+        writer = RankFilesWriter(sim.domain, writer, run_dir / f"{stem}.xdmf")
+    elif not rank0:
         writer = None
     elif c["restart"] and h5.exists():
         writer = RunWriter.open_existing(
@@ -85,7 +98,7 @@ def run_from_config(cfg, run_dir: Path) -> Path:
         )
     else:
         writer = RunWriter(h5, config_yaml=resolved, metadata=meta, fields=state_fields)
-    if sim.domain is not None:
+    if sim.domain is not None and not per_rank:
         from .distributed.output import GatheringWriter
 
         writer = GatheringWriter(sim.domain, writer)

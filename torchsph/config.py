@@ -83,6 +83,7 @@ OUTPUT_KEYS = {
     "name": _str(nullable=True),
     "max_steps": _int(lambda v: v >= 0, "an integer >= 0", nullable=True),
     "probe_every": _num(*NONNEG),
+    "per_rank": _bool(),
 }
 
 FRAME_FIELDS = {"x", "v", "p", "rho", "kind", "id", "speed", "m"}

@@ -7,3 +7,5 @@ name: null           # HDF5 file stem; null = the scene name
 max_steps: null      # stop after this many steps (null = run to scene.t_end)
 probe_every: 5.0e-4  # simulated seconds between probe samples (scenes with probes: dam_break
                      # sensors S1-S4, gauges H1-H4, front); 0 = every step
+per_rank: false      # > 1 rank: each rank writes <name>.rank<r>.h5 (its own particles, no gather)
+                     # and rank 0 an assembling <name>.xdmf; false: one <name>.h5 (rank 0)

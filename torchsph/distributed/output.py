@@ -69,3 +69,50 @@ class GatheredProbes:
         if full is None:  # not rank 0: the GatheringWriter drops the row anyway
             return {"t": state.t}
         return self.probes.sample(full)
+
+
+class RankFilesWriter:
+    """Per-rank run files (``output.per_rank``): rank r writes its owned particles to its own
+    :class:`~torchsph.io.writer.RunWriter` (``<stem>.rank<r>.h5``: no gather, no traffic),
+    series rows go to rank 0's file, and at close rank 0 writes ``<stem>.xdmf``, a temporal
+    collection of spatial collections that opens the ranks' files as one point cloud
+    (ParaView, VisIt). Sorting by the global id ``id`` recovers the serial layout.
+
+    Args: domain: the run's Domain; writer: this rank's RunWriter; xdmf: the assembling
+    XDMF path (rank 0 writes it).
+    """
+
+    def __init__(self, domain, writer, xdmf):
+        self.domain, self.writer, self.xdmf = domain, writer, xdmf
+        self.requested_extra = ()
+
+    @property
+    def n_frames(self) -> int:
+        return self.writer.n_frames
+
+    @property
+    def times(self) -> list[float]:
+        return self.writer.times
+
+    def write_frame(self, state, extra_fields=None):
+        return self.writer.write_frame(state, extra_fields=extra_fields)
+
+    def write_series(self, group: str, row: dict) -> None:
+        if self.domain.rank == 0:
+            self.writer.write_series(group, row)
+
+    def flush(self) -> None:
+        self.writer.flush()
+
+    def close(self, consolidate: bool = True, **kw):
+        import torch.distributed as dist
+
+        from ..io.xdmf import write_xdmf_ranks
+
+        mine = self.writer.close(consolidate, xdmf=False)
+        paths = [None] * self.domain.world
+        dist.all_gather_object(paths, str(mine), group=self.domain.group)
+        if self.domain.rank == 0:
+            write_xdmf_ranks(paths, self.xdmf)
+        dist.barrier(group=self.domain.group)
+        return self.xdmf

@@ -20,7 +20,7 @@ import numpy as np
 
 from .writer import _sort_frame_names, atomic_replace
 
-__all__ = ["write_xdmf"]
+__all__ = ["write_xdmf", "write_xdmf_ranks"]
 
 
 def _number_type(dtype: np.dtype) -> tuple[str, int]:
@@ -47,6 +47,89 @@ def _data_item(parent: ET.Element, ds: h5py.Dataset, ref: str) -> ET.Element:
     return item
 
 
+def _frame_grid(parent: ET.Element, g, ref: str, name: str, *, with_time: bool = True):
+    """One Uniform Polyvertex grid for the frame group ``g`` (data under ``ref``)."""
+    if "x" not in g:
+        raise ValueError(f"{ref}: frame {name} has no dataset 'x'")
+    x = g["x"]
+    n, dim = x.shape
+    grid = ET.SubElement(parent, "Grid", Name=f"frame_{name}", GridType="Uniform")
+    if with_time:
+        ET.SubElement(grid, "Time", Value=repr(float(g.attrs["t"])))
+    ET.SubElement(
+        grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n), NodesPerElement="1"
+    )
+    geom = ET.SubElement(grid, "Geometry", GeometryType="XY" if dim == 2 else "XYZ")
+    _data_item(geom, x, f"{ref}/x")
+    for field in g:
+        ds = g[field]
+        if field == "x" or not isinstance(ds, h5py.Dataset) or ds.ndim not in (1, 2):
+            continue
+        if ds.shape[0] != n or ds.dtype.kind not in "fiub":
+            continue
+        if ds.ndim == 1:
+            kind = "Scalar"
+        elif ds.shape[1] in (dim, 3):
+            kind = "Vector"
+        else:
+            kind = "Matrix"
+        attr = ET.SubElement(grid, "Attribute", Name=field, AttributeType=kind)
+        attr.set("Center", "Node")
+        _data_item(attr, ds, f"{ref}/{field}")
+    return grid
+
+
+def _write(root: ET.Element, out: pathlib.Path, fsync: bool) -> pathlib.Path:
+    ET.indent(root)
+    tmp = out.with_name(out.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        fh.write(b'<?xml version="1.0" encoding="utf-8"?>\n')
+        fh.write(b'<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n')
+        fh.write(ET.tostring(root, encoding="unicode").encode("utf-8"))
+        fh.write(b"\n")
+    atomic_replace(tmp, out, fsync=fsync)
+    return out
+
+
+def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pathlib.Path:
+    """One XDMF over the per-rank run files ``paths`` (same folder as ``out``, the same frames
+    in each): a temporal collection whose every frame is a spatial collection of the ranks'
+    point clouds (ranks with no particle in a frame are left out)."""
+    out = pathlib.Path(out)
+    paths = [pathlib.Path(p) for p in paths]
+    root = ET.Element("Xdmf", Version="3.0")
+    domain = ET.SubElement(root, "Domain")
+    series = ET.SubElement(
+        domain, "Grid", Name="frames", GridType="Collection", CollectionType="Temporal"
+    )
+    files = [h5py.File(p, "r") for p in paths]
+    try:
+        names = _sort_frame_names(files[0]["frames"].keys())
+        for f, p in zip(files, paths, strict=True):
+            if sorted(f["frames"].keys()) != sorted(names):
+                raise ValueError(f"{p}: frames differ from {paths[0]}'s")
+        for name in names:
+            g0 = files[0]["frames"][name]
+            step = ET.SubElement(
+                series,
+                "Grid",
+                Name=f"frame_{name}",
+                GridType="Collection",
+                CollectionType="Spatial",
+            )
+            ET.SubElement(step, "Time", Value=repr(float(g0.attrs["t"])))
+            for f, p in zip(files, paths, strict=True):
+                g = f["frames"][name]
+                if g["x"].shape[0] == 0:
+                    continue
+                grid = _frame_grid(step, g, f"{p.name}:/frames/{name}", name, with_time=False)
+                grid.set("Name", f"{p.stem}_{name}")
+    finally:
+        for f in files:
+            f.close()
+    return _write(root, out, fsync)
+
+
 def write_xdmf(h5_path: os.PathLike | str, *, fsync: bool = True) -> pathlib.Path:
     """Write ``<stem>.xdmf`` for the run file ``h5_path`` atomically; returns its path."""
     h5_path = pathlib.Path(h5_path)
@@ -60,43 +143,5 @@ def write_xdmf(h5_path: os.PathLike | str, *, fsync: bool = True) -> pathlib.Pat
         if "frames" not in f:
             raise ValueError(f"{h5_path} has no /frames group; not a torchsph run file")
         for name in _sort_frame_names(f["frames"].keys()):
-            g = f["frames"][name]
-            if "x" not in g:
-                raise ValueError(f"{h5_path}: frame {name} has no dataset 'x'")
-            x = g["x"]
-            n, dim = x.shape
-            grid = ET.SubElement(series, "Grid", Name=f"frame_{name}", GridType="Uniform")
-            ET.SubElement(grid, "Time", Value=repr(float(g.attrs["t"])))
-            ET.SubElement(
-                grid,
-                "Topology",
-                TopologyType="Polyvertex",
-                NumberOfElements=str(n),
-                NodesPerElement="1",
-            )
-            geom = ET.SubElement(grid, "Geometry", GeometryType="XY" if dim == 2 else "XYZ")
-            _data_item(geom, x, f"{h5_path.name}:/frames/{name}/x")
-            for field in g:
-                ds = g[field]
-                if field == "x" or not isinstance(ds, h5py.Dataset) or ds.ndim not in (1, 2):
-                    continue
-                if ds.shape[0] != n or ds.dtype.kind not in "fiub":
-                    continue
-                if ds.ndim == 1:
-                    kind = "Scalar"
-                elif ds.shape[1] in (dim, 3):
-                    kind = "Vector"
-                else:
-                    kind = "Matrix"
-                attr = ET.SubElement(grid, "Attribute", Name=field, AttributeType=kind)
-                attr.set("Center", "Node")
-                _data_item(attr, ds, f"{h5_path.name}:/frames/{name}/{field}")
-    ET.indent(root)
-    tmp = out.with_name(out.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(b'<?xml version="1.0" encoding="utf-8"?>\n')
-        fh.write(b'<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n')
-        fh.write(ET.tostring(root, encoding="unicode").encode("utf-8"))
-        fh.write(b"\n")
-    atomic_replace(tmp, out, fsync=fsync)
-    return out
+            _frame_grid(series, f["frames"][name], f"{h5_path.name}:/frames/{name}", name)
+    return _write(root, out, fsync)
