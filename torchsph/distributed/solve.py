@@ -259,3 +259,29 @@ class SchwarzPreconditioner(Preconditioner):
 
     def info(self) -> dict:
         return {"kind": "schwarz", "local": self.M.info() if hasattr(self.M, "info") else {}}
+
+
+class RestrictedSchwarz(Preconditioner):
+    """Restricted additive Schwarz (Cai & Sarkis 1999) for non-symmetric solves (GMRES):
+    ``z_owned = M_local(S * halo(r))_owned``, with S the owned rows plus the overlap layers.
+    The local preconditioner ``M_local`` sees the owners' residuals on the overlap (one halo
+    refresh per application); the overlap part of its output is dropped, not sent back.
+
+    Args: M_local: preconditioner over the local rows ``rows``; overlap: (n,) bool over them;
+    owned: (n,) bool; domain: the Domain.
+    """
+
+    def __init__(self, M_local, rows, overlap, owned, domain):
+        self.M, self.rows, self.domain = M_local, rows, domain
+        self.S, self.own = overlap, owned
+        self.setup_seconds = getattr(M_local, "setup_seconds", 0.0)
+
+    def _mask(self, m, r):
+        return m.reshape(-1, *([1] * (r.dim() - 1))).to(r.dtype)
+
+    def __call__(self, r: torch.Tensor) -> torch.Tensor:
+        rh = self.domain.halo_update(r, self.rows) * self._mask(self.S, r)
+        return self.M(rh) * self._mask(self.own, r)
+
+    def info(self) -> dict:
+        return {"kind": "restricted-schwarz"}

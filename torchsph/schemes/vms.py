@@ -541,7 +541,8 @@ class VMS(nn.Module):
 
     Distributed runs (``domain`` set by the run loop): the block vector lives on the owned
     and ghost fluid rows, ghost rows are refreshed from their owners before every product,
-    reductions count owned rows, the block preconditioner acts on this rank's rows; global
+    reductions count owned rows, the block preconditioner is applied as restricted additive
+    Schwarz over ranks (``solver.distributed_overlap`` pair layers); global
     quantities (gauge particle and mean, |u|max, S_ref) are reduced over ranks.
 
     Args:
@@ -871,10 +872,13 @@ class VMS(nn.Module):
         )
         op = sysm
         if self.domain is not None:
-            from ..distributed.solve import HaloOperator, OwnedPreconditioner
+            from ..distributed.solve import HaloOperator, RestrictedSchwarz, overlap_mask
 
             op = HaloOperator(sysm, self.domain, sysm.fidx)
-            kw["M"] = OwnedPreconditioner(M, sysm.owned_f > 0)
+            own = sysm.owned_f > 0
+            layers = self.solver_cfg.get("distributed_overlap", 2)
+            S = overlap_mask(self.domain.owned_mask(), sysm.i, sysm.j, layers)[sysm.fidx]
+            kw["M"] = RestrictedSchwarz(M, sysm.fidx, S, own, self.domain)
             kw["reducer"] = self.domain.reducer(sysm.owned_f > 0)
         if torch.is_grad_enabled() and b.requires_grad:
             if self.domain is not None:
