@@ -14,6 +14,12 @@ per line, and for the target errors 1e-1, 1e-2, 1e-3 the fastest configuration r
 
     .venv/bin/python benchmarks/work_precision.py            # full study
     .venv/bin/python benchmarks/work_precision.py --quick    # about a minute
+    .venv/bin/python benchmarks/work_precision.py --cases taylor_green --schemes isph vms \
+        --dxs 0.1 0.05 0.025 --dt-rule quadratic --out runs/bench/work_precision_dt2.json
+
+The schemes' time errors are first order (the projection's pressure lags half a step behind
+the midpoint positions; VMS is backward Euler): with their CFL step the observed orders are
+capped near 1. ``--dt-rule quadratic`` refines dt as dx^2 and shows the spatial order.
 """
 
 from __future__ import annotations
@@ -57,8 +63,10 @@ def rel_l2(v, v_ex, mask) -> float:
     return float(e / v_ex[mask].pow(2).sum(-1).mean().sqrt().clamp(min=1e-300))
 
 
-def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64"):
+def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_fixed=None):
     over = [f"scene={case}", f"scene.dx={dx}", f"scheme={scheme}", f"runtime.dtype={dtype}"]
+    if dt_fixed is not None:  # a fixed step (the quadratic rule), not the scheme's own
+        over.append(f"scheme.dt={dt_fixed}")
     if ops != "standard":
         over.append(f"scheme.operators={ops}")
     if scheme == "isph":  # shifted particles carry their velocity over: u += (grad u) . dr
@@ -81,11 +89,18 @@ def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64"):
         "operators": ops,
         "dx": dx,
         "dt": float(np.median(dts)),
+        "dt_rule": "cfl" if dt_fixed is None else "dx^2",
         "n_particles": s.n,
         "steps": steps,
         "seconds": sec,
         "l2_error": rel_l2(s.v, v_ex, fluid),
     }
+
+
+def _line(r) -> tuple:
+    """One plotted line / fitted slope: scheme, operator set (and the dt rule if not CFL)."""
+    rule = r.get("dt_rule", "cfl")
+    return (r["scheme"], r["operators"]) + (() if rule == "cfl" else (f"dt~{rule}",))
 
 
 def plot(records, path):
@@ -97,9 +112,9 @@ def plot(records, path):
     cases = sorted({r["case"] for r in records})
     fig, axes = plt.subplots(1, len(cases), figsize=(6 * len(cases), 4.5), squeeze=False)
     for ax, case in zip(axes[0], cases):
-        for key in sorted({(r["scheme"], r["operators"]) for r in records if r["case"] == case}):
+        for key in sorted({_line(r) for r in records if r["case"] == case}):
             rs = sorted(
-                (r for r in records if r["case"] == case and (r["scheme"], r["operators"]) == key),
+                (r for r in records if r["case"] == case and _line(r) == key),
                 key=lambda r: r["seconds"],
             )
             ax.loglog(
@@ -126,8 +141,8 @@ def summary(records) -> str:
             f"{r['n_particles']:7d} {r['steps']:6d} {r['seconds']:8.2f} {r['l2_error']:9.2e}"
         )
     lines.append("\nfitted order (slope of log error vs log dx):")
-    for key in sorted({(r["case"], r["scheme"], r["operators"]) for r in records}):
-        rs = [r for r in records if (r["case"], r["scheme"], r["operators"]) == key]
+    for key in sorted({(r["case"], *_line(r)) for r in records}):
+        rs = [r for r in records if (r["case"], *_line(r)) == key]
         if len(rs) >= 2:
             k = np.polyfit(np.log([r["dx"] for r in rs]), np.log([r["l2_error"] for r in rs]), 1)
             lines.append(f"  {'/'.join(key):40s} {k[0]:5.2f}")
@@ -140,7 +155,7 @@ def summary(records) -> str:
                 continue
             b = min(ok, key=lambda r: r["seconds"])
             lines.append(
-                f"  {case} {target:g}: {b['scheme']}/{b['operators']} dx {b['dx']:g} "
+                f"  {case} {target:g}: {'/'.join(_line(b))} dx {b['dx']:g} dt {b['dt']:.3g} "
                 f"({b['seconds']:.2f} s, error {b['l2_error']:.2e})"
             )
     return "\n".join(lines)
@@ -152,6 +167,14 @@ def main(argv=None):
     ap.add_argument("--cases", nargs="+", default=list(CASES))
     ap.add_argument("--schemes", nargs="+", default=None, help="default: every available")
     ap.add_argument("--dt-factor", type=float, default=1.0)
+    ap.add_argument(
+        "--dt-rule",
+        choices=["cfl", "quadratic"],
+        default="cfl",
+        help="cfl: each scheme's own step; quadratic: dt = --dt0 (dx / dx_coarsest)^2, so a "
+        "first-order time error falls as fast as a second-order space error",
+    )
+    ap.add_argument("--dt0", type=float, default=0.005, help="quadratic rule: dt at the coarsest")
     ap.add_argument("--dxs", type=float, nargs="+", default=None, help="override the spacings")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-seconds", type=float, default=600.0, help="budget of one run")
@@ -166,12 +189,14 @@ def main(argv=None):
         for scheme in schemes:
             for ops in operator_sets(scheme):
                 last = 0.0
-                for dx in a.dxs or (spec["quick"] if a.quick else spec["dxs"]):
+                dxs = a.dxs or (spec["quick"] if a.quick else spec["dxs"])
+                for dx in dxs:
                     if 8.0 * last > a.max_seconds:
                         print(f"skip {case}/{scheme}/{ops} dx {dx}: over --max-seconds", flush=True)
                         continue
                     try:
-                        r = run_case(case, scheme, ops, dx, spec["t"], a.dt_factor)
+                        dt_q = a.dt0 * (dx / dxs[0]) ** 2 if a.dt_rule == "quadratic" else None
+                        r = run_case(case, scheme, ops, dx, spec["t"], a.dt_factor, dt_fixed=dt_q)
                     except (ConfigError, RuntimeError, ValueError) as exc:
                         print(f"skip {case}/{scheme}/{ops} dx {dx}: {exc}", flush=True)
                         continue
