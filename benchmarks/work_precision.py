@@ -179,11 +179,17 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--max-seconds", type=float, default=600.0, help="budget of one run")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument(
+        "--merge",
+        action="store_true",
+        help="keep the records of --out that this run does not redo (other cases/schemes/rules)",
+    )
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     schemes = a.schemes or (["wcsph"] if a.quick else available())
     cases = ["taylor_green"] if a.quick and a.cases == list(CASES) else a.cases
     records = []
+    new = records
     for case in cases:
         spec = CASES[case]
         for scheme in schemes:
@@ -208,6 +214,12 @@ def main(argv=None):
                         flush=True,
                     )
     a.out.parent.mkdir(parents=True, exist_ok=True)
+    if a.merge and a.out.exists():  # replace only what this run redid
+        rule = "cfl" if a.dt_rule == "cfl" else "dx^2"
+        redo = {(c, sc, rule) for c in cases for sc in schemes}
+        old = json.loads(a.out.read_text())
+        records = [r for r in old if (r["case"], r["scheme"], r.get("dt_rule", "cfl")) not in redo]
+        records = records + new
     a.out.write_text(json.dumps(records, indent=2))
     plot(records, a.out.with_suffix(".png"))
     print()

@@ -28,3 +28,4 @@ velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacob
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse
 correction_cond_max: null  # Bonet-Lok rows whose condition number ||B|| ||B^-1|| / d exceeds this use the plain kernel gradient (supports squeezed into lines: Taylor-Green hyperbolic points); 0 = determinant test only; null = 10 without a free surface, 0 with one (with the guard the dam break's kinetic energy departs from ISPH: 14% RMS instead of 7%)
 time_integration: euler  # euler: system at x^n, x^{n+1} = x^n + dt u^{n+1} (the report) | midpoint: system at x^n + dt/2 u^n, then + dt/2 u^{n+1} (stable for low-viscosity vortices at CFL 0.25: Taylor-Green Re 1e3)
+operators: standard  # standard (Morris viscous Laplacian, Bonet-Lok G and D with correction) | corrected (+ Fatehi-Manzari viscous Laplacian) | second_order (FI Hessian viscous Laplacian, FI gradient in G and D; Asai et al. 2023)

@@ -79,6 +79,7 @@ from torch import nn
 
 from ..boundary import WallPairs
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
+from ..consistent import OPERATOR_SETS, Operators
 from ..free_surface import detect, outward_normal
 from ..linalg.adjoint import solve_with_adjoint
 from ..linalg.krylov import SolverError, bicgstab, gmres
@@ -196,12 +197,20 @@ class BlockSystem:
         gauge: bool = False,
         cond_max: float | None = None,
         domain=None,
+        operators: str = "standard",
     ):
         N, d = pairs.n, pairs.dim
         dev, dtype = V.device, V.dtype
         self.N, self.d = N, d
         self.domain = domain  # distributed: global sums of the gauge projection
         self.owned_f = None
+        # consistent operator sets (torchsph.consistent) on the whole pair list: viscous
+        # Laplacian (corrected: Fatehi-Manzari; second_order: FI Hessian trace; implicit part
+        # Morris, consistent remainder deferred to u^n) and, for second_order, the FI gradient
+        # in G and D; the stabilisation Laplacian stays Morris
+        self.ops = None
+        if operators != "standard":
+            self.ops = Operators(operators, V, pairs, cond_max=cond_max)
         self.rho, self.nu, self.dt, self.beta, self.h = rho, nu, dt, beta, h
         self.g = gravity.to(device=dev, dtype=dtype)
         self.fluid = kind == FLUID
@@ -326,16 +335,44 @@ class BlockSystem:
         Uv, Ud, Pf = self._full(U, P, const)
         i, j = self.i, self.j
         d = self.d
+        lap_p = self.a * (Pf[i] - Pf[j])
+        if self.ops is not None:
+            return self._terms_consistent(Uv, Ud, Pf, lap_p, const)
         lap_u = self.a_v[:, None] * (Uv[i] - Uv[j])
         grad = self._grad_pairs(Pf)
         div = self.Vj * dot(Ud[j] - Ud[i], self.gi)
-        lap_p = self.a * (Pf[i] - Pf[j])
         per = torch.cat([lap_u, grad, div[:, None], lap_p[:, None]], dim=1)
         out = scatter_sum(per, self.row, self.nf)
         lp = out[:, 2 * d + 1]
         if const and self.air is not None:
             lp = lp + self.air
         return out[:, :d], out[:, d : 2 * d], out[:, 2 * d], lp
+
+    def _terms_consistent(self, Uv, Ud, Pf, lap_p, const):
+        """:meth:`terms` with the consistent operator set (whole-list operators, fluid rows)."""
+        ops, d = self.ops, self.d
+        # implicit viscous part: the SPD Morris Laplacian (a consistent Laplacian is not an
+        # M-matrix: measured, implicit Fatehi-Manzari blows the Taylor-Green vortex up at the
+        # CFL step); the consistent remainder enters explicitly (viscous_correction)
+        lap_u = scatter_sum(self.a_v[:, None] * (Uv[self.i] - Uv[self.j]), self.row, self.nf)
+        if ops.name == "second_order":
+            grad = ops.gradient(Pf)[self.fidx]
+            div = sum(ops.gradient(Ud[:, k])[:, k] for k in range(d))[self.fidx]
+        else:
+            grad = scatter_sum(self._grad_pairs(Pf), self.row, self.nf)
+            div = scatter_sum(self.Vj * dot(Ud[self.j] - Ud[self.i], self.gi), self.row, self.nf)
+        lp = scatter_sum(lap_p, self.row, self.nf)
+        if const and self.air is not None:
+            lp = lp + self.air
+        return lap_u, grad, div, lp
+
+    def viscous_correction(self, Un: torch.Tensor) -> torch.Tensor:
+        """(L_c - L_M) u^n (n_f, d): the consistent viscous Laplacian minus the Morris one,
+        at the state velocity with its wall ghosts (deferred correction, explicit)."""
+        Uv, _, _ = self._full(Un, Un.new_zeros(self.nf), const=True)
+        lap_c = torch.stack([self.ops.laplacian(Uv[:, k]) for k in range(self.d)], dim=1)
+        lap_m = scatter_sum(self.a_v[:, None] * (Uv[self.i] - Uv[self.j]), self.row, self.nf)
+        return lap_c[self.fidx] - lap_m
 
     def _rows(self, U, q, const):
         P = self.p_scale * q
@@ -400,6 +437,8 @@ class BlockSystem:
         lap_un, _, div_n, _ = self.terms(Un, zq, const=True)
         b = self.beta
         b1 = Un + b * self.dt * self.nu * lap_un + self.dt * self.g
+        if self.ops is not None:  # nu [(1-b) L u^{n+1} + b L u^n], L = L_M + (L_c - L_M)
+            b1 = b1 + self.dt * self.nu * self.viscous_correction(Un)
         src = -b * self.rho * div_n
         if compression is not None:
             src = src + self.rho * compression / self.dt
@@ -604,6 +643,7 @@ class VMS(nn.Module):
         shifting: float = 0.0,
         correction_cond_max: float | None = 10.0,
         time_integration: str = "euler",
+        operators: str = "standard",
         u_ref: float = 1.0,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
@@ -638,6 +678,14 @@ class VMS(nn.Module):
                 f"scheme.time_integration = {time_integration!r}: allowed 'euler', 'midpoint'"
             )
         self.time_integration = time_integration
+        if operators not in OPERATOR_SETS:
+            raise ValueError(f"scheme.operators = {operators!r}: allowed {list(OPERATOR_SETS)}")
+        if operators != "standard" and not no_slip:
+            raise ValueError(
+                f"scheme.operators = {operators}: needs scheme.no_slip = true (the consistent "
+                "viscous Laplacian reads the walls' ghost velocities)"
+            )
+        self.operators = operators
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self._a_shift = 0.0
         self._S_ref = None
@@ -819,6 +867,7 @@ class VMS(nn.Module):
             gauge=not self.free_surface,
             cond_max=self.cond_max,
             domain=self.domain,
+            operators=self.operators,
         )
         sysm.normal = normal  # outward free-surface normals (N, d) or None (shifting)
         return sysm
@@ -900,6 +949,7 @@ class VMS(nn.Module):
             "beta": sysm.beta,
             "velocity_multigrid": int(M.velocity == "multigrid"),
             "n_dirichlet": int(self._count(sysm.dirichlet)),
+            "operator_fallback": 0 if sysm.ops is None else sysm.ops.n_fallback,
         }
         finite = torch.isfinite(res.x).all().to(b.dtype).reshape(1)
         if not res.converged and float(self._allreduce(finite, "min")[0]) == 0.0:
@@ -1053,6 +1103,7 @@ CONFIG_KEYS = {
         lambda v: v == 0 or v >= 1, "0 (off), a number >= 1, or null", nullable=True
     ),
     "time_integration": _str({"euler", "midpoint"}),
+    "operators": _str(set(OPERATOR_SETS)),
     "shifting": _num(
         lambda v: 0 <= v <= 5, "a number in [0, 5] or null (scene default)", nullable=True
     ),
@@ -1069,6 +1120,12 @@ def cross_check(cfg: dict) -> None:
     if cfg["scheme"]["velocity_block"] == "multigrid" and sol.get("preconditioner") == "none":
         raise ConfigError(
             "scheme.velocity_block = multigrid needs solver.preconditioner = multigrid or jacobi"
+        )
+    ops = cfg["scheme"].get("operators", "standard")
+    if ops != "standard" and not cfg["scheme"].get("no_slip", True):
+        raise ConfigError(
+            f"scheme.operators = {ops} with scheme.no_slip = false: the consistent viscous "
+            "Laplacian needs the no-slip ghost velocities; use operators=standard"
         )
     _ = has_free_surface(cfg["scene"])
 
