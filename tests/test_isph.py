@@ -158,3 +158,28 @@ def test_dam_break_surge_front_follows_martin_moyce(shared_data):
     for name, m in front_metrics(Ts, Zs, shared_data).items():
         assert m["error"] < 0.10 and m["delay"] < 0.4, (name, m)
         assert abs(m["slope_sim"] / m["slope_exp"] - 1) < 0.10, (name, m)
+
+
+def test_taylor_green_second_order_set_converges_at_second_order_in_space():
+    """The second-order set (FI gradient and Hessian) with dt refined as dx^2, so that the
+    projection's first-order time error falls as fast as a second-order space error:
+    Re = 100 to t = 0.2 at dx = 0.05, 0.025 (dt = 1.25e-3, 3.125e-4). Measured errors
+    7.1e-3, 1.37e-3: observed order 2.4 (the standard set: 9.2e-3, 7.8e-3, order 0.2).
+    Full study to t = 1: benchmarks/work_precision.py --dt-rule quadratic."""
+    errs = []
+    for dx, dt in ((0.05, 1.25e-3), (0.025, 3.125e-4)):
+        ov = ["scheme.shifting_correction=true", "scheme.operators=second_order"]
+        sim = make("taylor_green", [*ov, f"scheme.dt={dt}"], dx=dx, t_end=0.2)
+        state, stats = run(sim, 0.2)
+        ve = sim.scene.analytic["v"](state.x, state.t)
+        errs.append(
+            float(
+                (state.v - ve).norm(dim=1).pow(2).mean().sqrt()
+                / ve.norm(dim=1).pow(2).mean().sqrt()
+            )
+        )
+        assert all(s["operator_fallback"] == 0 for s in stats)
+    order = math.log(errs[0] / errs[1]) / math.log(2.0)
+    print(f"taylor-green second_order, dt ~ dx^2: errors {errs}, order {order:.2f}")
+    assert order >= 1.8, (errs, order)
+    assert errs[1] < 2e-3, errs

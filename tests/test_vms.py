@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from torchsph.cli import compose
+from torchsph.config import ConfigError
 from torchsph.linalg.krylov import gmres
 from torchsph.operators import correction_matrix, morris_weights
 from torchsph.schemes.vms import (
@@ -409,3 +410,33 @@ def test_midpoint_keeps_a_low_viscosity_vortex_stable():
         s = sim(s, min(sim.stable_dt(s), 1.0 - s.t))
         vmax = max(vmax, float(s.v.norm(dim=1).max()))
     assert vmax < 5.0 and float(s.v.norm(dim=1).max()) < 1.2, vmax
+
+
+def _tg_error(sim, s) -> float:
+    ve = sim.scene.analytic["v"](s.x, s.t)
+    return float((s.v - ve).norm(dim=1).pow(2).mean().sqrt() / ve.norm(dim=1).pow(2).mean().sqrt())
+
+
+@pytest.mark.parametrize(
+    "ops, bound", [("standard", 0.06), ("corrected", 0.065), ("second_order", 0.11)]
+)
+def test_taylor_green_operator_sets(ops, bound):
+    """scheme.operators in VMS: Re = 100, dx = 0.05, CFL step, t = 1; measured relative L2
+    errors 0.054 / 0.056 / 0.099 (at the CFL step the backward-Euler time error dominates:
+    with dt ~ dx^2 the benchmark work_precision --dt-rule quadratic measures the spatial
+    order). The deferred consistent viscous Laplacian keeps the vortex stable (implicit, the
+    Fatehi-Manzari operator made dt collapse within 20 steps); no fallback rows."""
+    sim = make(["scene=taylor_green", "scene.dx=0.05", f"scheme.operators={ops}"])
+    s, its = run_to(sim, 1.0)
+    err = _tg_error(sim, s)
+    print(f"vms taylor-green {ops}: {err:.4f}, {len(its)} steps")
+    assert err < bound, err
+    assert len(its) < 80  # the step did not collapse
+    assert sim.scheme.last_stats["operator_fallback"] == 0
+
+
+def test_operator_set_keys():
+    with pytest.raises(ConfigError, match="scheme.operators"):
+        make(["scene=taylor_green", "scene.dx=0.1", "scheme.operators=fourth"])
+    with pytest.raises(ConfigError, match="no_slip"):
+        make(["scene=poiseuille", "scheme.operators=corrected", "scheme.no_slip=false"])
