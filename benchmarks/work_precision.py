@@ -65,8 +65,6 @@ def rel_l2(v, v_ex, mask) -> float:
 
 def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_fixed=None):
     over = [f"scene={case}", f"scene.dx={dx}", f"scheme={scheme}", f"runtime.dtype={dtype}"]
-    if dt_fixed is not None:  # a fixed step (the quadratic rule), not the scheme's own
-        over.append(f"scheme.dt={dt_fixed}")
     if ops != "standard":
         over.append(f"scheme.operators={ops}")
     if scheme == "isph":  # shifted particles carry their velocity over: u += (grad u) . dr
@@ -76,7 +74,10 @@ def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_fi
     steps, dts = 0, []
     t0 = time.perf_counter()
     while s.t < t_end - 1e-12:
-        dt = min(dt_factor * sim.stable_dt(s), t_end - s.t)
+        dt = dt_factor * sim.stable_dt(s)
+        if dt_fixed is not None:  # the quadratic rule, within the scheme's stability limits
+            dt = min(dt, dt_fixed)
+        dt = min(dt, t_end - s.t)
         s = sim(s, dt)
         dts.append(dt)
         steps += 1
@@ -171,8 +172,9 @@ def main(argv=None):
         "--dt-rule",
         choices=["cfl", "quadratic"],
         default="cfl",
-        help="cfl: each scheme's own step; quadratic: dt = --dt0 (dx / dx_coarsest)^2, so a "
-        "first-order time error falls as fast as a second-order space error",
+        help="cfl: each scheme's own step; quadratic: dt = --dt0 (dx / dx_coarsest)^2 (or the "
+        "scheme's own step where smaller, e.g. an explicit viscous limit), so a first-order "
+        "time error falls as fast as a second-order space error",
     )
     ap.add_argument("--dt0", type=float, default=0.005, help="quadratic rule: dt at the coarsest")
     ap.add_argument("--dxs", type=float, nargs="+", default=None, help="override the spacings")

@@ -146,6 +146,7 @@ class ISPH(nn.Module):
     domain_aware = True
     domain = None
     halo_depth = 3
+    _warned_dt = False
 
     def __init__(
         self,
@@ -236,9 +237,20 @@ class ISPH(nn.Module):
     # ------------------------------------------------------------------ time step
     def stable_dt(self, state: ParticleState) -> float:
         """dt = min(cfl h / max(|u|max, u_floor), 0.125 h^2 / nu [explicit], 0.25 sqrt(h/|g|))."""
-        if self.dt_fixed is not None:
-            return float(self.dt_fixed)
         h = self.h
+        if self.dt_fixed is not None:
+            lim = 0.125 * h * h / self.nu if self.nu > 0 else math.inf
+            if self.viscosity == "explicit" and self.dt_fixed > lim and not self._warned_dt:
+                import warnings
+
+                self._warned_dt = True
+                warnings.warn(
+                    f"scheme.dt = {self.dt_fixed:g} s exceeds the explicit viscous limit "
+                    f"0.125 h^2 / nu = {lim:.3g} s: the step is unstable; lower scheme.dt or "
+                    "set scheme.viscosity=implicit",
+                    stacklevel=2,
+                )
+            return float(self.dt_fixed)
         fluid = state.kind == FLUID
         vmax = float(torch.where(fluid[:, None], state.v, 0.0).abs().amax()) * math.sqrt(state.dim)
         dt = self.cfl * h / max(vmax, self.u_floor, 1e-12)
