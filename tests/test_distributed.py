@@ -236,8 +236,16 @@ def _case_transpose(tmp, rank):
     r2 = torch.randn(A.n, generator=g, dtype=torch.float64) * wo
     s12 = d.allreduce(torch.stack([(M(r1) * r2 * wo).sum(), (r1 * M(r2) * wo).sum()]))
     s11 = d.allreduce((M(r1) * r1 * wo).sum().reshape(1))
+    # the replicated coarse correction and the hybrid two-level form are symmetric too
+    from torchsph.distributed.solve import HaloOperator, HybridPreconditioner, ReplicatedCoarse
+
+    C = ReplicatedCoarse(A, d, A.index, local.x, target=64)
+    H = HybridPreconditioner(M, C, HaloOperator(A, d, A.index))
+    c12 = d.allreduce(torch.stack([(C(r1) * r2 * wo).sum(), (r1 * C(r2) * wo).sum()]))
+    h12 = d.allreduce(torch.stack([(H(r1) * r2 * wo).sum(), (r1 * H(r2) * wo).sum()]))
     if rank == 0:
         out = {"lhs": lhs, "rhs": rhs, "s12": s12, "s11": s11, "ghosts": d.n_ghost}
+        out.update(c12=c12, h12=h12, aggregates=C.m)
         torch.save(out, tmp / "transpose.pt")
 
 
@@ -444,6 +452,9 @@ def test_halo_accumulate_is_the_transpose_and_schwarz_is_spd(two_ranks):
     s12 = out["s12"]
     assert float(s12[0]) == pytest.approx(float(s12[1]), rel=1e-10)  # <M r1, r2> = <r1, M r2>
     assert float(out["s11"][0]) > 0
+    assert out["aggregates"] > 4
+    for k in ("c12", "h12"):  # coarse correction and hybrid two-level form
+        assert float(out[k][0]) == pytest.approx(float(out[k][1]), rel=1e-10), k
 
 
 def test_restart_two_rank_checkpoint_with_one_rank(two_ranks):
@@ -531,6 +542,18 @@ def test_torchrun_cli_writes_one_run_file(tmp_path, scheme):
     assert not list((tmp_path / "tr").glob("*.rank*"))
     serial = _cli([sys.executable], tmp_path, "serial", scheme)
     _same_run_files(h5, serial)
+
+
+def test_per_rank_output_with_restart_is_refused(tmp_path):
+    h5 = _cli([sys.executable], tmp_path, "first")  # a run to restart from
+    ckpt = h5.parent / "checkpoint.pt"
+    assert ckpt.exists()
+    torchrun = Path(sys.executable).with_name("torchrun")
+    args = [str(torchrun), "--nproc_per_node=2", "-m", "torchsph", *CLI_ARGS]
+    args += ["output.per_rank=true", f"restart={ckpt}", f"hydra.run.dir={tmp_path / 'r'}"]
+    r = subprocess.run(args, cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=240)
+    assert r.returncode != 0
+    assert "output.per_rank" in r.stdout + r.stderr and "restart" in r.stdout + r.stderr
 
 
 def test_torchrun_per_rank_files_and_assembling_xdmf(tmp_path):

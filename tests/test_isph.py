@@ -183,3 +183,9 @@ def test_taylor_green_second_order_set_converges_at_second_order_in_space():
     print(f"taylor-green second_order, dt ~ dx^2: errors {errs}, order {order:.2f}")
     assert order >= 1.8, (errs, order)
     assert errs[1] < 2e-3, errs
+
+
+def test_fixed_dt_above_the_viscous_limit_warns():
+    sim = make("poiseuille", ["scheme.dt=0.01"])
+    with pytest.warns(UserWarning, match="explicit viscous limit"):
+        assert sim.stable_dt(sim.initial_state()) == 0.01
