@@ -486,12 +486,13 @@ class ISPH(nn.Module):
         Lc = L if L is not None else correction_matrix(V, pairs, cond_max=self.cond_max)[0]
         return torch.einsum("nka,na->nk", operators_gradient(u, V, pairs, Lc), dr)
 
-    def _solve_distributed(self, A, b, state, b_norm: float, sub=None) -> SolveResult:
+    def _solve_distributed(self, A, b, state, b_norm: float, sub=None, graph=None) -> SolveResult:
         """The pressure solve across ranks: halo-refreshed products, owned-row reductions and
         the configured preconditioner over ranks (multigrid: additive Schwarz of the local
         V-cycles with ``distributed_overlap`` layers, plus the replicated global coarse
         correction when ``distributed_coarse`` > 0; Jacobi: the serial iterates up to
-        round-off). ``sub(keep)``: the Poisson matrix on the unknowns in ``keep`` (N,)."""
+        round-off). ``sub(keep)``: the Poisson matrix on the unknowns in ``keep`` (N,);
+        ``graph``: its pairs (i, j) inside the support (the overlap layers follow them)."""
         from ..distributed.solve import (
             HybridPreconditioner,
             OwnedPreconditioner,
@@ -504,9 +505,7 @@ class ISPH(nn.Module):
         cfg = self.solver.cfg
         grid = self.neighbours.nl.grid
         if cfg["preconditioner"] == "multigrid":
-            keep = overlap_mask(
-                self.domain.owned_mask(), self._pi, self._pj, cfg["distributed_overlap"]
-            )
+            keep = overlap_mask(self.domain.owned_mask(), *graph, cfg["distributed_overlap"])
             As = sub(keep)
             M = SchwarzPreconditioner(
                 self.solver.preconditioner(As, grid=grid, x=state.x), As.index, A.index, self.domain
@@ -712,7 +711,6 @@ class ISPH(nn.Module):
             res = self._solve_differentiable(A, b, state)
         elif self.domain is not None:
             nz = torch.nonzero(a != 0).flatten()  # the matrix graph: pairs inside the support
-            self._pi, self._pj = pairs.i[nz], pairs.j[nz]
 
             def sub(keep):  # the same matrix on the unknowns in keep, Dirichlet 0 elsewhere
                 return ParticleLaplacian(
@@ -725,7 +723,8 @@ class ISPH(nn.Module):
                     isolated="ignore",
                 )
 
-            res = self._solve_distributed(A, b, state, b_norm, sub)
+            graph = (pairs.i[nz], pairs.j[nz])
+            res = self._solve_distributed(A, b, state, b_norm, sub, graph)
         else:
             try:
                 res = self.solver.solve(
