@@ -22,9 +22,11 @@ neighbour list of the local particles stays valid across steps exactly as in a s
 
 The halo is deep enough that an explicit step computes every owned particle exactly as the
 serial run does (up to the order of floating-point sums): ``halo_width = depth * support +
-2 * skin`` where ``depth`` is the number of dependent neighbour passes of one step (WCSPH with
-delta-SPH and Adami walls: 4). Implicit schemes refresh ghost values of a vector inside their
-Krylov iterations with :meth:`Domain.halo_update` and reduce with a
+2 * skin`` where ``depth`` is the number of dependent neighbour passes between two ghost
+refreshes (the scheme's ``halo_depth``: WCSPH 2-3 with its mid-step refresh, ISPH and VMS 3).
+Implicit schemes refresh ghost values of a vector inside their Krylov iterations with
+:meth:`Domain.halo_update` (and :meth:`Domain.halo_accumulate`, its transpose, in the Schwarz
+preconditioner; ``torchsph.distributed.solve``) and reduce with a
 :class:`~torchsph.distributed.comm.DistributedReducer` (:meth:`Domain.reducer`).
 
 One process: :func:`make_domain` returns ``None`` and nothing here runs (strict no-op).
