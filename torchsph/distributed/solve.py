@@ -33,7 +33,7 @@ class HaloOperator:
             :class:`~torchsph.linalg.ParticleLaplacian`).
         domain: the :class:`~.domain.Domain`.
         rows: (n,) local particle row of each unknown (``A.index``), or None (all rows).
-        shift: optional (volume, c) with ``x -> volume x + c A x`` (an implicit viscous matrix).
+        volume, c: optional; then ``x -> volume x + c A x`` (an implicit viscous matrix).
     """
 
     def __init__(self, A, domain, rows=None, volume=None, c: float = 1.0):
