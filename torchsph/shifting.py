@@ -23,6 +23,13 @@ from .operators import Pairs, dot, scatter_sum
 from .state import FLUID
 
 
+def fluid_speed_max(state, domain=None) -> torch.Tensor:
+    """|u|max over the fluid particles (0-d tensor), over all ranks when ``domain`` is given."""
+    s = torch.where(state.kind == FLUID, torch.linalg.vector_norm(state.v, dim=-1), 0.0)
+    m = s.amax() if s.numel() else s.new_zeros(())
+    return m if domain is None else domain.allreduce(m.reshape(1), "max")[0]
+
+
 def shift_displacement(
     *,
     A: float,
@@ -51,7 +58,7 @@ def shift_displacement(
     f = 1.0 + 0.2 * (pairs.w_ij / w_dx) ** 4
     gradC = pairs.sum_i((f * V[pairs.j])[:, None] * pairs.gradW_ij)
     if u_max is None:
-        u_max = torch.where(fluid, torch.linalg.vector_norm(state.v, dim=-1), 0.0).amax()
+        u_max = fluid_speed_max(state)
     dr = -A * kernel.h * u_max * dt * gradC
     if surface is not None:
         dr_t = dr - dot(dr, normal)[:, None] * normal

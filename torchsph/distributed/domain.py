@@ -536,6 +536,29 @@ class Domain:
             return m
         return self.canon < self.n_owned
 
+    def _layout(self):
+        """(owned rows sent, in plan order; ghost rows, in receive order) of the local layout
+        (the ghosts are a slice until the neighbour list first reorders the particles)."""
+        idx = self._plan[0]
+        inv = self._inverse()
+        if inv is None:
+            return idx, slice(self.n_owned, None)
+        return inv[idx], inv[self.n_owned :]
+
+    def _on_rows(self, fn, field: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """``fn`` applied to a field compressed to local ``rows`` (zero elsewhere)."""
+        full = field.new_zeros((self.n_local, *field.shape[1:]))
+        full[rows] = field
+        return fn(full)[rows]
+
+    def _exchange_rows(self, send: torch.Tensor, sc, rc) -> torch.Tensor:
+        """One all-to-all of per-particle rows (any trailing shape), counted in ``stats``."""
+        tail = send.shape[1:]
+        recv = self._all_to_all(send.reshape(send.shape[0], -1), sc, rc).reshape(-1, *tail)
+        self.stats["halo_bytes"] += recv.numel() * recv.element_size()
+        self.stats["messages"] += sum(1 for r, c in enumerate(rc) if c and r != self.rank)
+        return recv
+
     def halo_update(self, field: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """``field`` (n_local, ...) in the current local order with its ghost rows replaced by
         the owners' values (one all-to-all). Returns a new tensor; owned rows are unchanged.
@@ -547,26 +570,11 @@ class Domain:
         if self.single:
             return field
         if rows is not None:
-            full = field.new_zeros((self.n_local, *field.shape[1:]))
-            full[rows] = field
-            return self.halo_update(full)[rows]
-        idx, sc, rc = self._plan
-        inv = self._inverse()
-        if inv is None:
-            send_rows, ghost_rows = idx, None
-        else:
-            send_rows = inv[idx]
-            ghost_rows = inv[self.n_owned :]
-        send = field[send_rows]
-        tail = send.shape[1:]
-        recv = self._all_to_all(send.reshape(send.shape[0], -1), sc, rc).reshape(-1, *tail)
-        self.stats["halo_bytes"] += recv.numel() * recv.element_size()
-        self.stats["messages"] += sum(1 for r, c in enumerate(rc) if c and r != self.rank)
+            return self._on_rows(self.halo_update, field, rows)
+        _, sc, rc = self._plan
+        send_rows, ghost_rows = self._layout()
         out = field.clone()
-        if ghost_rows is None:
-            out[self.n_owned :] = recv
-        else:
-            out[ghost_rows] = recv
+        out[ghost_rows] = self._exchange_rows(field[send_rows], sc, rc)
         return out
 
     def halo_accumulate(self, field: torch.Tensor, rows: torch.Tensor | None = None):
@@ -576,21 +584,10 @@ class Domain:
         if self.single:
             return field
         if rows is not None:
-            full = field.new_zeros((self.n_local, *field.shape[1:]))
-            full[rows] = field
-            return self.halo_accumulate(full)[rows]
-        idx, sc, rc = self._plan
-        inv = self._inverse()
-        if inv is None:
-            owned_rows = idx
-            ghost_rows = torch.arange(self.n_owned, self.n_local, device=field.device)
-        else:
-            owned_rows, ghost_rows = inv[idx], inv[self.n_owned :]
-        send = field[ghost_rows]
-        tail = send.shape[1:]
-        back = self._all_to_all(send.reshape(send.shape[0], -1), rc, sc).reshape(-1, *tail)
-        self.stats["halo_bytes"] += back.numel() * back.element_size()
-        self.stats["messages"] += sum(1 for r, c in enumerate(sc) if c and r != self.rank)
+            return self._on_rows(self.halo_accumulate, field, rows)
+        _, sc, rc = self._plan
+        owned_rows, ghost_rows = self._layout()
+        back = self._exchange_rows(field[ghost_rows], rc, sc)
         out = field.clone()
         out[ghost_rows] = 0
         return out.index_add_(0, owned_rows, back)

@@ -25,13 +25,24 @@ import torch
 from ..linalg.krylov import Preconditioner
 
 
+def owned_sum(domain, t: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """Sum of ``t`` (n, ...) along dim 0 over the owned rows of all ranks; ``rows``: the local
+    particle row of each of the n entries (None: t covers the whole local layout). One
+    process (``domain`` None): the plain local sum."""
+    if domain is None:
+        return t.sum(0)
+    m = domain.owned_mask()
+    w = (m if rows is None else m[rows]).to(t.dtype)
+    return domain.allreduce((t * w.reshape(-1, *([1] * (t.dim() - 1)))).sum(0))
+
+
 class HaloOperator:
     """``x -> A.apply(halo(x))`` for a matrix over the unknowns ``rows`` of the local layout.
 
     Args:
         A: operator with ``apply``, ``diagonal``, ``shape``, ``dtype``, ``device`` (e.g. a
             :class:`~torchsph.linalg.ParticleLaplacian`).
-        domain: the :class:`~.domain.Domain`.
+        domain: the :class:`~.domain.Domain` (None: one process, no halo).
         rows: (n,) local particle row of each unknown (``A.index``), or None (all rows).
         volume, c: optional; then ``x -> volume x + c A x`` (an implicit viscous matrix).
     """
@@ -44,7 +55,7 @@ class HaloOperator:
         self.device = getattr(A, "device", None)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        xh = self.domain.halo_update(x, self.rows)
+        xh = x if self.domain is None else self.domain.halo_update(x, self.rows)
         y = self.A.apply(xh)
         return y if self.volume is None else self.volume * xh + self.c * y
 
@@ -53,9 +64,6 @@ class HaloOperator:
     def diagonal(self) -> torch.Tensor:
         d = self.A.diagonal()
         return d if self.volume is None else self.volume + self.c * d
-
-    def to_csr(self):
-        raise NotImplementedError("HaloOperator: no assembled global matrix on one rank")
 
 
 class OwnedPreconditioner(Preconditioner):

@@ -76,6 +76,7 @@ from .. import free_surface
 from ..boundary import WallPairs, extrapolate_wall
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
 from ..consistent import OPERATOR_SETS, Operators
+from ..distributed.solve import HaloOperator, owned_sum
 from ..linalg import (
     JacobiPreconditioner,
     ParticleLaplacian,
@@ -97,7 +98,7 @@ from ..operators import (
     viscous_morris,
 )
 from ..operators import gradient as operators_gradient
-from ..shifting import shift_displacement
+from ..shifting import fluid_speed_max, shift_displacement
 from ..state import FLUID, WALL, ParticleState
 from . import scene_defaults
 
@@ -286,13 +287,7 @@ class ISPH(nn.Module):
 
     def _gsum(self, t: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
         """Sum over owned entries of all ranks (the local sum on one process), along dim 0."""
-        if self.domain is None:
-            return t.sum(0)
-        w = self._owned(rows).to(t.dtype)
-        return self.domain.allreduce((t * w.reshape(-1, *([1] * (t.dim() - 1)))).sum(0))
-
-    def _gnorm(self, t: torch.Tensor, rows: torch.Tensor | None = None) -> float:
-        return float(torch.sqrt(self._gsum(t * t, rows)))
+        return owned_sum(self.domain, t, rows)
 
     def _counts(self, A) -> dict:
         """Unknowns, Dirichlet and pinned particles of the pressure matrix (all ranks' owned)."""
@@ -303,8 +298,6 @@ class ISPH(nn.Module):
     def _krylov(self, A, rows):
         """(operator, reducer, owned mask) of a distributed solve over the unknowns ``rows``
         of A (halo refresh before every product, owned-row reductions)."""
-        from ..distributed.solve import HaloOperator
-
         own = self._owned(rows)
         return HaloOperator(A, self.domain, rows), self.domain.reducer(own), own
 
@@ -376,33 +369,14 @@ class ISPH(nn.Module):
         c = self._dt * self.nu
         Vu = A.volume
         domain, rows = self.domain, A.index
-
-        class Op:
-            shape = A.shape
-            dtype = A.dtype
-            device = A.device
-
-            def __call__(self, x):
-                if domain is not None:  # ghost values from their owners
-                    x = domain.halo_update(x, rows)
-                return Vu * x + c * A.apply(x)
-
-            apply = __call__
-
-        diag = Vu + c * A.diagonal()
+        op = HaloOperator(A, domain, rows, volume=Vu, c=c)  # ghost values from their owners
+        M = JacobiPreconditioner(op.diagonal())
         red = None if domain is None else domain.reducer(self._owned(rows))
         out = u_rhs.clone()
         its = 0
         for k in range(state.dim):
             b = Vu * A.gather(u_rhs[:, k]) + c * A.lift(v_wall[:, k])
-            res = cg(
-                Op(),
-                b,
-                x0=A.gather(u_rhs[:, k]),
-                M=JacobiPreconditioner(diag),
-                rtol=1e-10,
-                reducer=red,
-            )
+            res = cg(op, b, x0=A.gather(u_rhs[:, k]), M=M, rtol=1e-10, reducer=red)
             its += res.iterations
             xk = res.x if domain is None else domain.halo_update(res.x, rows)
             out[:, k] = A.scatter(xk, g=v_wall[:, k])
@@ -468,16 +442,8 @@ class ISPH(nn.Module):
             dt=dt,
             surface=surface,
             normal=normal,
-            u_max=self._umax(state),
+            u_max=fluid_speed_max(state, self.domain),
         )
-
-    def _umax(self, state):
-        """Global largest fluid speed (None on one process: the shifting computes it)."""
-        if self.domain is None:
-            return None
-        fl = state.kind == FLUID
-        s = torch.where(fl, torch.linalg.vector_norm(state.v, dim=-1), 0.0)
-        return self.domain.allreduce(s.amax().reshape(1), "max")[0]
 
     def _shift_velocity(self, u, dr, V, pairs, L, ops) -> torch.Tensor:
         """(grad u)_i . dr_i (N, d): the velocity change of a particle shifted by dr."""

@@ -80,13 +80,14 @@ from torch import nn
 from ..boundary import WallPairs
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
 from ..consistent import OPERATOR_SETS, Operators
+from ..distributed.solve import owned_sum
 from ..free_surface import detect, outward_normal
 from ..linalg.adjoint import solve_with_adjoint
 from ..linalg.krylov import SolverError, bicgstab, gmres
 from ..linalg.multigrid import BackgroundCellMultigrid, _csr, csr_rows
 from ..linalg.poisson import ParticleLaplacian
 from ..operators import Neighbourhood, Pairs, correction_matrix, dot, morris_weights, scatter_sum
-from ..shifting import shift_displacement
+from ..shifting import fluid_speed_max, shift_displacement
 from ..state import FLUID, WALL, ParticleState
 from . import scene_defaults
 
@@ -221,8 +222,8 @@ class BlockSystem:
         self.pos[self.fidx] = torch.arange(nf, device=dev)
         self.dirichlet = dirichlet & self.fluid
         self.dir_f = self.dirichlet[self.fidx]  # (n_f,) Dirichlet rows
-        if domain is not None:
-            self.owned_f = domain.owned_mask()[self.fidx].to(dtype)
+        if domain is not None:  # (n_f,) bool: owned fluid rows
+            self.owned_f = domain.owned_mask()[self.fidx]
         self.unk_f = (~self.dir_f).to(dtype)
         pd = torch.zeros(N, device=dev, dtype=dtype) if p_dirichlet is None else p_dirichlet
         self.p_dir = torch.where(self.dirichlet, pd, torch.zeros_like(pd))  # (N,) [Pa]
@@ -230,7 +231,10 @@ class BlockSystem:
         # gauge (no free surface): the continuity rows are projected onto zero V-weighted mean,
         # so the pinned row's own equation is implied by the others (no point source there)
         self.gauge = bool(gauge)
-        self._Vf = V[self.fidx] if self.gauge else None
+        if self.gauge:  # V of the fluid rows counted in the mean (the owned ones), their sum
+            Vf = V[self.fidx]
+            self._Vf = Vf if domain is None else Vf * self.owned_f.to(dtype)
+            self._Vf_sum = owned_sum(domain, Vf, self.fidx)
         if pairing not in ("adjoint", "consistent"):
             raise ValueError(f"pairing = {pairing!r}: allowed 'adjoint', 'consistent'")
         self.pairing = pairing
@@ -390,11 +394,10 @@ class BlockSystem:
         the gauge particle; the ISPH scheme makes its source compatible the same way)."""
         if not self.gauge:
             return r2
-        if self.domain is None:
-            return r2 - (self._Vf * r2).sum() / self._Vf.sum()
-        Vo = self._Vf * self.owned_f  # owned fluid rows of all ranks
-        m = self.domain.allreduce(torch.stack([(Vo * r2).sum(), Vo.sum()]))
-        return r2 - m[0] / m[1]
+        s = (self._Vf * r2).sum()
+        if self.domain is not None:  # the owned rows of all ranks (ghosts carry V = 0 here)
+            s = self.domain.allreduce(s.reshape(1))[0]
+        return r2 - s / self._Vf_sum
 
     def apply(self, X: torch.Tensor) -> torch.Tensor:
         """The linear block operator on X (n_f, d + 1)."""
@@ -714,17 +717,12 @@ class VMS(nn.Module):
 
     def _count(self, mask: torch.Tensor) -> float:
         """Particles in ``mask`` (N,) over the owned rows of all ranks."""
-        w = mask.to(torch.float64)
-        if self.domain is not None:
-            w = w * self.domain.owned_mask().to(torch.float64)
-        return float(self._allreduce(w.sum().reshape(1))[0])
+        return float(owned_sum(self.domain, mask.to(torch.float64)))
 
     def _fluid_mean(self, f: torch.Tensor, fluid: torch.Tensor) -> torch.Tensor:
         """Mean of f over the (owned) fluid particles of all ranks."""
         w = fluid.to(f.dtype)
-        if self.domain is not None:
-            w = w * self.domain.owned_mask().to(f.dtype)
-        s = self._allreduce(torch.stack([(w * f).sum(), w.sum()]))
+        s = owned_sum(self.domain, torch.stack([w * f, w], dim=1))
         return s[0] / s[1].clamp(min=1)
 
     def element_length(self) -> float:
@@ -924,11 +922,11 @@ class VMS(nn.Module):
             from ..distributed.solve import HaloOperator, RestrictedSchwarz, overlap_mask
 
             op = HaloOperator(sysm, self.domain, sysm.fidx)
-            own = sysm.owned_f > 0
-            layers = self.solver_cfg.get("distributed_overlap", 2)
+            own = sysm.owned_f
+            layers = self.solver_cfg["distributed_overlap"]
             S = overlap_mask(self.domain.owned_mask(), sysm.i, sysm.j, layers)[sysm.fidx]
             kw["M"] = RestrictedSchwarz(M, sysm.fidx, S, own, self.domain)
-            kw["reducer"] = self.domain.reducer(sysm.owned_f > 0)
+            kw["reducer"] = self.domain.reducer(own)
         if torch.is_grad_enabled() and b.requires_grad:
             if self.domain is not None:
                 raise NotImplementedError("VMS: differentiable solves run on one process")
@@ -1031,16 +1029,8 @@ class VMS(nn.Module):
             surface=surf,
             normal=sysm.normal,
             wall_pairs=sysm.wp if self.shifting_walls == "tangential" else None,
-            u_max=self._umax(state),
+            u_max=fluid_speed_max(state, self.domain),
         )
-
-    def _umax(self, state):
-        """Global largest fluid speed (None on one process: the shifting computes it)."""
-        if self.domain is None:
-            return None
-        fl = state.kind == FLUID
-        s = torch.where(fl, torch.linalg.vector_norm(state.v, dim=-1), 0.0)
-        return self.domain.allreduce(s.amax().reshape(1), "max")[0]
 
     def guard(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
         """Kinematic no-penetration guard (as the ISPH scheme's): a fluid particle closer than
