@@ -43,6 +43,7 @@ from torchsph.schemes import available, scheme_module  # noqa: E402
 from torchsph.simulation import Simulation  # noqa: E402
 
 OUT = ROOT / "runs" / "bench" / "work_precision.json"
+RULES = {"cfl": "cfl", "quadratic": "dx^2"}  # --dt-rule -> the records' dt_rule
 CASES = {
     "taylor_green": {"dxs": [0.1, 0.05, 0.025, 0.0125], "quick": [0.1, 0.05], "t": 1.0},
     "poiseuille": {"dxs": [1e-4, 5e-5, 2.5e-5, 1.25e-5], "quick": [1e-4, 5e-5], "t": 0.2},
@@ -63,7 +64,7 @@ def rel_l2(v, v_ex, mask) -> float:
     return float(e / v_ex[mask].pow(2).sum(-1).mean().sqrt().clamp(min=1e-300))
 
 
-def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_fixed=None):
+def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_cap=None):
     over = [f"scene={case}", f"scene.dx={dx}", f"scheme={scheme}", f"runtime.dtype={dtype}"]
     if ops != "standard":
         over.append(f"scheme.operators={ops}")
@@ -75,8 +76,8 @@ def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_fi
     t0 = time.perf_counter()
     while s.t < t_end - 1e-12:
         dt = dt_factor * sim.stable_dt(s)
-        if dt_fixed is not None:  # the quadratic rule, within the scheme's stability limits
-            dt = min(dt, dt_fixed)
+        if dt_cap is not None:  # the quadratic rule, within the scheme's stability limits
+            dt = min(dt, dt_cap)
         dt = min(dt, t_end - s.t)
         s = sim(s, dt)
         dts.append(dt)
@@ -90,7 +91,7 @@ def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_fi
         "operators": ops,
         "dx": dx,
         "dt": float(np.median(dts)),
-        "dt_rule": "cfl" if dt_fixed is None else "dx^2",
+        "dt_rule": RULES["cfl" if dt_cap is None else "quadratic"],
         "n_particles": s.n,
         "steps": steps,
         "seconds": sec,
@@ -190,8 +191,7 @@ def main(argv=None):
     torch.set_num_threads(a.threads)
     schemes = a.schemes or (["wcsph"] if a.quick else available())
     cases = ["taylor_green"] if a.quick and a.cases == list(CASES) else a.cases
-    records = []
-    new = records
+    new = []
     for case in cases:
         spec = CASES[case]
         for scheme in schemes:
@@ -204,11 +204,11 @@ def main(argv=None):
                         continue
                     try:
                         dt_q = a.dt0 * (dx / dxs[0]) ** 2 if a.dt_rule == "quadratic" else None
-                        r = run_case(case, scheme, ops, dx, spec["t"], a.dt_factor, dt_fixed=dt_q)
+                        r = run_case(case, scheme, ops, dx, spec["t"], a.dt_factor, dt_cap=dt_q)
                     except (ConfigError, RuntimeError, ValueError) as exc:
                         print(f"skip {case}/{scheme}/{ops} dx {dx}: {exc}", flush=True)
                         continue
-                    records.append(r)
+                    new.append(r)
                     last = r["seconds"]
                     print(
                         f"{case} {scheme}/{ops} dx {dx:g}: {r['steps']} steps, "
@@ -216,12 +216,12 @@ def main(argv=None):
                         flush=True,
                     )
     a.out.parent.mkdir(parents=True, exist_ok=True)
+    records = new
     if a.merge and a.out.exists():  # replace only what this run redid
-        rule = "cfl" if a.dt_rule == "cfl" else "dx^2"
-        redo = {(c, sc, rule) for c in cases for sc in schemes}
+        redo = {(c, sc, RULES[a.dt_rule]) for c in cases for sc in schemes}
         old = json.loads(a.out.read_text())
-        records = [r for r in old if (r["case"], r["scheme"], r.get("dt_rule", "cfl")) not in redo]
-        records = records + new
+        keep = [r for r in old if (r["case"], r["scheme"], r.get("dt_rule", "cfl")) not in redo]
+        records = keep + new
     a.out.write_text(json.dumps(records, indent=2))
     plot(records, a.out.with_suffix(".png"))
     print()
