@@ -33,8 +33,8 @@ POIS3D = (
     ["scene=poiseuille", "scene.dim=3", "scene.dx=1e-4", "scheme.shifting=0"],
     2,
 )
-# the implicit schemes: a block-Jacobi (rank-local) preconditioner takes other iterates than
-# the serial one, so the solves run to 1e-13 and the runs agree to round-off times the
+# the implicit schemes: the Schwarz preconditioners over ranks take other iterates than the
+# serial multigrid, so the solves run to 1e-13 and the runs agree to round-off times the
 # conditioning; with Jacobi-PCG the distributed CG takes the serial iterates (same counts)
 TIGHT = ["solver.rtol=1e-13"]
 ISPH_DAM = ("isph_dam2d", ["scene.dx=0.02", "scheme=isph", *TIGHT], 12)
@@ -114,90 +114,56 @@ def _case_halo(tmp, rank):
         )
 
 
-def _poisson(sim, local, pairs, reducer=None, halo=None):
-    """-lap p = f on the fluid of a hydrostatic tank, p = 0 on its top rows; Jacobi-PCG."""
+def _poisson(sim, local, pairs, domain=None, closed=False):
+    """-lap p = f on the fluid of a hydrostatic tank, p = 0 on its top rows (``closed``: no
+    Dirichlet particle, the one component pinned at its smallest global id, found across
+    ranks); Jacobi-PCG, halo-refreshed products and owned-row sums on several ranks.
+    Returns (p (N,), iterations, pinned ids)."""
+    from torchsph.distributed.solve import HaloOperator, floating_roots
     from torchsph.linalg import JacobiPreconditioner, ParticleLaplacian, cg
 
     fluid = local.kind == 0
-    top = local.x[:, -1] > 0.3 - 1.5 * sim.scene.dx
     V = local.m / local.rho
-    A = ParticleLaplacian.from_pairs(
-        pairs, V, dirichlet=fluid & top, active=fluid, isolated="ignore"
-    )
-    f = torch.cos(4.0 * local.x[:, 0]) + local.x[:, 1]
-    b = A.rhs(f)
-    op = A if halo is None else (lambda p: A.apply(halo(p, A.index)))
-    res = cg(
-        op,
-        b,
-        M=JacobiPreconditioner(A.diagonal()),
-        rtol=1e-11,
-        maxiter=2000,
-        reducer=reducer(A) if reducer else None,
-    )
+    if closed:
+        kw = dict(
+            isolated="pin",
+            isolated_roots=lambda lab, t, rows: floating_roots(domain, lab, t, rows, local.id),
+        )
+    else:
+        top = local.x[:, -1] > 0.3 - 1.5 * sim.scene.dx
+        kw = dict(dirichlet=fluid & top, isolated="ignore")
+    A = ParticleLaplacian.from_pairs(pairs, V, active=fluid, **kw)
+    b = A.rhs(torch.cos(4.0 * local.x[:, 0]) + local.x[:, 1])
+    red = None if domain is None else domain.reducer(domain.owned_mask()[A.index])
+    op = HaloOperator(A, domain, A.index)
+    M = JacobiPreconditioner(A.diagonal())
+    res = cg(op, b, M=M, rtol=1e-12 if closed else 1e-11, maxiter=5000, reducer=red)
     assert res.converged, res.summary()
-    p = A.scatter(res.x if halo is None else halo(res.x, A.index))
-    return p, res.iterations
+    x = res.x if domain is None else domain.halo_update(res.x, A.index)
+    return A.scatter(x), res.iterations, local.id[A.pinned]
+
+
+def _local_poisson_case(closed=False):
+    """(sim, domain, solution, iterations, pinned ids) of the tank problem on this rank."""
+    sim = _sim(POISSON)
+    d = sim.domain
+    local = d.exchange(sim.initial_state())
+    local, pairs = sim.neighbours.update(local)
+    p, its, pinned = _poisson(sim, local, pairs, d, closed)
+    return d, d.gather(d.strip(local.replace(p=p))), its, pinned
 
 
 POISSON = ["scene=hydrostatic", "scene.dx=0.02"]
 
 
 def _case_poisson(tmp, rank):
-    sim = _sim(POISSON)
-    d = sim.domain
-    local = d.exchange(sim.initial_state())
-    local, pairs = sim.neighbours.update(local)
-    owned = d.owned_mask()
-    p, its = _poisson(
-        sim,
-        local,
-        pairs,
-        reducer=lambda A: d.reducer(owned[A.index]),
-        halo=lambda v, rows: d.halo_update(v, rows),
-    )
-    full = d.gather(d.strip(local.replace(p=p)))
+    _, full, its, _ = _local_poisson_case()
     if rank == 0:
         torch.save({"p": full.p, "id": full.id, "iterations": its}, tmp / "poisson.pt")
 
 
-def _floating(sim, local, pairs, domain=None):
-    """-lap p = f on a closed tank (no Dirichlet particle): the one component is pinned at
-    its smallest global id (found across ranks), Jacobi-PCG."""
-    from torchsph.distributed.solve import floating_roots
-    from torchsph.linalg import JacobiPreconditioner, ParticleLaplacian, cg
-
-    fluid = local.kind == 0
-    V = local.m / local.rho
-    A = ParticleLaplacian.from_pairs(
-        pairs,
-        V,
-        active=fluid,
-        isolated="pin",
-        isolated_roots=lambda lab, t, rows: floating_roots(domain, lab, t, rows, local.id),
-    )
-    f = torch.cos(4.0 * local.x[:, 0]) + local.x[:, 1]
-    b = A.rhs(f)
-    op, red = A, None
-    if domain is not None:
-        from torchsph.distributed.solve import HaloOperator
-
-        op = HaloOperator(A, domain, A.index)
-        red = domain.reducer(domain.owned_mask()[A.index])
-    res = cg(op, b, M=JacobiPreconditioner(A.diagonal()), rtol=1e-12, maxiter=5000, reducer=red)
-    assert res.converged, res.summary()
-    x = res.x if domain is None else domain.halo_update(res.x, A.index)
-    pinned = local.id[A.pinned]
-    return A.scatter(x), pinned
-
-
 def _case_floating(tmp, rank):
-    sim = _sim(POISSON)
-    d = sim.domain
-    local = d.exchange(sim.initial_state())
-    local, pairs = sim.neighbours.update(local)
-    p, pinned = _floating(sim, local, pairs, d)
-    full = d.gather(d.strip(local.replace(p=p)))
+    d, full, _, pinned = _local_poisson_case(closed=True)
     parts = [None] * d.world  # pinned ids on every rank (owner and ghost copies)
     torch.distributed.all_gather_object(parts, sorted(set(pinned.tolist())))
     if rank == 0:
@@ -399,7 +365,7 @@ def test_poisson_cg_equals_serial(two_ranks):
     out = torch.load(two_ranks / "poisson.pt")
     sim = _sim(POISSON)
     st, pairs = sim.neighbours.update(sim.initial_state())
-    p, its = _poisson(sim, st, pairs)
+    p, its, _ = _poisson(sim, st, pairs)
     order = torch.argsort(st.id)
     assert torch.equal(st.id[order], out["id"])
     ref = p[order]
@@ -435,7 +401,7 @@ def test_floating_component_pinned_by_global_id(two_ranks):
     out = torch.load(two_ranks / "floating.pt")
     sim = _sim(POISSON)
     st, pairs = sim.neighbours.update(sim.initial_state())
-    p, pinned = _floating(sim, st, pairs)
+    p, _, pinned = _poisson(sim, st, pairs, closed=True)
     fluid_ids = st.id[st.kind == 0]
     assert pinned.tolist() == [int(fluid_ids.min())]  # one component, its smallest id
     assert out["pinned"] == pinned.tolist()
