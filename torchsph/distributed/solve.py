@@ -96,26 +96,26 @@ def floating_roots(domain, lab, touch, rows, ids, max_rounds: int = 1000) -> tor
         the choice depends on the ids only, so every rank count pins the same particles.
     """
     n = int(lab.numel())
-    gid = ids[rows].to(torch.float64)  # exact below 2**53
-    t = touch.to(torch.float64)
-    for _ in range(1 if domain is None else max_rounds):
-        cmin = torch.full((n,), float("inf"), dtype=torch.float64, device=gid.device)
-        cmin = cmin.scatter_reduce(0, lab, gid, reduce="amin")
-        cmax = torch.zeros(n, dtype=torch.float64, device=gid.device)
-        cmax = cmax.scatter_reduce(0, lab, t, reduce="amax")
-        g2, t2 = cmin[lab], cmax[lab]
-        if domain is None:  # one process: the local components are the components
+
+    def spread(g, t):  # per local component: smallest id, any Dirichlet contact
+        cmin = torch.full((n,), float("inf"), dtype=torch.float64, device=g.device)
+        cmax = torch.zeros(n, dtype=torch.float64, device=g.device)
+        cmin = cmin.scatter_reduce(0, lab, g, reduce="amin")
+        return cmin[lab], cmax.scatter_reduce(0, lab, t, reduce="amax")[lab]
+
+    own_id = ids[rows].to(torch.float64)  # exact below 2**53
+    gid, t = spread(own_id, touch.to(torch.float64))
+    if domain is not None:  # merge with the owners' view of each ghost until nothing changes
+        for _ in range(max_rounds):
+            h = domain.halo_update(torch.stack([gid, t], dim=1), rows)
+            g2, t2 = spread(torch.minimum(gid, h[:, 0]), torch.maximum(t, h[:, 1]))
+            changed = ((g2 != gid) | (t2 != t)).any().to(torch.float64).reshape(1)
             gid, t = g2, t2
-            break
-        h = domain.halo_update(torch.stack([g2, t2], dim=1), rows)
-        g3, t3 = torch.minimum(g2, h[:, 0]), torch.maximum(t2, h[:, 1])
-        changed = ((g3 != gid) | (t3 != t)).any().to(torch.float64).reshape(1)
-        gid, t = g3, t3
-        if float(domain.allreduce(changed, "max")[0]) == 0.0:
-            break
-    else:
-        raise RuntimeError(f"floating_roots: no fixed point after {max_rounds} rounds")
-    return (t == 0) & (ids[rows].to(torch.float64) == gid)
+            if float(domain.allreduce(changed, "max")[0]) == 0.0:
+                break
+        else:
+            raise RuntimeError(f"floating_roots: no fixed point after {max_rounds} rounds")
+    return (t == 0) & (own_id == gid)
 
 
 class ReplicatedCoarse(Preconditioner):
