@@ -48,6 +48,7 @@ def worker(args) -> None:
         f"scheme={args.scheme}",
         "output.progress=false",
         "runtime.threads=1",
+        *args.set,
     ]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -76,6 +77,7 @@ def worker(args) -> None:
     n_local = torch.tensor([float(state.n), float(d.n_ghost if d else 0)], dtype=torch.float64)
     rec = {
         "scheme": args.scheme,
+        "overrides": list(args.set),
         "scene": args.scene,
         "dx": args.dx,
         "ranks": comm.world_size(),
@@ -147,6 +149,8 @@ def launch(ranks: int, dx: float, args, out: Path) -> dict:
         args.scheme,
         "--out",
         str(out),
+        "--set",
+        *args.set,
     ]
     if ranks == 1:
         cmd = [sys.executable, *me]
@@ -197,6 +201,16 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--scene", default="dam_break")
     ap.add_argument("--scheme", default="isph", help="isph | wcsph | vms")
+    ap.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        help="extra config overrides, e.g. solver.distributed_overlap=0",
+    )
+    ap.add_argument("--kinds", nargs="+", default=["strong", "weak"], choices=["strong", "weak"])
+    ap.add_argument(
+        "--tag", default="", help="suffix of the output files (runs/bench/scaling<tag>.json)"
+    )
     ap.add_argument("--dim", type=int, default=2)
     ap.add_argument("--timeout", type=float, default=900, help="seconds per configuration")
     ap.add_argument("--outdir", default=str(REPO / "runs" / "bench"))
@@ -209,7 +223,7 @@ def main(argv=None) -> int:
     outdir = Path(args.outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     records = []
-    for kind in ("strong", "weak"):
+    for kind in args.kinds:
         for P in args.ranks:
             dx = args.dx if kind == "strong" else args.dx / P ** (1.0 / args.dim)
             rec = launch(P, dx, args, outdir / f".scaling_{kind}_{P}.json")
@@ -225,11 +239,12 @@ def main(argv=None) -> int:
             )
     for f in outdir.glob(".scaling_*.json"):
         f.unlink()
-    path = outdir / "scaling.json"  # other schemes' records are kept
+    path = outdir / f"scaling{args.tag}.json"  # other schemes' records are kept
     old = json.loads(path.read_text()) if path.exists() else []
     keep = [r for r in old if r.get("scheme") != args.scheme]
     path.write_text(json.dumps(keep + records, indent=1))
-    plot(records, outdir / f"scaling_{args.scheme}.png")
+    png = outdir / f"scaling_{args.scheme}{args.tag}.png"
+    plot(records, png)
     hdr = (
         "| kind | ranks | particles | s/step | cpu s/step (max rank) | comm s/step | "
         "halo kB/step | msgs/step | ghosts/rank | its/step | efficiency |"
@@ -249,7 +264,7 @@ def main(argv=None) -> int:
             f"{r['messages_per_step']:.0f} | {r['ghosts_per_rank_mean']:.0f} | "
             f"{r['iterations_per_step']:.1f} | {eff:.2f} |"
         )
-    print(f"\nwrote {path} and {outdir / f'scaling_{args.scheme}.png'}")
+    print(f"\nwrote {path} and {png}")
     return 0
 
 
