@@ -43,6 +43,9 @@ PHASES = {
     "momentum (walls, pressure, viscosity)": ("wcsph.py", "acceleration"),
     "  of which wall extrapolation": ("boundary.py", "extrapolate_wall"),
     "  of which pressure + viscous pair pass": ("wcsph.py", "_pressure_viscous"),
+    "fused density rate (--compile)": ("wcsph.py", "density_rate_fused"),
+    "fused momentum incl. walls (--compile)": ("wcsph.py", "acceleration_fused"),
+    "  of which fused wall sums": ("fused.py", "wall_sums"),
     "stable dt": ("wcsph.py", "stable_dt"),
 }
 ISPH_PHASES = {

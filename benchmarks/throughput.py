@@ -45,6 +45,39 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
+def held_bytes(*objs) -> int:
+    """Bytes of the distinct tensor storages reachable from objs (state fields and extras,
+    the neighbour list and its caches, stored pair geometry): what a step keeps alive."""
+    seen, total = set(), 0
+
+    def visit(o, depth=0):
+        nonlocal total
+        if depth > 4 or o is None:
+            return
+        if isinstance(o, torch.Tensor):
+            if o.layout == torch.sparse_csr:
+                for t in (o.crow_indices(), o.col_indices(), o.values()):
+                    visit(t, depth + 1)
+                return
+            st = o.untyped_storage()
+            if st.data_ptr() not in seen:
+                seen.add(st.data_ptr())
+                total += st.nbytes()
+        elif isinstance(o, dict):
+            for v in o.values():
+                visit(v, depth + 1)
+        elif isinstance(o, (list, tuple)):
+            for v in o:
+                visit(v, depth + 1)
+        elif hasattr(o, "__dataclass_fields__"):
+            for k in o.__dataclass_fields__:
+                visit(getattr(o, k), depth + 1)
+
+    for o in objs:
+        visit(o)
+    return total
+
+
 def run_case(n: float, dtype: str, device: str, steps: int, warmup: int, compile=False) -> dict:
     dx = spacing_for(n)
     cfg = compose(
@@ -94,6 +127,8 @@ def run_case(n: float, dtype: str, device: str, steps: int, warmup: int, compile
         "n_pairs": nl.n_pairs,
         "pairs_per_particle": nl.n_pairs / state.n,
         "bytes_per_particle": nl.nbytes() / state.n,
+        # state + list + its caches + the stored pair geometry, after the timed steps
+        "held_bytes_per_particle": held_bytes(state, nl, nb._last) / state.n,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
     }
@@ -147,7 +182,7 @@ def main(argv=None):
     records = []
     print(
         f"{'particles':>10} {'dtype':>8} {'steps':>5} {'s':>7} {'us/p-step':>9} "
-        f"{'nbr s':>6} {'builds':>6} {'pairs/p':>7} {'B/p':>6}"
+        f"{'nbr s':>6} {'builds':>6} {'pairs/p':>7} {'list B/p':>8} {'held B/p':>8}"
     )
     for n in a.sizes:
         for dt, comp in [
@@ -159,7 +194,7 @@ def main(argv=None):
                 f"{r['n_particles']:>10d} {dt + ('+c' if comp else ''):>8} {r['steps']:>5d} {r['seconds']:>7.2f} "
                 f"{r['us_per_particle_step']:>9.2f} {r['neighbour_seconds']:>6.2f} "
                 f"{r['neighbour_builds']:>6d} {r['pairs_per_particle']:>7.1f} "
-                f"{r['bytes_per_particle']:>6.0f}",
+                f"{r['bytes_per_particle']:>8.0f} {r['held_bytes_per_particle']:>8.0f}",
                 flush=True,
             )
     a.out.parent.mkdir(parents=True, exist_ok=True)

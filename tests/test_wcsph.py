@@ -3,7 +3,6 @@
 import math
 
 import numpy as np
-import pytest
 import torch
 
 from torchsph.simulation import Simulation
@@ -66,9 +65,9 @@ def test_dam_break_surge_front_follows_martin_moyce(shared_data):
         assert abs(m["slope_sim"] / m["slope_exp"] - 1) < 0.10, (name, m)
 
 
-@pytest.mark.slow
 def test_compiled_rates_match_eager():
-    """scheme.compile=true (inductor) gives the eager trajectory to round-off."""
+    """scheme.compile=true (the fused kernels of torchsph.fused, compiled by inductor; about
+    25 s of compilation from a cold cache) gives the eager trajectory to round-off."""
     out = {}
     for comp in ("false", "true"):
         sim = Simulation.from_config(

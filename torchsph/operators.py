@@ -373,11 +373,13 @@ class Neighbourhood:
         x = self.search.wrap(state.x)
         return state.replace(x=x)
 
-    def update(self, state, *, force: bool = False):
+    def update(self, state, *, force: bool = False, geometry: bool = True):
         """Rebuild if needed; return (state, pairs) with pairs at ``state.x``.
 
         The pair geometry of the last call is reused when ``state.x`` is the very tensor it
         was computed from (a scheme asking again at unchanged positions costs nothing).
+        ``geometry=False`` only keeps the list valid and returns (state, None) (for fused
+        kernels that form the geometry themselves, ``torchsph.fused``).
         """
         last = self._last
         if not force and last is not None and last[0] is state.x and last[1] == self.version:
@@ -386,6 +388,8 @@ class Neighbourhood:
             state = self.rebuild(state)
         elif any(self.search.periodic):
             state = state.replace(x=self.search.wrap(state.x))
+        if not geometry:
+            return state, None
         pairs = pair_geometry(state.x, self.nl, self.kernel, self.search)
         self._last = (state.x, self.version, pairs)
         return state, pairs

@@ -12,7 +12,9 @@ no_slip: true        # true: no-slip walls; false: free slip
 density: continuity  # continuity (with delta-SPH; free surfaces) | summation (no free surface)
 shifting: null       # particle shifting coefficient A (0 = off); null = 2 without a free surface, else 0
 p_background: 0.0    # background pressure [Pa] in the momentum equation (no free surface only)
-compile: false       # torch.compile the per-pair rate functions (inductor): ~4x faster rates
-                     # at 4.5e4 particles on CPU, after a one-off compile of 30-150 s
+compile: false       # fused per-pair kernels on a padded neighbour table (torchsph.fused),
+                     # compiled by torch.compile: 4x faster steps on CPU (1.6e5 particles),
+                     # after a one-off compile of 20-40 s; needs operators=standard and
+                     # density=continuity
 operators: standard  # standard (conservative symmetric pressure gradient, Morris viscosity) |
                      # corrected (L_i gradient, Fatehi-Manzari Laplacian) | second_order (FI)

@@ -368,11 +368,11 @@ class Domain:
         neighbours.rebuild = tracked_rebuild
         update = neighbours.update
 
-        def synced_update(state, *, force: bool = False):
+        def synced_update(state, *, force: bool = False, geometry: bool = True):
             fresh = self.sync_updates and self._fresh_x is not None and state.n == self.n_local
             if fresh and state.x is not self._fresh_x:
                 state = self.refresh(state)
-            state, pairs = update(state, force=force)
+            state, pairs = update(state, force=force, geometry=geometry)
             if fresh:
                 self._fresh_x = state.x
             return state, pairs

@@ -26,6 +26,7 @@ from torch import nn
 from ..boundary import extrapolate_wall
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
 from ..consistent import OPERATOR_SETS, Operators
+from ..fused import FusedRates, ell_table
 from ..operators import (
     Neighbourhood,
     Pairs,
@@ -130,13 +131,19 @@ class WCSPH(nn.Module):
             raise ValueError(f"scheme.density = {density!r}: allowed 'continuity', 'summation'")
         self.density = density
         self.shifting, self.u_ref = float(shifting), float(u_ref)
-        # torch.compile (inductor) of the per-pair rate functions: fused gathers and
-        # elementwise pair expressions; dynamic shapes (the pair count changes at rebuilds)
+        # fused per-pair kernels on the padded neighbour table, compiled by torch.compile
+        # (torchsph.fused): no stored pair geometry, one loop per rate
         self.compile = bool(compile)
-        self._acc, self._drho = self.acceleration, self.density_rate
+        self._fused = None
         if self.compile:
-            self._acc = torch.compile(self.acceleration, dynamic=True)
-            self._drho = torch.compile(self.density_rate, dynamic=True)
+            bad = {
+                "scheme.operators": (operators, "standard"),
+                "scheme.density": (density, "continuity"),
+            }
+            for key, (val, need) in bad.items():
+                if val != need:
+                    raise ValueError(f"scheme.compile = true needs {key} = {need}, got {val!r}")
+            self._fused = FusedRates(compiled=True)
 
     @property
     def h(self) -> float:
@@ -277,6 +284,71 @@ class WCSPH(nn.Module):
         drho_dt = rho * pairs.sum_i(cont) + self.delta * pairs.h * self.c0 * diff
         return torch.where(fluid, drho_dt, torch.zeros_like(drho_dt))
 
+    # ------------------------------------------------------------------ fused rates
+    def _tables(self, state: ParticleState):
+        """(J, wall rows, their table) of the current list (cached on it)."""
+        nl = self.neighbours.nl
+        J = ell_table(nl)
+        if "ell_walls" not in nl.cache:
+            rows = torch.nonzero(state.kind == WALL).flatten()
+            nl.cache["ell_walls"] = (rows, J[rows]) if rows.numel() else None
+        return J, nl.cache["ell_walls"]
+
+    def _period(self, state: ParticleState):
+        search = self.neighbours.search
+        return search.period(state.device, state.dtype) if any(search.periodic) else None
+
+    def acceleration_fused(self, state: ParticleState) -> dict[str, torch.Tensor]:
+        """:meth:`acceleration` by the fused kernels (``torchsph.fused``); same result."""
+        f = self._fused
+        fluid = state.kind == FLUID
+        fl = fluid.to(state.dtype)
+        g = self.gravity.to(state.dtype)
+        kernel, period = self.neighbours.kernel, self._period(state)
+        J, walls = self._tables(state)
+        p, rho, v_visc, m = self.eos.pressure(state.rho), state.rho, state.v, state.m
+        if walls is not None:
+            rows, Jw = walls
+            S, P, U = f.wall_sums(
+                state.x, p, rho, state.v, fl, rows, Jw, kernel=kernel, gravity=g, period=period
+            )
+            has = S > 0
+            Ss = torch.where(has, S, torch.ones_like(S))
+            p_w = torch.where(has, P / Ss, torch.zeros_like(S))
+            if self.p_clamp_walls:
+                p_w = p_w.clamp(min=0.0)
+            v_wall = state.extra.get("v_wall")
+            vw = torch.zeros_like(U) if v_wall is None else v_wall[rows]
+            ghost = (
+                torch.where(has[:, None], 2.0 * vw - U / Ss[:, None], vw) if self.no_slip else vw
+            )
+            p = p.index_copy(0, rows, p_w)
+            rho = rho.index_copy(0, rows, self.eos.density(p_w))
+            v_visc = v_visc.index_copy(0, rows, ghost)
+        m = torch.where(fluid, m, m * rho / self.rho0)  # Adami wall mass (as in acceleration)
+        p_mom = p + self.p_background if self.p_background else p
+        dv_dt = f.momentum(
+            state.x, v_visc, p_mom, rho, m, fl, J, kernel=kernel, mu=self.nu * self.rho0,
+            no_slip=self.no_slip, alpha=self.alpha, c0=self.c0, period=period,
+        )  # fmt: skip
+        dv_dt = torch.where(fluid[:, None], dv_dt + g, torch.zeros_like(dv_dt))
+        return {"dv_dt": dv_dt, "p": p, "rho": rho}
+
+    def density_rate_fused(self, state: ParticleState, v: torch.Tensor) -> torch.Tensor:
+        """:meth:`density_rate` by the fused kernels (``torchsph.fused``); same result."""
+        fluid = state.kind == FLUID
+        if "v_wall" in state.extra:
+            v = torch.where(fluid[:, None], v, state.extra["v_wall"])
+        else:
+            v = torch.where(fluid[:, None], v, torch.zeros_like(v))
+        V = torch.where(fluid, state.m / state.rho, state.m / self.rho0)
+        J, _ = self._tables(state)
+        return self._fused.density_rate(
+            state.x, v, state.rho, V, fluid.to(state.dtype), J, kernel=self.neighbours.kernel,
+            c0=self.c0, delta=self.delta, antuono=self.delta_form == "antuono",
+            period=self._period(state),
+        )  # fmt: skip
+
     def shift(self, state: ParticleState, pairs: Pairs, dt: float) -> torch.Tensor:
         """Particle shifting displacement (N, d) [m] of the fluid (Sun et al. 2017 form)."""
         fluid = state.kind == FLUID
@@ -300,8 +372,12 @@ class WCSPH(nn.Module):
         fluid = state.kind == FLUID
         rho = torch.where(fluid, self.eos.density(state.p), state.rho)
         state = state.replace(rho=rho, m=state.m * rho / state.rho)
-        state, pairs = self.neighbours.update(state)
-        r = self.acceleration(state, pairs)
+        if self._fused is not None:
+            state, _ = self.neighbours.update(state, geometry=False)
+            r = self.acceleration_fused(state)
+        else:
+            state, pairs = self.neighbours.update(state)
+            r = self.acceleration(state, pairs)
         fluid = state.kind == FLUID
         return state.replace(p=r["p"], rho=torch.where(fluid, state.rho, r["rho"])).with_extra(
             dv_dt=r["dv_dt"]
@@ -316,7 +392,9 @@ class WCSPH(nn.Module):
         """
         if "dv_dt" not in state.extra:
             state = self.initialise(state)
-        state, pairs = self.neighbours.update(state)  # geometry at x_n (no rebuild)
+        fused = self._fused is not None
+        # geometry at x_n (no rebuild); the fused kernels form their own
+        state, pairs = self.neighbours.update(state, geometry=not fused or self.shifting > 0)
         fluid = state.kind == FLUID
         v_half = state.v + 0.5 * dt * state.extra["dv_dt"]
         if "v_wall" in state.extra:
@@ -325,14 +403,17 @@ class WCSPH(nn.Module):
         if self.shifting > 0:
             x_new = x_new + self.shift(state, pairs, dt)
         if self.density == "continuity":
-            rho_new = state.rho + dt * self._drho(state, pairs, v_half)
+            if fused:
+                rho_new = state.rho + dt * self.density_rate_fused(state, v_half)
+            else:
+                rho_new = state.rho + dt * self.density_rate(state, pairs, v_half)
             s = state.replace(x=x_new, v=v_half, rho=rho_new)
-            s, pairs = self.neighbours.update(s)
+            s, pairs = self.neighbours.update(s, geometry=not fused)
         else:
             s, pairs = self.neighbours.update(state.replace(x=x_new, v=v_half))
             rho_sum = density_summation(s.m, pairs)
             s = s.replace(rho=torch.where(s.kind == FLUID, rho_sum, s.rho))
-        r = self._acc(s, pairs)
+        r = self.acceleration_fused(s) if fused else self.acceleration(s, pairs)
         is_fluid = s.kind == FLUID
         v_new = s.v + 0.5 * dt * r["dv_dt"]
         if "v_wall" in s.extra:
@@ -376,6 +457,13 @@ def cross_check(cfg: dict) -> None:
             f"scheme.density = summation: not allowed with a free surface (scene {sc['name']}); "
             "use continuity"
         )
+    if sk["compile"]:
+        for key, need in (("operators", "standard"), ("density", "continuity")):
+            if sk[key] != need:
+                raise ConfigError(
+                    f"scheme.{key} = {sk[key]}: scheme.compile = true (fused kernels) needs "
+                    f"scheme.{key} = {need}"
+                )
     if has_free_surface(sc) and sk["p_background"] > 0:
         raise ConfigError(
             f"scheme.p_background = {sk['p_background']}: must be 0 with a free surface "
