@@ -103,14 +103,17 @@ def main(argv=None):
     for _ in range(3):
         s = spray(s, 0)
         s = sim(s, sim.stable_dt(s))
-    if not isph:
-        sim.neighbours.update(s, force=True)  # one build inside the profiled window
+    # from rest one build is forced into the window; from a checkpoint the run's own
+    # rebuild cadence is timed (as for ISPH)
+    forced = not isph and not a.restart
+    if forced:
+        sim.neighbours.update(s, force=True, geometry=not a.compile)
     prof = cProfile.Profile()
     builds0 = sim.neighbours.n_builds
     t0 = time.perf_counter()
     prof.enable()
-    if not isph:
-        s, _ = sim.neighbours.update(s, force=True)
+    if forced:
+        s, _ = sim.neighbours.update(s, force=True, geometry=not a.compile)
     for _ in range(a.steps):
         s = spray(s, 0)
         s = sim(s, sim.stable_dt(s))
@@ -128,12 +131,16 @@ def main(argv=None):
     print(
         f"{n} particles, {s.dtype}, {a.threads} thread(s), {a.steps} steps, {builds} builds, "
         f"torch {torch.__version__}{', compiled' if a.compile else ''}"
-        + (f", t = {s.t:.4f} s, {sim.neighbours.nl.n_pairs / n:.1f} pairs/particle" if isph else "")
+        + (
+            f", t = {s.t:.4f} s, {sim.neighbours.nl.n_pairs / n:.1f} pairs/particle"
+            if isph or a.restart
+            else ""
+        )
     )
     print(f"{'phase':42s} {'s total':>8s} {'us/particle/step':>17s} {'share':>6s}")
     for phase in phases:
         v = cum.get(phase, 0.0)
-        per = v / n * 1e6 / (1 if phase == "neighbour build" and not isph else a.steps)
+        per = v / n * 1e6 / (1 if phase == "neighbour build" and forced else a.steps)
         print(f"{phase:42s} {v:8.3f} {per:17.3f} {v / total:6.1%}")
     print(f"{'all (wall)':42s} {total:8.3f} {total / a.steps / n * 1e6:17.3f}")
 

@@ -104,9 +104,11 @@ def run_case(n: float, dtype: str, device: str, steps: int, warmup: int, compile
     seconds = time.perf_counter() - t0
     builds = nb.n_builds - b0
     build_s = nb.build_seconds - s0
+    # what the step keeps alive, before the timed build below adds a pair geometry
+    held = held_bytes(state, nb.nl, nb._last) / state.n
     if builds == 0:  # no rebuild in the timed window: time one on purpose, and count it
         t1 = time.perf_counter()
-        state, _ = nb.update(state, force=True)
+        state, _ = nb.update(state, force=True, geometry=not compile)
         sync(dev)
         build_s = time.perf_counter() - t1
     nl = nb.nl
@@ -128,7 +130,7 @@ def run_case(n: float, dtype: str, device: str, steps: int, warmup: int, compile
         "pairs_per_particle": nl.n_pairs / state.n,
         "bytes_per_particle": nl.nbytes() / state.n,
         # state + list + its caches + the stored pair geometry, after the timed steps
-        "held_bytes_per_particle": held_bytes(state, nl, nb._last) / state.n,
+        "held_bytes_per_particle": held,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
     }

@@ -2,7 +2,12 @@
 geometry), from rest, each scheme at its own adaptive step; also the VMS/ISPH front position
 and kinetic energy at the end (they should agree: beta ~ 1 for water).
 
-    .venv/bin/python benchmarks/vms_timing.py --dx 0.02 --t-end 0.1
+    .venv/bin/python benchmarks/vms_timing.py --dx 0.02 --t-end 0.1 [--schemes vms isph wcsph
+        wcsph+compile]
+
+Also the ratios the performance issue asks for: time per step and mean time step of each
+implicit scheme over WCSPH (eager, and ``wcsph+compile`` = the fused kernels) at the same
+particle count.
 
 Writes ``runs/bench/vms_timing.json`` (one record per scheme) and a bar plot of the time
 per step and the wall time to t_end, ``runs/bench/vms_timing.png``.
@@ -22,13 +27,19 @@ from torchsph.simulation import Simulation
 
 
 def run(scheme, dx, t_end, extra=()):
+    name = scheme
+    if scheme.endswith("+compile"):
+        scheme, extra = scheme.split("+")[0], (*extra, "scheme.compile=true")
     ov = ["scene=dam_break", f"scheme={scheme}", f"scene.dx={dx}", *extra]
     if scheme == "vms":
         ov.append("solver=mg_fgmres")
     sim = Simulation.from_config(compose(ov))
     s = sim.initial_state()
     s = sim(s, sim.stable_dt(s))  # warm-up step (neighbour build, first solve)
-    steps, t0 = 0, time.perf_counter()
+    if scheme == "wcsph" and "scheme.compile=true" in extra:
+        for _ in range(3):  # compile outside the timed window
+            s = sim(s, sim.stable_dt(s))
+    steps, t0, t_start = 0, time.perf_counter(), s.t
     its = []
     while s.t < t_end - 1e-12:
         s = sim(s, min(sim.stable_dt(s), t_end - s.t))
@@ -39,8 +50,9 @@ def run(scheme, dx, t_end, extra=()):
     front = float(s.x[f & (s.x[:, 1] < 0.1), 0].max())
     ke = float(0.5 * (s.m[f] * (s.v[f] ** 2).sum(1)).sum())
     return dict(
-        scheme=scheme,
+        scheme=name,
         steps=steps,
+        dt_mean=(s.t - t_start) / max(steps, 1),
         s_per_step=sec / max(steps, 1),
         seconds=sec,
         front=front,
@@ -55,18 +67,30 @@ def main():
     ap.add_argument("--dx", type=float, default=0.02)
     ap.add_argument("--t-end", type=float, default=0.1)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--schemes", nargs="+", default=["vms", "isph", "wcsph", "wcsph+compile"])
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    print("scheme | particles | steps | s/step | wall s | front [m] | KE [J/m] | mean its")
+    print("scheme | particles | steps | mean dt [s] | s/step | wall s | front [m] | KE [J/m] | its")
     rows = []
-    for scheme in ("vms", "isph", "wcsph"):
+    for scheme in a.schemes:
         r = run(scheme, a.dx, a.t_end)
         rows.append(r)
         print(
-            f"{r['scheme']} | {r['n']} | {r['steps']} | {r['s_per_step']:.4f} | {r['seconds']:.1f} | "
+            f"{r['scheme']} | {r['n']} | {r['steps']} | {r['dt_mean']:.3g} | "
+            f"{r['s_per_step']:.4f} | {r['seconds']:.1f} | "
             f"{r['front']:.4f} | {r['ke']:.3f} | {r['its_mean']:.1f}",
             flush=True,
         )
+    by = {r["scheme"]: r for r in rows}
+    for base in ("wcsph", "wcsph+compile"):
+        for imp in ("isph", "vms"):
+            if base in by and imp in by:
+                b, r = by[base], by[imp]
+                print(
+                    f"{imp} / {base}: step time x{r['s_per_step'] / b['s_per_step']:.2f}, "
+                    f"time step x{r['dt_mean'] / b['dt_mean']:.1f}, "
+                    f"wall time to t_end x{r['seconds'] / b['seconds']:.2f}"
+                )
     out = Path(__file__).resolve().parents[1] / "runs" / "bench"
     out.mkdir(parents=True, exist_ok=True)
     meta = dict(dx=a.dx, t_end=a.t_end, threads=a.threads, runs=rows)

@@ -38,16 +38,16 @@ def scheme_module(name) -> ModuleType:
     return importlib.import_module(SCHEMES[name])
 
 
-def scene_defaults(kw: dict, scene) -> dict:
+def scene_defaults(kw: dict, scene, *, cond_max_free_surface: float = 0.0) -> dict:
     """Fill the implicit schemes' scene-dependent keys left null in ``kw`` (in place):
 
     - ``shifting``: 1 where the scene disorders the particles (``Scene.disordering``), else 0;
-    - ``correction_cond_max``: 10 without a free surface, 0 (determinant test only) with one:
-      truncated surface supports are legitimately ill-conditioned, and the guard there moved
-      the coarse dam break's kinetic energy by 4-7% of its peak.
+    - ``correction_cond_max``: 10 without a free surface; with one, ``cond_max_free_surface``
+      (ISPH: 10, its late-stage dam-break splash fragments without the guard; VMS: 0, the
+      determinant test only, as its runs were validated).
     """
     if kw.get("shifting") is None:
         kw["shifting"] = 1.0 if scene.disordering else 0.0
     if "correction_cond_max" in kw and kw["correction_cond_max"] is None:
-        kw["correction_cond_max"] = 0.0 if scene.free_surface else 10.0
+        kw["correction_cond_max"] = cond_max_free_surface if scene.free_surface else 10.0
     return kw

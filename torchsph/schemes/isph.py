@@ -843,7 +843,7 @@ def cross_check(cfg: dict) -> None:
 def from_config(cfg: dict, *, neighbours, scene, solver=None) -> ISPH:
     """ISPH from the validated scheme group (without ``name``) and the solver group."""
     kw = dict(cfg)
-    scene_defaults(kw, scene)
+    scene_defaults(kw, scene, cond_max_free_surface=10.0)
     if kw.get("walls") is None:  # the consistent sets need wall pressures as a field
         kw["walls"] = "mirror" if kw.get("operators", "standard") == "standard" else "active"
     return ISPH(
