@@ -14,6 +14,9 @@ per line, and for the target errors 1e-1, 1e-2, 1e-3 the fastest configuration r
 
     .venv/bin/python benchmarks/work_precision.py            # full study
     .venv/bin/python benchmarks/work_precision.py --quick    # about a minute
+    .venv/bin/python benchmarks/work_precision.py --cases taylor_green --schemes wcsph \
+        --operators standard --dxs 0.0125 0.00625 --set scheme.compile=true --label fused \
+        --out runs/bench/tgv_time_to_solution.json
     .venv/bin/python benchmarks/work_precision.py --cases taylor_green --schemes isph vms \
         --dxs 0.1 0.05 0.025 --dt-rule quadratic --out runs/bench/work_precision_dt2.json
 
@@ -64,14 +67,21 @@ def rel_l2(v, v_ex, mask) -> float:
     return float(e / v_ex[mask].pow(2).sum(-1).mean().sqrt().clamp(min=1e-300))
 
 
-def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_cap=None):
+def run_case(
+    case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_cap=None, extra=(), label=""
+):
     over = [f"scene={case}", f"scene.dx={dx}", f"scheme={scheme}", f"runtime.dtype={dtype}"]
+    over += list(extra)
     if ops != "standard":
         over.append(f"scheme.operators={ops}")
     if scheme == "isph":  # shifted particles carry their velocity over: u += (grad u) . dr
         over.append("scheme.shifting_correction=true")
     sim = Simulation.from_config(compose(over))
     s = sim.initial_state()
+    if any(o.startswith("scheme.compile=true") for o in extra):  # compile outside the timing
+        warm = Simulation.from_config(compose(over))
+        w = warm.initial_state()
+        warm(w, warm.stable_dt(w))
     steps, dts = 0, []
     t0 = time.perf_counter()
     while s.t < t_end - 1e-12:
@@ -89,6 +99,7 @@ def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_ca
         "case": case,
         "scheme": scheme,
         "operators": ops,
+        "variant": label,
         "dx": dx,
         "dt": float(np.median(dts)),
         "dt_rule": RULES["cfl" if dt_cap is None else "quadratic"],
@@ -102,7 +113,8 @@ def run_case(case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_ca
 def _line(r) -> tuple:
     """One plotted line / fitted slope: scheme, operator set (and the dt rule if not CFL)."""
     rule = r.get("dt_rule", "cfl")
-    return (r["scheme"], r["operators"]) + (() if rule == "cfl" else (f"dt~{rule}",))
+    key = (r["scheme"], r["operators"]) + (() if rule == "cfl" else (f"dt~{rule}",))
+    return key + ((r["variant"],) if r.get("variant") else ())
 
 
 def plot(records, path):
@@ -180,6 +192,11 @@ def main(argv=None):
     ap.add_argument("--dt0", type=float, default=0.005, help="quadratic rule: dt at the coarsest")
     ap.add_argument("--dxs", type=float, nargs="+", default=None, help="override the spacings")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--set", nargs="*", default=[], help="extra overrides for every run")
+    ap.add_argument("--label", default="", help="name of the --set variant in the records")
+    ap.add_argument(
+        "--operators", nargs="+", default=None, help="only these operator sets (default: all)"
+    )
     ap.add_argument("--max-seconds", type=float, default=600.0, help="budget of one run")
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument(
@@ -195,7 +212,9 @@ def main(argv=None):
     for case in cases:
         spec = CASES[case]
         for scheme in schemes:
-            for ops in operator_sets(scheme):
+            for ops in [
+                o for o in operator_sets(scheme) if a.operators is None or o in a.operators
+            ]:
                 last = 0.0
                 dxs = a.dxs or (spec["quick"] if a.quick else spec["dxs"])
                 for dx in dxs:
@@ -204,7 +223,10 @@ def main(argv=None):
                         continue
                     try:
                         dt_q = a.dt0 * (dx / dxs[0]) ** 2 if a.dt_rule == "quadratic" else None
-                        r = run_case(case, scheme, ops, dx, spec["t"], a.dt_factor, dt_cap=dt_q)
+                        r = run_case(
+                            case, scheme, ops, dx, spec["t"], a.dt_factor, dt_cap=dt_q,
+                            extra=a.set, label=a.label,
+                        )  # fmt: skip
                     except (ConfigError, RuntimeError, ValueError) as exc:
                         print(f"skip {case}/{scheme}/{ops} dx {dx}: {exc}", flush=True)
                         continue
@@ -218,9 +240,13 @@ def main(argv=None):
     a.out.parent.mkdir(parents=True, exist_ok=True)
     records = new
     if a.merge and a.out.exists():  # replace only what this run redid
-        redo = {(c, sc, RULES[a.dt_rule]) for c in cases for sc in schemes}
+        redo = {(c, sc, RULES[a.dt_rule], a.label) for c in cases for sc in schemes}
         old = json.loads(a.out.read_text())
-        keep = [r for r in old if (r["case"], r["scheme"], r.get("dt_rule", "cfl")) not in redo]
+        keep = [
+            r
+            for r in old
+            if (r["case"], r["scheme"], r.get("dt_rule", "cfl"), r.get("variant", "")) not in redo
+        ]
         records = keep + new
     a.out.write_text(json.dumps(records, indent=2))
     plot(records, a.out.with_suffix(".png"))

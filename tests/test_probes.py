@@ -87,6 +87,9 @@ def test_validate_lobovsky_coarse_through_impact(tmp_path):
     assert s1["peak_P*"] > 0.5 and s1["first_impact_t*"] is not None
     # the front reaches the wall near the experiment's t* (2.44) even this coarse
     assert abs(s1["first_impact_t*"] - s1["exp_first_impact_t*"]) < 0.4
+    # the first-impact peak is the run's peak here (the run ends inside the impact window)
+    assert 2.0 <= s1["impact_peak_t*"] <= 3.4
+    assert s1["impact_peak_P*"] == pytest.approx(s1["peak_P*"])
     # --t-star-max compares only the start (e.g. of a run that failed later): before the
     # impact no sensor has fired
     from torchsph import validate

@@ -10,6 +10,9 @@ Reads the run's ``/probes`` series (pressure sensors S1-S4, gauges H1-H4), non-d
   over 100 repetitions, whether the peak falls inside the band, and the peak t* of the
   representative experimental run (Fig. 18); the first-impact time (first t* with P* > 0.5)
   of the run against the experiment's;
+- per sensor the first-impact peak, the peak P* within t* in [2, 3.4] (Lobovsky's peak
+  statistics are of the first impact; later peaks of a single-phase model, such as a closing
+  cavity in the breaking return wave, are not in them), and whether it is in the band;
 - per sensor also the impact impulse, the integral of P* over t* in [2, 3.4] (the first
   impact and its decay; the same integral of the representative experimental run beside
   it): for an incompressible model the peak of a wall impact scales with the time resolution,
@@ -142,8 +145,16 @@ def metrics(
         win = (t_star >= lo_w) & (t_star <= hi_w)
         win_e = (te >= lo_w) & (te <= hi_w)
         covered = len(t_star) and t_star[-1] >= hi_w
+        ki = np.nonzero(win)[0]
+        k_imp = int(ki[np.argmax(Pf[ki])]) if ki.size else None
+        imp_peak = float(Pf[k_imp]) if k_imp is not None else None
         out["sensors"][s] = {
             "peak_P*": peak,
+            "impact_peak_P*": imp_peak,
+            "impact_peak_t*": float(t_star[k_imp]) if k_imp is not None else None,
+            "impact_in_band": None
+            if imp_peak is None
+            else bool(lo / RHO_G_H_MBAR <= imp_peak <= hi / RHO_G_H_MBAR),
             "peak_P*_unfiltered": float(P.max()),
             "peak_t*": float(t_star[k]),
             "exp_median_P*": med / RHO_G_H_MBAR,
@@ -233,7 +244,7 @@ def main(argv=None) -> int:
     plot(a.run, m, out / "lobovsky_comparison.png", data=a.data, window=a.window)
     print(
         f"{'sensor':>6} {'peak P*':>8} {'band':>13} {'in':>3} {'t*peak':>7} {'t*first':>8} {'exp':>6}"
-        f" {'impulse':>8} {'exp':>6}"
+        f" {'impulse':>8} {'exp':>6} {'impact pk':>9} {'in':>3}"
     )
     for s, v in m["sensors"].items():
         lo, hi = v["exp_band_P*"]
@@ -243,7 +254,9 @@ def main(argv=None) -> int:
             f"{v['peak_t*']:7.3f} {fi if fi is None else round(fi, 3)!s:>8} "
             f"{v['exp_first_impact_t*']:6.3f} "
             f"{'-' if v['impulse_P*t*'] is None else format(v['impulse_P*t*'], '.3f'):>8} "
-            f"{v['exp_impulse_P*t*']:6.3f}"
+            f"{v['exp_impulse_P*t*']:6.3f} "
+            f"{'-' if v['impact_peak_P*'] is None else format(v['impact_peak_P*'], '.2f'):>9} "
+            f"{'-' if v['impact_in_band'] is None else 'yn'[not v['impact_in_band']]:>3}"
         )
     for gname, v in m["gauges"].items():
         print(f"{gname:>6} RMS h/H {v['rms_h/H_mean']:.3f}")
