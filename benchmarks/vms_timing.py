@@ -68,12 +68,20 @@ def main():
     ap.add_argument("--t-end", type=float, default=0.1)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--schemes", nargs="+", default=["vms", "isph", "wcsph", "wcsph+compile"])
+    ap.add_argument(
+        "--implicit-set",
+        nargs="*",
+        default=[],
+        help="overrides for the implicit schemes only (e.g. scheme.cfl=0.4)",
+    )
+    ap.add_argument("--out", default="vms_timing", help="file stem under runs/bench")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     print("scheme | particles | steps | mean dt [s] | s/step | wall s | front [m] | KE [J/m] | its")
     rows = []
     for scheme in a.schemes:
-        r = run(scheme, a.dx, a.t_end)
+        extra = a.implicit_set if scheme in ("isph", "vms") else ()
+        r = run(scheme, a.dx, a.t_end, extra)
         rows.append(r)
         print(
             f"{r['scheme']} | {r['n']} | {r['steps']} | {r['dt_mean']:.3g} | "
@@ -93,8 +101,8 @@ def main():
                 )
     out = Path(__file__).resolve().parents[1] / "runs" / "bench"
     out.mkdir(parents=True, exist_ok=True)
-    meta = dict(dx=a.dx, t_end=a.t_end, threads=a.threads, runs=rows)
-    (out / "vms_timing.json").write_text(json.dumps(meta, indent=1))
+    meta = dict(dx=a.dx, t_end=a.t_end, threads=a.threads, implicit_set=a.implicit_set, runs=rows)
+    (out / f"{a.out}.json").write_text(json.dumps(meta, indent=1))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -108,8 +116,8 @@ def main():
     ax[1].set_ylabel(f"wall s to t = {a.t_end} s")
     fig.suptitle(f"dam break dx = {a.dx} m, {a.threads} thread(s)")
     fig.tight_layout()
-    fig.savefig(out / "vms_timing.png", dpi=110)
-    print(f"wrote {out / 'vms_timing.json'} and {out / 'vms_timing.png'}")
+    fig.savefig(out / f"{a.out}.png", dpi=110)
+    print(f"wrote {out / (a.out + '.json')} and {out / (a.out + '.png')}")
 
 
 if __name__ == "__main__":
