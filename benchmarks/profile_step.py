@@ -1,7 +1,7 @@
 """Phase table of a WCSPH or ISPH step (cProfile, cumulative seconds per phase).
 
     .venv/bin/python benchmarks/profile_step.py [--dx 0.00106] [--dtype float32] [--steps 10]
-        [--threads 1] [--compile]
+        [--threads 1] [--compile] [--output] [--set scene.dim=3 scene.dx=0.01 ...]
     .venv/bin/python benchmarks/profile_step.py --scheme isph --restart CKPT --steps 20 \
         [--set scheme.walls=mirror ...]
 
@@ -56,6 +56,9 @@ ISPH_PHASES = {
     "free surface": ("free_surface.py", "detect"),
     "PPE matrix (set-up)": ("isph.py", "_laplacian"),
     "PPE solve (MG-PCG incl. V-cycle set-up)": ("poisson.py", "solve"),
+    "  of which multigrid hierarchy set-up": ("multigrid.py", "__init__"),
+    "  of which V-cycle smoothing (Jacobi)": ("multigrid.py", "_smooth"),
+    "  of which coarsest-level solve": ("multigrid.py", "_coarse"),
     "shifting": ("isph.py", "shift"),
     "wall guard": ("isph.py", "_guard"),
 }
@@ -64,14 +67,17 @@ ISPH_PHASES = {
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--dx", type=float, default=0.00106)
-    ap.add_argument("--dtype", default="float32")
+    ap.add_argument("--dtype", default=None, help="default: float32 (wcsph), float64 (isph)")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--compile", action="store_true")
     ap.add_argument("--scheme", default="wcsph", choices=["wcsph", "isph"])
     ap.add_argument("--restart", default=None, help="checkpoint to start from (its config)")
     ap.add_argument("--set", nargs="*", default=[], help="extra config overrides")
+    ap.add_argument("--output", action="store_true", help="also time writing one frame")
     a = ap.parse_args(argv)
+    if a.dtype is None:  # the implicit solve's rtol 1e-8 needs float64
+        a.dtype = "float64" if a.scheme == "isph" else "float32"
     torch.set_num_threads(a.threads)
     if a.restart:
         import yaml
@@ -143,6 +149,19 @@ def main(argv=None):
         per = v / n * 1e6 / (1 if phase == "neighbour build" and forced else a.steps)
         print(f"{phase:42s} {v:8.3f} {per:17.3f} {v / total:6.1%}")
     print(f"{'all (wall)':42s} {total:8.3f} {total / a.steps / n * 1e6:17.3f}")
+    if a.output:  # one HDF5 frame of the fields a run writes by default, per particle
+        import tempfile
+
+        from torchsph.io.writer import RunWriter
+
+        with tempfile.TemporaryDirectory() as tmp:
+            w = RunWriter(Path(tmp) / "frame.h5", config_yaml="{}")
+            t1 = time.perf_counter()
+            for _ in range(3):
+                w.write_frame(s)
+            sec = (time.perf_counter() - t1) / 3
+            w.close()
+        print(f"{'output: one frame (HDF5, fsync)':42s} {sec:8.3f} {sec / n * 1e6:17.3f} per frame")
 
 
 def _yaml_value(v):
