@@ -28,6 +28,7 @@ def _moving_state(scene, scheme=None, steps=20, dtype="float64"):
 def _rel(a, b, scale=0.0):
     """max |a - b| over max(max |b|, scale): a state near equilibrium has dv_dt << g, and the
     pressure force it cancels (~ g) is the size of the summed terms."""
+    a, b = a.double(), b.double()
     return float((a - b).abs().max() / b.abs().max().clamp(min=max(scale, 1e-300)))
 
 
@@ -52,12 +53,17 @@ VARIANTS = [
     ({"name": "dam_break", "dx": 0.02, "nu": 0.0}, {"alpha": 0.05, "delta": 0.0}),
     ({"name": "taylor_green", "dx": 0.05}, {"shifting": 0.0}),  # periodic minimum image
     ({"name": "hydrostatic", "dim": 3, "dx": 0.05, "H": 0.2, "W": 0.2}, {}),  # 3D walls
+    ({"name": "couette"}, {}),  # a moving wall (v_wall), periodic along it
+    ({"name": "taylor_green", "dx": 0.05}, {"shifting": 0.0, "p_background": 50.0}),
 ]
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
-@pytest.mark.parametrize("scene,scheme", VARIANTS, ids=["antuono", "molteni-slip", "alpha",
-                                                         "periodic", "3d"])  # fmt: skip
+@pytest.mark.parametrize(
+    "scene,scheme",
+    VARIANTS,
+    ids=["antuono", "molteni-slip", "alpha", "periodic", "3d", "moving-wall", "background-p"],
+)
 def test_fused_rates_match_operator_forms(scene, scheme, dtype):
     sim, s, pairs = _moving_state(scene, scheme, steps=15, dtype=dtype)
     sch = sim.scheme
@@ -67,9 +73,13 @@ def test_fused_rates_match_operator_forms(scene, scheme, dtype):
     out_a = sch.acceleration_fused(s)
     out_d = sch.density_rate_fused(s, s.v)
     eps = tol(s.dtype, f64=1e-12, f32=2e-5)
+    # the size of the terms that cancel in the sums: gravity or a pressure term |p| / (rho h)
+    # for the acceleration, rho |v| / h for the density rate
     g = float(torch.linalg.vector_norm(sch.gravity))
-    assert _rel(out_a["dv_dt"], ref_a["dv_dt"], scale=g) < eps
+    p_term = float((ref_a["p"].abs().max() + sch.p_background) / (sch.rho0 * sch.h))
+    v_term = float(s.v.abs().max() * sch.rho0 / sch.h)
+    assert _rel(out_a["dv_dt"], ref_a["dv_dt"], scale=max(g, p_term)) < eps
     for key in ("p", "rho"):
         assert _rel(out_a[key], ref_a[key]) < eps, key
-    assert _rel(out_d, ref_d) < eps
+    assert _rel(out_d, ref_d, scale=v_term) < eps
     assert float(ref_a["dv_dt"].abs().max()) > 0  # a moving state, not a trivial one
