@@ -70,15 +70,22 @@ def extrapolate_wall(
         hydro = rx @ g_rel
     else:
         hydro = (rx * g_rel).sum(-1)
-    has = S > 0
-    Ss = torch.where(has, S, torch.ones_like(S))
-    p_w = torch.where(has, (psum + hydro) / Ss, torch.zeros_like(S))
-    p_new = torch.where(wall, p_w, p)
     vw = torch.zeros_like(v) if v_wall is None else v_wall
-    if no_slip:
-        vt = scatter_sum(v[wp.j] * w[:, None], wp.i, n) / Ss[:, None]
-        ghost = torch.where(has[:, None], 2.0 * vw - vt, vw)
-    else:
-        ghost = vw
+    U = scatter_sum(v[wp.j] * w[:, None], wp.i, n) if no_slip else None
+    p_w, ghost = adami_values(S, psum + hydro, U, vw, no_slip=no_slip)
+    p_new = torch.where(wall, p_w, p)
     v_visc = torch.where(wall[:, None], ghost, v)
     return p_new, v_visc
+
+
+def adami_values(S, P, U, v_wall, *, no_slip: bool = True):
+    """Wall pressure p_w = P / S and velocity (no slip: 2 v_wall - U / S; free slip: v_wall)
+    from the per-wall sums S = sum_f W_wf, P = sum_f p_f W_wf + g . sum_f rho_f x_wf W_wf,
+    U = sum_f v_f W_wf (rows without fluid neighbours: p_w = 0, v_wall). Shared by
+    :func:`extrapolate_wall` and the fused kernels (``torchsph.fused.wall_sums``)."""
+    has = S > 0
+    Ss = torch.where(has, S, torch.ones_like(S))
+    p_w = torch.where(has, P / Ss, torch.zeros_like(S))
+    if not no_slip:
+        return p_w, v_wall
+    return p_w, torch.where(has[:, None], 2.0 * v_wall - U / Ss[:, None], v_wall)

@@ -23,7 +23,7 @@ import math
 import torch
 from torch import nn
 
-from ..boundary import extrapolate_wall
+from ..boundary import adami_values, extrapolate_wall
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
 from ..consistent import OPERATOR_SETS, Operators
 from ..fused import FusedRates, ell_table
@@ -39,6 +39,9 @@ from ..operators import (
     morris_coefficient,
 )
 from ..state import FLUID, WALL, ParticleState
+
+# what scheme.compile = true (the fused kernels of torchsph.fused) supports
+FUSED_NEEDS = {"operators": "standard", "density": "continuity"}
 
 
 class EquationOfState:
@@ -136,13 +139,12 @@ class WCSPH(nn.Module):
         self.compile = bool(compile)
         self._fused = None
         if self.compile:
-            bad = {
-                "scheme.operators": (operators, "standard"),
-                "scheme.density": (density, "continuity"),
-            }
-            for key, (val, need) in bad.items():
-                if val != need:
-                    raise ValueError(f"scheme.compile = true needs {key} = {need}, got {val!r}")
+            given = {"operators": operators, "density": density}
+            for key, need in FUSED_NEEDS.items():
+                if given[key] != need:
+                    raise ValueError(
+                        f"scheme.compile = true needs scheme.{key} = {need}, got {given[key]!r}"
+                    )
             self._fused = FusedRates(compiled=True)
 
     @property
@@ -196,6 +198,20 @@ class WCSPH(nn.Module):
         rho = torch.where(wall, self.eos.density(p), rho)
         return p, rho, v_visc
 
+    def _effective_mass(self, m, rho, fluid):
+        """Wall particles keep their volume V_w = m_w / rho0: m_w,eff = rho_w V_w (Adami 2012);
+        a where, not a branch on ``fluid.all()`` (no host sync; the same values)."""
+        return torch.where(fluid, m, m * rho / self.rho0)
+
+    def _rate_inputs(self, state: ParticleState, v: torch.Tensor):
+        """(fluid mask, v with wall rows at their prescribed velocity (0 if none), volumes V
+        with V_w = m_w / rho0) for the density rate, eager or fused."""
+        fluid = state.kind == FLUID
+        v_w = state.extra.get("v_wall")
+        v = torch.where(fluid[:, None], v, torch.zeros_like(v) if v_w is None else v_w)
+        V = torch.where(fluid, state.m / state.rho, state.m / self.rho0)
+        return fluid, v, V
+
     def _pressure_viscous(self, p, rho, m, v_visc, fluid, pairs: Pairs) -> torch.Tensor:
         """sum_j [-m_j (p_i/rho_i^2 + p_j/rho_j^2) gradW_ij + c_ij v_ij] (N, d), with the Morris
         coefficient c_ij = 2 mu m_j W'_ij r_ij / (rho_i rho_j (r^2 + eta^2)), eta^2 = 0.001 h^2
@@ -222,10 +238,7 @@ class WCSPH(nn.Module):
         fluid = state.kind == FLUID
         g = self.gravity.to(state.dtype)
         p, rho, v_visc = self._walls(state, pairs, state.rho)
-        m = state.m
-        if not bool(fluid.all()):
-            # wall particles keep their volume V_w = m_w / rho0: m_w,eff = rho_w V_w (Adami 2012)
-            m = torch.where(fluid, m, m * rho / self.rho0)
+        m = self._effective_mass(state.m, rho, fluid)
         p_mom = p + self.p_background if self.p_background else p
         if self.operators != "standard":  # consistent set (torchsph.consistent): not conservative
             ops = Operators(self.operators, m / rho, pairs)
@@ -246,17 +259,8 @@ class WCSPH(nn.Module):
 
     def density_rate(self, state: ParticleState, pairs: Pairs, v: torch.Tensor) -> torch.Tensor:
         """drho_i/dt (N,) with velocity v (N, d) (walls: their prescribed velocity)."""
-        fluid = state.kind == FLUID
-        if "v_wall" in state.extra:
-            v = torch.where(fluid[:, None], v, state.extra["v_wall"])
-        elif not bool(fluid.all()):
-            v = torch.where(fluid[:, None], v, torch.zeros_like(v))
+        fluid, v, V = self._rate_inputs(state, v)
         rho = state.rho
-        V = (
-            state.m / rho
-            if bool(fluid.all())
-            else torch.where(fluid, state.m / rho, state.m / self.rho0)
-        )
         i, j, gW = pairs.i, pairs.j, pairs.gradW_ij
         sel = torch.index_select
         V_j = sel(V, 0, j)
@@ -312,20 +316,15 @@ class WCSPH(nn.Module):
             S, P, U = f.wall_sums(
                 state.x, p, rho, state.v, fl, rows, Jw, kernel=kernel, gravity=g, period=period
             )
-            has = S > 0
-            Ss = torch.where(has, S, torch.ones_like(S))
-            p_w = torch.where(has, P / Ss, torch.zeros_like(S))
-            if self.p_clamp_walls:
-                p_w = p_w.clamp(min=0.0)
             v_wall = state.extra.get("v_wall")
             vw = torch.zeros_like(U) if v_wall is None else v_wall[rows]
-            ghost = (
-                torch.where(has[:, None], 2.0 * vw - U / Ss[:, None], vw) if self.no_slip else vw
-            )
+            p_w, ghost = adami_values(S, P, U, vw, no_slip=self.no_slip)
+            if self.p_clamp_walls:
+                p_w = p_w.clamp(min=0.0)
             p = p.index_copy(0, rows, p_w)
             rho = rho.index_copy(0, rows, self.eos.density(p_w))
             v_visc = v_visc.index_copy(0, rows, ghost)
-        m = torch.where(fluid, m, m * rho / self.rho0)  # Adami wall mass (as in acceleration)
+        m = self._effective_mass(m, rho, fluid)
         p_mom = p + self.p_background if self.p_background else p
         dv_dt = f.momentum(
             state.x, v_visc, p_mom, rho, m, fl, J, kernel=kernel, mu=self.nu * self.rho0,
@@ -336,12 +335,7 @@ class WCSPH(nn.Module):
 
     def density_rate_fused(self, state: ParticleState, v: torch.Tensor) -> torch.Tensor:
         """:meth:`density_rate` by the fused kernels (``torchsph.fused``); same result."""
-        fluid = state.kind == FLUID
-        if "v_wall" in state.extra:
-            v = torch.where(fluid[:, None], v, state.extra["v_wall"])
-        else:
-            v = torch.where(fluid[:, None], v, torch.zeros_like(v))
-        V = torch.where(fluid, state.m / state.rho, state.m / self.rho0)
+        fluid, v, V = self._rate_inputs(state, v)
         J, _ = self._tables(state)
         return self._fused.density_rate(
             state.x, v, state.rho, V, fluid.to(state.dtype), J, kernel=self.neighbours.kernel,
@@ -458,7 +452,7 @@ def cross_check(cfg: dict) -> None:
             "use continuity"
         )
     if sk["compile"]:
-        for key, need in (("operators", "standard"), ("density", "continuity")):
+        for key, need in FUSED_NEEDS.items():
             if sk[key] != need:
                 raise ConfigError(
                     f"scheme.{key} = {sk[key]}: scheme.compile = true (fused kernels) needs "
