@@ -93,14 +93,18 @@ def _oracle(sysm, pairs, kind):
     else:
         gi = gj = gW
     a = morris_weights(V, pairs)[inside]
+    # mirrored walls: p_w - p_i is a known constant, so the wall pairs leave the linear
+    # pressure operators (G and L_p) entirely
+    mirror = sysm.walls == "mirror"
+    pm = (kind[j] == 0).to(V.dtype) if mirror else torch.ones_like(a)
     Gm = torch.zeros(N, d, N, dtype=V.dtype)
     for k in range(d):  # loops over d only
         if sysm.pairing == "adjoint":  # V_j (p_i L_i + p_j L_j) gradW_ij
             Gm[:, k, :].index_put_((i, i), V[j] * gi[:, k], accumulate=True)
             Gm[:, k, :].index_put_((i, j), V[j] * gj[:, k], accumulate=True)
         else:  # V_j (p_j - p_i) L_i gradW_ij
-            Gm[:, k, :].index_put_((i, i), -V[j] * gi[:, k], accumulate=True)
-            Gm[:, k, :].index_put_((i, j), V[j] * gi[:, k], accumulate=True)
+            Gm[:, k, :].index_put_((i, i), -pm * V[j] * gi[:, k], accumulate=True)
+            Gm[:, k, :].index_put_((i, j), pm * V[j] * gi[:, k], accumulate=True)
     Dm = torch.zeros(N, N, d, dtype=V.dtype)
     for k in range(d):
         Dm[:, :, k].index_put_((i, j), V[j] * gi[:, k], accumulate=True)
@@ -108,6 +112,9 @@ def _oracle(sysm, pairs, kind):
     Lm = torch.zeros(N, N, dtype=V.dtype)
     Lm.index_put_((i, i), a, accumulate=True)
     Lm.index_put_((i, j), -a, accumulate=True)
+    Lp = torch.zeros(N, N, dtype=V.dtype)
+    Lp.index_put_((i, i), pm * a, accumulate=True)
+    Lp.index_put_((i, j), -pm * a, accumulate=True)
     fluid = kind == 0
     wall = ~fluid
     E = torch.zeros(N, N, dtype=V.dtype)
@@ -118,7 +125,8 @@ def _oracle(sysm, pairs, kind):
     F = torch.zeros(N, sysm.nf, dtype=V.dtype)
     F[sysm.fidx, torch.arange(sysm.nf)] = 1.0
     unk = torch.diag((~sysm.dir_f).to(V.dtype))
-    Pmap = (F + E @ F) @ unk  # pressure unknowns -> full pressure (linear part)
+    # pressure unknowns -> full pressure (linear part; mirrored walls: none)
+    Pmap = (F if mirror else F + E @ F) @ unk
     Uv = F - E @ F  # no-slip ghost (linear part)
     Ud = F
     rows = sysm.fidx
@@ -132,7 +140,7 @@ def _oracle(sysm, pairs, kind):
         A[:, k, :, d] = (dt / rho) * (Gm[rows, k, :] @ Pmap) * ps
         Dk = Dm[rows][:, :, k] @ Ud
         A[:, d, :, k] = (h / rho) * (1 - b) * rho * Dk
-    A[:, d, :, d] = (h / rho) * (-b * dt * Lm[rows] @ Pmap) * ps
+    A[:, d, :, d] = (h / rho) * (-b * dt * Lp[rows] @ Pmap) * ps
     dr = sysm.dir_f
     A[dr, d, :, :] = 0.0
     A[dr, d, dr, d] = 1.0
@@ -140,10 +148,16 @@ def _oracle(sysm, pairs, kind):
 
 
 @pytest.mark.parametrize(
-    "nu, pairing, corr",
-    [(1e-6, "consistent", True), (1.0, "consistent", True), (1.0, "adjoint", False)],
+    "nu, pairing, corr, walls",
+    [
+        (1e-6, "consistent", True, "adami"),
+        (1.0, "consistent", True, "adami"),
+        (1.0, "adjoint", False, "adami"),
+        (1e-6, "consistent", True, "mirror"),
+        (1.0, "consistent", True, "mirror"),
+    ],
 )
-def test_matrix_free_operator_matches_dense_oracle_and_solve(nu, pairing, corr):
+def test_matrix_free_operator_matches_dense_oracle_and_solve(nu, pairing, corr, walls):
     """Tiny tank (4 x 4 fluid + walls + free surface) at beta ~ 1 and beta ~ 0.2."""
     sim = make(
         [
@@ -153,6 +167,7 @@ def test_matrix_free_operator_matches_dense_oracle_and_solve(nu, pairing, corr):
             "scene.disorder=0.1",
             f"scheme.pairing={pairing}",
             f"scheme.correction={str(corr).lower()}",
+            f"scheme.walls={walls}",
         ]
     )
     s, pairs = sim.neighbours.update(sim.initial_state())
@@ -182,11 +197,19 @@ def run_to(sim, t_end, dt=None):
     return s, its
 
 
-@pytest.mark.parametrize("nu, beta_range", [(0.0, (0.999, 1.0)), (100.0, (0.0, 0.01))])
-def test_hydrostatic_tank_at_rest(nu, beta_range):
-    """beta ~ 1 (water) and beta ~ 0 (nu = 100 m^2/s): p within 1% of rho g (H - z) over the
-    whole fluid and |u| <= 1e-3 sqrt(g H) after 2 s (NUMERICS §7)."""
-    sim = make(["scene=hydrostatic", "scene.dx=0.02", f"scene.nu={nu}"])
+@pytest.mark.parametrize(
+    "nu, beta_range, extra",
+    [
+        (0.0, (0.999, 1.0), []),
+        (100.0, (0.0, 0.01), []),
+        (0.0, (0.999, 1.0), ["scheme.walls=mirror", "scheme.surface_extrapolation=gravity"]),
+        (100.0, (0.0, 0.01), ["scheme.walls=mirror"]),
+    ],
+)
+def test_hydrostatic_tank_at_rest(nu, beta_range, extra):
+    """beta ~ 1 (water) and beta ~ 0 (nu = 100 m^2/s), Adami and mirrored walls: p within 1%
+    of rho g (H - z) over the whole fluid and |u| <= 1e-3 sqrt(g H) after 2 s (NUMERICS §7)."""
+    sim = make(["scene=hydrostatic", "scene.dx=0.02", f"scene.nu={nu}", *extra])
     s, its = run_to(sim, 2.0)
     H, g = sim.scene.info["H"], 9.81
     f = s.kind == 0
@@ -440,3 +463,7 @@ def test_operator_set_keys():
         make(["scene=taylor_green", "scene.dx=0.1", "scheme.operators=fourth"])
     with pytest.raises(ConfigError, match="no_slip"):
         make(["scene=poiseuille", "scheme.operators=corrected", "scheme.no_slip=false"])
+    with pytest.raises(ConfigError, match="scheme.walls = mirror"):
+        make(["scene=hydrostatic", "scheme.walls=mirror", "scheme.pairing=adjoint"])
+    with pytest.raises(ConfigError, match="scheme.walls"):
+        make(["scene=hydrostatic", "scheme.walls=ghost"])

@@ -199,6 +199,8 @@ class BlockSystem:
         cond_max: float | None = None,
         domain=None,
         operators: str = "standard",
+        walls: str = "adami",
+        a_wall: torch.Tensor | None = None,
     ):
         N, d = pairs.n, pairs.dim
         dev, dtype = V.device, V.dtype
@@ -238,6 +240,14 @@ class BlockSystem:
         if pairing not in ("adjoint", "consistent"):
             raise ValueError(f"pairing = {pairing!r}: allowed 'adjoint', 'consistent'")
         self.pairing = pairing
+        if walls not in ("adami", "mirror"):
+            raise ValueError(f"walls = {walls!r}: allowed 'adami', 'mirror'")
+        if walls == "mirror" and (pairing != "consistent" or operators == "second_order"):
+            raise ValueError(
+                "walls = 'mirror' needs pairing = 'consistent' and a difference gradient "
+                f"(got pairing = {pairing!r}, operators = {operators!r})"
+            )
+        self.walls = walls
         self.no_slip = no_slip
         self.v_wall = v_wall
         self.pairs_all = pairs
@@ -263,6 +273,15 @@ class BlockSystem:
         # viscous pair weight: free slip drops the fluid-wall pairs
         self.a_v = self.a if no_slip else self.a * self.fluid[j].to(dtype)
         self.a_all = a_all
+        # mirrored walls: seen from fluid row i, p_w - p_i = rho f_w . (x_w - x_i), f_w = g - a_w
+        # (a known per-pair difference: the walls carry the Neumann condition pair-wise and
+        # take no part in the linear operator)
+        self.wj = self.wall[j]
+        self.dp_wall = None
+        if walls == "mirror":
+            f_w = self.g.expand(N, d) if a_wall is None else self.g - a_wall
+            dpw = rho * dot(f_w[j], -pairs.x_ij[sel])
+            self.dp_wall = torch.where(self.wj, dpw, torch.zeros_like(dpw))
         # ---- wall closures (wall rows of the full arrays)
         self.wp = wall_pairs
         if wall_pairs is not None and wall_pairs.i.numel():
@@ -275,7 +294,7 @@ class BlockSystem:
             self.p_hydro = torch.where(self.wall, (rx @ self.g) * self._wS, 0 * S)
             self._wSv = self._wS  # velocity ghost weights (all walls)
             self.n_dry = 0
-            if p_prev is not None and dry_walls:
+            if p_prev is not None and dry_walls and walls == "adami":
                 # dry walls: the extrapolation of the previous pressure is negative (a wall
                 # particle above the free surface): p_w = 0 there for this step (active set)
                 pf = torch.where(self.fluid, p_prev, torch.zeros_like(p_prev))
@@ -320,10 +339,11 @@ class BlockSystem:
         if self.has_walls:
             wall = self.wall[:, None]
             vw = self.v_wall if (const and self.v_wall is not None) else None
-            Pw = self._extrap(Pf)
-            if const:
-                Pw = Pw + self.p_hydro
-            Pf = torch.where(self.wall, Pw, Pf)
+            if self.walls == "adami" or const:  # mirror: wall values for output only
+                Pw = self._extrap(Pf)
+                if const:
+                    Pw = Pw + self.p_hydro
+                Pf = torch.where(self.wall, Pw, Pf)
             if self.no_slip:
                 ghost = -self._extrap(Uf)
                 if vw is not None:
@@ -339,11 +359,12 @@ class BlockSystem:
         Uv, Ud, Pf = self._full(U, P, const)
         i, j = self.i, self.j
         d = self.d
-        lap_p = self.a * (Pf[i] - Pf[j])
+        dp = self._dp(Pf, const)
+        lap_p = -self.a * dp
         if self.ops is not None:
-            return self._terms_consistent(Uv, Ud, Pf, lap_p, const)
+            return self._terms_consistent(Uv, Ud, Pf, dp, lap_p, const)
         lap_u = self.a_v[:, None] * (Uv[i] - Uv[j])
-        grad = self._grad_pairs(Pf)
+        grad = self._grad_pairs(Pf, dp)
         div = self.Vj * dot(Ud[j] - Ud[i], self.gi)
         per = torch.cat([lap_u, grad, div[:, None], lap_p[:, None]], dim=1)
         out = scatter_sum(per, self.row, self.nf)
@@ -352,7 +373,7 @@ class BlockSystem:
             lp = lp + self.air
         return out[:, :d], out[:, d : 2 * d], out[:, 2 * d], lp
 
-    def _terms_consistent(self, Uv, Ud, Pf, lap_p, const):
+    def _terms_consistent(self, Uv, Ud, Pf, dp, lap_p, const):
         """:meth:`terms` with the consistent operator set (whole-list operators, fluid rows)."""
         ops, d = self.ops, self.d
         # implicit viscous part: the SPD Morris Laplacian (a consistent Laplacian is not an
@@ -363,7 +384,7 @@ class BlockSystem:
             grad = ops.gradient(Pf)[self.fidx]
             div = sum(ops.gradient(Ud[:, k])[:, k] for k in range(d))[self.fidx]
         else:
-            grad = scatter_sum(self._grad_pairs(Pf), self.row, self.nf)
+            grad = scatter_sum(self._grad_pairs(Pf, dp), self.row, self.nf)
             div = scatter_sum(self.Vj * dot(Ud[self.j] - Ud[self.i], self.gi), self.row, self.nf)
         lp = scatter_sum(lap_p, self.row, self.nf)
         if const and self.air is not None:
@@ -409,17 +430,25 @@ class BlockSystem:
         """A12 q = h G~ q (n_f, d) with the linear wall closure (preconditioner)."""
         P = self.p_scale * q
         Pf = P.new_zeros(self.N).index_copy_(0, self.fidx, P * self.unk_f)
-        if self.has_walls:
+        if self.has_walls and self.walls == "adami":
             Pf = torch.where(self.wall, self._extrap(Pf), Pf)
-        grad = self._grad_pairs(Pf)
+        grad = self._grad_pairs(Pf, self._dp(Pf, const=False))
         return (self.dt / self.rho) * scatter_sum(grad, self.row, self.nf)
 
-    def _grad_pairs(self, Pf: torch.Tensor) -> torch.Tensor:
+    def _dp(self, Pf: torch.Tensor, const: bool) -> torch.Tensor:
+        """Per-pair p_j - p_i (P,); mirrored walls: the known rho f_w . (x_w - x_i) (its
+        constant part only when ``const``, 0 in the linear operator)."""
+        dp = Pf[self.j] - Pf[self.i]
+        if self.dp_wall is None:
+            return dp
+        return torch.where(self.wj, self.dp_wall if const else torch.zeros_like(dp), dp)
+
+    def _grad_pairs(self, Pf: torch.Tensor, dp: torch.Tensor) -> torch.Tensor:
         """Per-pair gradient terms: adjoint V_j (p_i L_i + p_j L_j) gradW_ij, or consistent
-        V_j (p_j - p_i) L_i gradW_ij (P, d)."""
+        V_j (p_j - p_i) L_i gradW_ij with dp = p_j - p_i (P, d)."""
         i, j = self.i, self.j
         if self.pairing == "consistent":
-            return (self.Vj * (Pf[j] - Pf[i]))[:, None] * self.gi
+            return (self.Vj * dp)[:, None] * self.gi
         return self.Vj[:, None] * (Pf[i][:, None] * self.gi + Pf[j][:, None] * self.gj)
 
     def rhs(
@@ -650,6 +679,8 @@ class VMS(nn.Module):
         u_ref: float = 1.0,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
+        walls: str = "adami",
+        surface_extrapolation: str = "lagged",
         solver: dict | None = None,
     ):
         super().__init__()
@@ -689,6 +720,20 @@ class VMS(nn.Module):
                 "viscous Laplacian reads the walls' ghost velocities)"
             )
         self.operators = operators
+        if walls not in ("adami", "mirror"):
+            raise ValueError(f"scheme.walls = {walls!r}: allowed 'adami', 'mirror'")
+        if walls == "mirror" and (pairing != "consistent" or operators == "second_order"):
+            raise ValueError(
+                "scheme.walls = mirror needs scheme.pairing = consistent and operators = standard "
+                f"or corrected (got pairing = {pairing!r}, operators = {operators!r})"
+            )
+        self.walls = walls
+        if surface_extrapolation not in ("gravity", "lagged"):
+            raise ValueError(
+                f"scheme.surface_extrapolation = {surface_extrapolation!r}: allowed 'gravity', "
+                "'lagged'"
+            )
+        self.surface_extrapolation = surface_extrapolation
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self._a_shift = 0.0
         self._S_ref = None
@@ -816,9 +861,11 @@ class VMS(nn.Module):
         return float(torch.cat(parts).median())
 
     def grad_p_star(self, state: ParticleState) -> torch.Tensor:
-        """Pressure-gradient estimate grad p* (N, d) at x^n: the previous step's G p
-        (``state.extra['grad_p']``), rho g on the first step."""
-        gp = state.extra.get("grad_p")
+        """Pressure-gradient estimate grad p* (N, d) at x^n for the free-surface value and
+        the air ghosts: ``lagged``, the previous step's G p (``state.extra['grad_p']``), rho g
+        on the first step; ``gravity``, rho g (the hydrostatic datum: the lagged gradient of a
+        wall impact is not fed back into the next step's surface values)."""
+        gp = state.extra.get("grad_p") if self.surface_extrapolation == "lagged" else None
         if gp is None:
             return (self.rho0 * self.gravity.to(state.dtype)).expand_as(state.v)
         return gp
@@ -866,6 +913,8 @@ class VMS(nn.Module):
             cond_max=self.cond_max,
             domain=self.domain,
             operators=self.operators,
+            walls=self.walls,
+            a_wall=state.extra.get("a_wall"),
         )
         sysm.normal = normal  # outward free-surface normals (N, d) or None (shifting)
         return sysm
@@ -1014,7 +1063,7 @@ class VMS(nn.Module):
             speed = torch.linalg.vector_norm(dr, dim=-1)
             self._a_shift = float(self._fluid_mean(speed, state.kind == FLUID)) / dt
         out = state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
-        if self.free_surface or self.oss:
+        if (self.free_surface and self.surface_extrapolation == "lagged") or self.oss:
             zu = X.new_zeros((sysm.nf, d))
             gp = sysm.terms(zu, sysm.p_scale * X[:, d], const=True)[1]
             gp_full = torch.zeros_like(state.v).index_copy_(0, sysm.fidx, gp)
@@ -1110,6 +1159,8 @@ CONFIG_KEYS = {
     ),
     "velocity_block": _str({"auto", "multigrid", "jacobi"}),
     "cahouet_chabard": _bool(),
+    "walls": _str({"adami", "mirror"}),
+    "surface_extrapolation": _str({"gravity", "lagged"}),
 }
 
 
@@ -1127,6 +1178,15 @@ def cross_check(cfg: dict) -> None:
         raise ConfigError(
             f"scheme.operators = {ops} with scheme.no_slip = false: the consistent viscous "
             "Laplacian needs the no-slip ghost velocities; use operators=standard"
+        )
+    sch = cfg["scheme"]
+    if sch.get("walls") == "mirror" and (
+        sch.get("pairing", "consistent") != "consistent" or ops == "second_order"
+    ):
+        raise ConfigError(
+            f"scheme.walls = mirror with scheme.pairing = {sch.get('pairing')}, scheme.operators "
+            f"= {ops}: mirrored walls need pairing = consistent and operators = standard or "
+            "corrected (a difference gradient); use scheme.walls = adami"
         )
     _ = has_free_surface(cfg["scene"])
 
