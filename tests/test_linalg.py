@@ -297,6 +297,47 @@ def test_isolated_components_pinned():
     assert A2.n_isolated == 0 and A2.n == A.n + 2
 
 
+def test_nearly_detached_cluster_pinned_by_anchor_radius():
+    """A 3-particle cluster tied to a Dirichlet-topped body only by pairs at 0.95 of the
+    support: exactly connected, so not pinned by default, but its near-null mode makes the
+    matrix's smallest eigenvalue ~1e-4 of the body's and its pressure level the net source
+    over that tiny conductance; counting only pairs inside 0.9 of the support pins it (one
+    component), and the same source then gives bounded pressures."""
+    n, dx = 8, 1.0 / 8
+    k = WendlandC2(2, 1.5 * dx)
+    ax = (torch.arange(n, dtype=torch.float64) + 0.5) * dx
+    body = torch.stack([g.reshape(-1) for g in torch.meshgrid(ax, ax, indexing="ij")], 1)
+    corner = torch.tensor([(n - 0.5) * dx, 0.5 * dx], dtype=torch.float64)
+    gap = 0.95 * k.support  # the nearest body-cluster pair sits at 0.95 of the support
+    cl = corner + torch.tensor([[gap, 0.0], [gap + dx, 0.0], [gap + 2 * dx, 0.0]])
+    x = torch.cat([body, cl])
+    ns = NeighbourSearch(support=k.support, lo=[-0.5, -0.5], hi=[2.0, 1.5])
+    nl = ns.build(x)
+    x = x[nl.order]
+    pairs = pair_geometry(x, nl, k)
+    V = torch.full((x.shape[0],), dx**2, dtype=torch.float64)
+    dirichlet = x[:, 1] > 1 - dx
+    in_cl = x[:, 0] > 1.0
+    f = torch.where(in_cl, 1.0, 0.0).to(torch.float64)  # a net source in the cluster
+    loose = ParticleLaplacian.from_pairs(pairs, V, dirichlet=dirichlet)
+    tight = ParticleLaplacian.from_pairs(
+        pairs, V, dirichlet=dirichlet, anchor=pairs.r_ij < 0.9 * k.support
+    )
+    assert loose.n_isolated == 0 and tight.n_isolated == 1
+    assert int((tight.pinned & in_cl).sum()) == 1
+    ev_loose = torch.linalg.eigvalsh(loose.to_dense())
+    ev_tight = torch.linalg.eigvalsh(tight.to_dense())
+    print(f"smallest eigenvalues: loose {ev_loose[:2].tolist()}, tight {ev_tight[:2].tolist()}")
+    assert float(ev_loose[0] / ev_loose[1]) < 1e-2  # one near-null mode (the cluster)
+    assert float(ev_tight[0]) > 10 * float(ev_loose[0])
+    p_loose = torch.linalg.solve(loose.to_dense(), loose.rhs(f))
+    p_tight = torch.linalg.solve(tight.to_dense(), tight.rhs(f))
+    print(
+        f"max |p|: loose {float(p_loose.abs().max()):.3e}, tight {float(p_tight.abs().max()):.3e}"
+    )
+    assert float(p_loose.abs().max()) > 100 * float(p_tight.abs().max())
+
+
 def test_connected_components_vs_bruteforce():
     g = torch.Generator().manual_seed(0)
     n = 300

@@ -25,7 +25,11 @@ free surface was not detected, a closed box) make A singular. They are detected
 ``isolated="pin"`` (default), one particle of each is made Dirichlet with value
 ``pin_value`` (0): a gauge for that component. ``"error"`` raises instead, ``"ignore"``
 skips the detection (the caller knows the unknowns are anchored). ``n_isolated`` reports
-the count.
+the count. ``anchor`` (a pair mask) restricts the pairs that count as connections in this
+test: a cluster tied to the rest only by pairs near the edge of the support (conductance
+~1e-4 of a row's diagonal) is *nearly* isolated: its pressure level is its net source over
+that tiny conductance (up to 1e8 Pa in one step of a dam-break impact), and Krylov solves
+stall on the near-null mode. Such clusters are pinned too; the weak pairs stay in the matrix.
 
 Units: A maps p [Pa] to V_i (-lap p)_i [Pa m^(d-2)]; for -lap p = f the right-hand side is
 b_i = V_i f_i + lift(g)_i (:meth:`rhs`, f [Pa/m^2]). For the ISPH PPE lap p = s, pass f = -s.
@@ -125,6 +129,9 @@ class ParticleLaplacian:
             row (n,) of each unknown (distributed runs: components cross ranks, see
             ``torchsph.distributed.solve.floating_roots``); default: the root of each local
             component without contact.
+        anchor: optional (P,) bool over the pairs: those that count as connections when
+            looking for components without a Dirichlet particle (default: all pairs with
+            a != 0). The matrix itself keeps every pair.
 
     Attributes:
         N: particles; n: unknowns; index: (n,) particle index of each unknown;
@@ -145,6 +152,7 @@ class ParticleLaplacian:
         pin_value: float = 0.0,
         index_dtype: torch.dtype = torch.int32,
         isolated_roots=None,
+        anchor: torch.Tensor | None = None,
     ):
         t0 = time.perf_counter()
         if isolated not in ("pin", "error", "ignore"):
@@ -157,12 +165,16 @@ class ParticleLaplacian:
             )
         i, j = i.to(torch.int64), j.to(torch.int64)
         a = a.to(V.dtype)
+        if anchor is not None and anchor.shape != i.shape:
+            raise ValueError(f"anchor must have the pairs' shape {tuple(i.shape)}")
         if i.numel() > 1:
             key = i * N + j
             if not bool((key[1:] > key[:-1]).all()):
                 key, perm = torch.sort(key)
                 i, j, a = i[perm], j[perm], a[perm]
+                anchor = None if anchor is None else anchor[perm]
             del key
+        self._anchor = anchor
         dev = V.device
         act = torch.ones(N, dtype=torch.bool, device=dev) if active is None else active.bool()
         dirm = torch.zeros(N, dtype=torch.bool, device=dev) if dirichlet is None else dirichlet
@@ -175,9 +187,13 @@ class ParticleLaplacian:
         self.pinned = torch.zeros(N, dtype=torch.bool, device=dev)
         self.n_isolated = 0
         if isolated != "ignore":
-            lab = connected_components(self._row_u, self._col_u, self.n)
+            r, c, lift = self._row_u, self._col_u, self._lift_row
+            if anchor is not None:
+                r, c = r[self._anchor_u], c[self._anchor_u]
+                lift = lift[self._anchor_lift]
+            lab = connected_components(r, c, self.n)
             touch = torch.zeros(self.n, dtype=torch.int64, device=dev)
-            touch[self._lift_row] = 1
+            touch[lift] = 1
             if isolated_roots is not None:
                 roots = isolated_roots(lab, touch > 0, self.index)
             else:
@@ -194,7 +210,9 @@ class ParticleLaplacian:
                     )
                 self.pinned[self.index[roots]] = True
                 self._build(i, j, a, V, dirm | self.pinned, index_dtype)
-        del self._row_u, self._col_u
+        del self._row_u, self._col_u, self._anchor
+        self.__dict__.pop("_anchor_u", None)
+        self.__dict__.pop("_anchor_lift", None)
         self.setup_seconds = time.perf_counter() - t0
 
     def _build(self, i, j, a, V, dirm, index_dtype):
@@ -228,6 +246,9 @@ class ParticleLaplacian:
         cc = sel(pos, 0, sel(j, 0, uu))
         v = -sel(w, 0, uu)
         self._row_u, self._col_u = r, cc
+        if self._anchor is not None:
+            self._anchor_u = sel(self._anchor, 0, uu)
+            self._anchor_lift = sel(self._anchor, 0, ud)
         # ---- CSR with the diagonal merged into each column-sorted row (no global sort)
         nnz_off = r.numel()
         crow_off = torch.zeros(n + 1, device=dev, dtype=torch.int64)

@@ -180,6 +180,7 @@ class ISPH(nn.Module):
         time_integration: str = "midpoint",
         pressure_gradient: str = "difference",
         wall_guard: float = 0.8,
+        anchor_radius: float = 0.9,
         shifting: float = 0.0,
         shifting_correction: bool = False,
         operators: str = "standard",
@@ -218,6 +219,7 @@ class ISPH(nn.Module):
             )
         self.surface_extrapolation = surface_extrapolation
         self.wall_guard = float(wall_guard)
+        self.anchor_radius = float(anchor_radius)
         if walls not in ("active", "mirror"):
             raise ValueError(f"scheme.walls = {walls!r}: allowed 'active', 'mirror'")
         self.walls = walls
@@ -665,7 +667,12 @@ class ISPH(nn.Module):
             mean = self._gsum(torch.stack([Va * rhs_f, Va], dim=1))
             rhs_f = rhs_f - mean[0] / mean[1]
             rhs_f = torch.where(active, rhs_f, torch.zeros_like(rhs_f))
-        A = self._laplacian(state, pairs, a, V, dirichlet=surface, active=active, isolated="pin")
+        anchor = None
+        if self.anchor_radius < 1.0:  # nearly detached clusters are pinned too
+            anchor = pairs.r_ij < self.anchor_radius * self.neighbours.kernel.support
+        A = self._laplacian(
+            state, pairs, a, V, dirichlet=surface, active=active, isolated="pin", anchor=anchor
+        )
         b = A.rhs(rhs_f, p_s)
         # a source at round-off level (e.g. an exactly divergence-free start) has nothing to
         # solve for: relative-residual Krylov methods would chase round-off and break down
@@ -809,6 +816,7 @@ CONFIG_KEYS = {
     "time_integration": _str({"midpoint", "euler"}),
     "pressure_gradient": _str({"sum", "difference"}),
     "wall_guard": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx; 0 = off)"),
+    "anchor_radius": _num(lambda v: 0 < v <= 1, "a number in (0, 1] (fraction of the support)"),
     "shifting": _num(
         lambda v: 0 <= v <= 10, "a number in [0, 10] or null (scene default)", nullable=True
     ),
