@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from torchsph.distributed.solve import unanchored_roots
 from torchsph.kernels import WendlandC2
 from torchsph.linalg import (
     JacobiPreconditioner,
@@ -336,6 +337,14 @@ def test_nearly_detached_cluster_pinned_by_anchor_radius():
         f"max |p|: loose {float(p_loose.abs().max()):.3e}, tight {float(p_tight.abs().max()):.3e}"
     )
     assert float(p_loose.abs().max()) > 100 * float(p_tight.abs().max())
+    # the same test as a plain function of the pairs (the VMS scheme's Dirichlet rows)
+    ids = torch.arange(x.shape[0])
+    unknown = ~dirichlet
+    roots = unanchored_roots(
+        pairs.i, pairs.j, unknown, dirichlet, ids, anchor=pairs.r_ij < 0.9 * k.support
+    )
+    assert torch.equal(roots, tight.pinned)
+    assert not unanchored_roots(pairs.i, pairs.j, unknown, dirichlet, ids).any()
 
 
 def test_connected_components_vs_bruteforce():

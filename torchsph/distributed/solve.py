@@ -118,6 +118,41 @@ def floating_roots(domain, lab, touch, rows, ids, max_rounds: int = 1000) -> tor
     return (t == 0) & (own_id == gid)
 
 
+def unanchored_roots(
+    i: torch.Tensor,
+    j: torch.Tensor,
+    unknown: torch.Tensor,
+    dirichlet: torch.Tensor,
+    ids: torch.Tensor,
+    *,
+    anchor: torch.Tensor | None = None,
+    domain=None,
+) -> torch.Tensor:
+    """(N,) bool: one particle (the smallest global id) of every connected component of the
+    unknowns that has no pair to a Dirichlet particle, counting only the pairs in ``anchor``
+    (P,) bool (default all): isolated droplets and clusters tied to the rest only by pairs
+    at the edge of the support (:class:`~torchsph.linalg.ParticleLaplacian`'s ``anchor``).
+
+    Args: i, j (P,) pairs (both directions); unknown, dirichlet (N,) bool; ids (N,) global ids.
+    """
+    from ..linalg.poisson import connected_components
+
+    N = unknown.numel()
+    keep = torch.ones_like(i, dtype=torch.bool) if anchor is None else anchor
+    rows = torch.nonzero(unknown).flatten()
+    n = int(rows.numel())
+    pos = torch.full((N,), -1, dtype=torch.int64, device=i.device)
+    pos[rows] = torch.arange(n, device=i.device)
+    ui = keep & unknown[i]
+    uu = ui & unknown[j]
+    lab = connected_components(pos[i[uu]], pos[j[uu]], n)
+    touch = torch.zeros(n, dtype=torch.bool, device=i.device)
+    touch[pos[i[ui & dirichlet[j]]]] = True
+    out = torch.zeros(N, dtype=torch.bool, device=i.device)
+    out[rows[floating_roots(domain, lab, touch, rows, ids)]] = True
+    return out
+
+
 class ReplicatedCoarse(Preconditioner):
     """Additive global coarse correction ``P A_c^{-1} P^T`` over aggregates of background cells,
     the coarse matrix replicated (and Cholesky-factorised) on every rank.

@@ -80,7 +80,7 @@ from torch import nn
 from ..boundary import WallPairs
 from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
 from ..consistent import OPERATOR_SETS, Operators
-from ..distributed.solve import owned_sum
+from ..distributed.solve import owned_sum, unanchored_roots
 from ..free_surface import detect, outward_normal
 from ..linalg.adjoint import solve_with_adjoint
 from ..linalg.krylov import SolverError, bicgstab, gmres
@@ -681,6 +681,7 @@ class VMS(nn.Module):
         cahouet_chabard: bool = True,
         walls: str = "adami",
         surface_extrapolation: str = "lagged",
+        anchor_radius: float = 0.9,
         solver: dict | None = None,
     ):
         super().__init__()
@@ -734,6 +735,8 @@ class VMS(nn.Module):
                 "'lagged'"
             )
         self.surface_extrapolation = surface_extrapolation
+        self.anchor_radius = float(anchor_radius)
+        self._n_pinned = None
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self._a_shift = 0.0
         self._S_ref = None
@@ -888,12 +891,31 @@ class VMS(nn.Module):
         V = state.m / state.rho
         gp = self.grad_p_star(state) if self.free_surface else None
         normal = outward_normal(V, pairs) if self.free_surface else None
+        dirichlet = self.dirichlet_mask(state, pairs)
+        p_dir = self.surface_pressure(state, gp, normal) if gp is not None else None
+        if self.free_surface:  # droplets and nearly detached clusters: p = 0 at one particle
+            fluid = state.kind == FLUID
+            anchor = None
+            if self.anchor_radius < 1.0:
+                anchor = pairs.r_ij < self.anchor_radius * self.neighbours.kernel.support
+            pin = unanchored_roots(
+                pairs.i,
+                pairs.j,
+                fluid & ~dirichlet,
+                fluid & dirichlet,
+                state.id,
+                anchor=anchor,
+                domain=self.domain,
+            )
+            self._n_pinned = pin
+            dirichlet = dirichlet | pin
+            p_dir = torch.where(pin, torch.zeros_like(p_dir), p_dir)
         sysm = BlockSystem(
             pairs,
             V,
             state.kind,
-            self.dirichlet_mask(state, pairs),
-            p_dirichlet=self.surface_pressure(state, gp, normal) if gp is not None else None,
+            dirichlet,
+            p_dirichlet=p_dir,
             grad_p_air=gp if (gp is not None and self.air_ghosts) else None,
             p_prev=state.p if self.free_surface else None,
             pairing=self.pairing,
@@ -996,6 +1018,7 @@ class VMS(nn.Module):
             "beta": sysm.beta,
             "velocity_multigrid": int(M.velocity == "multigrid"),
             "n_dirichlet": int(self._count(sysm.dirichlet)),
+            "n_pinned": int(self._count(self._n_pinned)) if self.free_surface else 0,
             "operator_fallback": 0 if sysm.ops is None else sysm.ops.n_fallback,
         }
         finite = torch.isfinite(res.x).all().to(b.dtype).reshape(1)
@@ -1161,6 +1184,7 @@ CONFIG_KEYS = {
     "cahouet_chabard": _bool(),
     "walls": _str({"adami", "mirror"}),
     "surface_extrapolation": _str({"gravity", "lagged"}),
+    "anchor_radius": _num(lambda v: 0 < v <= 1, "a number in (0, 1] (fraction of the support)"),
 }
 
 
