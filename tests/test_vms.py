@@ -202,8 +202,8 @@ def run_to(sim, t_end, dt=None):
     [
         (0.0, (0.999, 1.0), []),
         (100.0, (0.0, 0.01), []),
-        (0.0, (0.999, 1.0), ["scheme.walls=mirror", "scheme.surface_extrapolation=gravity"]),
-        (100.0, (0.0, 0.01), ["scheme.walls=mirror"]),
+        (0.0, (0.999, 1.0), ["scheme.walls=adami", "scheme.surface_extrapolation=lagged"]),
+        (100.0, (0.0, 0.01), ["scheme.walls=adami"]),
     ],
 )
 def test_hydrostatic_tank_at_rest(nu, beta_range, extra):

@@ -31,9 +31,16 @@ below the free surface); with correction it blows up within 0.75 s. Walls are Ad
 particles closed by affine extrapolation from the fluid: p_w = sum_f p_f W_wf / sum_f W_wf +
 g . sum_f rho x_wf W_wf / sum_f W_wf (the hydrostatic Neumann condition n . grad p = rho n .
 g), the no-slip viscous ghost u_w = 2 v_wall - sum_f u_f W_wf / sum_f W_wf, and v_wall in the
-divergence. Free-surface particles (torchsph.free_surface) get the Dirichlet row p = p_s =
-fs_offset dx |grad p*| (the surface half a spacing beyond them; grad p* the previous step's
-G p, rho g at first), and the missing (air) part of their neighbours' supports holds ghosts
+divergence. That is ``walls = adami``; the default ``walls = mirror`` (the ISPH scheme's)
+keeps the geometry and the velocity ghost but closes the pressure pair-wise, as seen from
+each fluid row i: p_w - p_i = rho (g - a_w) . (x_w - x_i), a known difference, so the wall
+pairs leave the linear operator and carry the hydrostatic Neumann condition exactly.
+Measured on the Lobovsky dam break at dx = 1 cm: with Adami walls and the lagged surface
+gradient the run stopped at t* = 4.65 (5 % of the fluid lost), mirrored with
+``surface_extrapolation = gravity`` it runs to t* = 8. Free-surface particles
+(torchsph.free_surface) get the Dirichlet row p = p_s = fs_offset dx |grad p*| (the surface
+half a spacing beyond them; grad p* = rho g, or with ``surface_extrapolation = lagged`` the
+previous step's G p), and the missing (air) part of their neighbours' supports holds ghosts
 p_i + grad p* . x_gi in L_p (a constant flux -2 grad p* . sum_j V_j gradW_ij, the ISPH
 scheme's rule): without these air ghosts a resting tank goes unstable after ~1 s. A domain
 without a free surface pins p = 0 at one fluid particle (the gauge) and projects the continuity
@@ -679,8 +686,8 @@ class VMS(nn.Module):
         u_ref: float = 1.0,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
-        walls: str = "adami",
-        surface_extrapolation: str = "lagged",
+        walls: str = "mirror",
+        surface_extrapolation: str = "gravity",
         anchor_radius: float = 0.9,
         solver: dict | None = None,
     ):
@@ -1182,7 +1189,7 @@ CONFIG_KEYS = {
     ),
     "velocity_block": _str({"auto", "multigrid", "jacobi"}),
     "cahouet_chabard": _bool(),
-    "walls": _str({"adami", "mirror"}),
+    "walls": _str({"adami", "mirror"}, nullable=True),
     "surface_extrapolation": _str({"gravity", "lagged"}),
     "anchor_radius": _num(lambda v: 0 < v <= 1, "a number in (0, 1] (fraction of the support)"),
 }
@@ -1223,6 +1230,10 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
     scene_defaults(kw, scene)
     if kw.get("shifting_walls") is None:
         kw["shifting_walls"] = "tangential" if scene.disordering else "free"
+    if kw.get("walls") is None:  # mirrored walls need the consistent difference gradient
+        plain = kw.get("pairing", "consistent") == "consistent"
+        plain = plain and kw.get("operators", "standard") != "second_order"
+        kw["walls"] = "mirror" if plain else "adami"
     return VMS(
         neighbours=neighbours,
         rho0=scene.rho0,
