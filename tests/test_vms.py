@@ -467,3 +467,21 @@ def test_operator_set_keys():
         make(["scene=hydrostatic", "scheme.walls=mirror", "scheme.pairing=adjoint"])
     with pytest.raises(ConfigError, match="scheme.walls"):
         make(["scene=hydrostatic", "scheme.walls=ghost"])
+
+
+def test_unanchored_fluid_gets_one_dirichlet_row():
+    """The pinning is wired into the block system: with the surface marks removed, the tank's
+    fluid is one component without a Dirichlet particle, and exactly one row (the smallest
+    fluid id) becomes p = 0; the step's solve then converges."""
+    sim = make(["scene=hydrostatic", "scene.dx=0.05"])
+    s, pairs = sim.neighbours.update(sim.initial_state())
+    vms = sim.scheme
+    vms.dirichlet_mask = lambda state, pairs: torch.zeros_like(state.kind, dtype=torch.bool)
+    sysm = vms.system(s, pairs, dt=1e-3)
+    fluid = s.kind == 0
+    assert int(sysm.dirichlet.sum()) == 1
+    pinned = torch.nonzero(sysm.dirichlet).flatten()
+    assert int(s.id[pinned]) == int(s.id[fluid].min())
+    assert float(sysm.p_dir[pinned]) == 0.0
+    _, X = vms.solve(s, pairs, 1e-3)
+    assert vms.last_stats["converged"] and vms.last_stats["n_pinned"] == 1

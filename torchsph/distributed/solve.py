@@ -138,7 +138,7 @@ def unanchored_roots(
     from ..linalg.poisson import connected_components
 
     N = unknown.numel()
-    keep = torch.ones_like(i, dtype=torch.bool) if anchor is None else anchor
+    keep = torch.ones_like(i, dtype=torch.bool) if anchor is None else anchor.bool()
     rows = torch.nonzero(unknown).flatten()
     n = int(rows.numel())
     pos = torch.full((N,), -1, dtype=torch.int64, device=i.device)

@@ -165,8 +165,10 @@ class ParticleLaplacian:
             )
         i, j = i.to(torch.int64), j.to(torch.int64)
         a = a.to(V.dtype)
-        if anchor is not None and anchor.shape != i.shape:
-            raise ValueError(f"anchor must have the pairs' shape {tuple(i.shape)}")
+        if anchor is not None:
+            if anchor.shape != i.shape:
+                raise ValueError(f"anchor must have the pairs' shape {tuple(i.shape)}")
+            anchor = anchor.bool()
         if i.numel() > 1:
             key = i * N + j
             if not bool((key[1:] > key[:-1]).all()):

@@ -219,6 +219,8 @@ class ISPH(nn.Module):
             )
         self.surface_extrapolation = surface_extrapolation
         self.wall_guard = float(wall_guard)
+        if not 0.5 <= anchor_radius <= 1.0:
+            raise ValueError(f"scheme.anchor_radius = {anchor_radius}: allowed [0.5, 1]")
         self.anchor_radius = float(anchor_radius)
         if walls not in ("active", "mirror"):
             raise ValueError(f"scheme.walls = {walls!r}: allowed 'active', 'mirror'")
@@ -668,7 +670,7 @@ class ISPH(nn.Module):
             rhs_f = rhs_f - mean[0] / mean[1]
             rhs_f = torch.where(active, rhs_f, torch.zeros_like(rhs_f))
         anchor = None
-        if self.anchor_radius < 1.0:  # nearly detached clusters are pinned too
+        if self.free_surface and self.anchor_radius < 1.0:  # nearly detached clusters too
             anchor = pairs.r_ij < self.anchor_radius * self.neighbours.kernel.support
         A = self._laplacian(
             state, pairs, a, V, dirichlet=surface, active=active, isolated="pin", anchor=anchor
@@ -816,7 +818,9 @@ CONFIG_KEYS = {
     "time_integration": _str({"midpoint", "euler"}),
     "pressure_gradient": _str({"sum", "difference"}),
     "wall_guard": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx; 0 = off)"),
-    "anchor_radius": _num(lambda v: 0 < v <= 1, "a number in (0, 1] (fraction of the support)"),
+    "anchor_radius": _num(
+        lambda v: 0.5 <= v <= 1, "a number in [0.5, 1] (fraction of the support)"
+    ),
     "shifting": _num(
         lambda v: 0 <= v <= 10, "a number in [0, 10] or null (scene default)", nullable=True
     ),

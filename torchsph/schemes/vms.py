@@ -317,7 +317,9 @@ class BlockSystem:
         # ---- scaled coefficients
         self.cv = (1.0 - beta) * dt * nu  # implicit viscous weight [m^2]
         self.p_scale = rho * h / dt  # p = p_scale q
-        self.diag_L = scatter_sum(-self.a, self.row, nf)  # sum_j |a_ij| per fluid row
+        # sum_j |a_ij| per fluid row of L_p (mirrored walls: the wall pairs are not in it)
+        a_p = self.a if self.dp_wall is None else torch.where(self.wj, 0 * self.a, self.a)
+        self.diag_L = scatter_sum(-a_p, self.row, nf)
         # air ghosts: the missing part of a truncated support carries p_i + grad p* . x_gi,
         # so sum_missing a_ig (p_i - p_g) = -2 grad p* . sum_j V_j gradW_ij (a constant)
         self.air = None
@@ -643,6 +645,12 @@ class VMS(nn.Module):
         correction_cond_max: Bonet-Lok rows above this condition number use the plain kernel
             gradient (``operators.correction_matrix``); None/0: determinant test only.
         time_integration: 'euler' (system at x^n, the report) | 'midpoint' (at x^n + dt/2 u^n).
+        walls: 'mirror' (pair-wise p_w - p_i = rho (g - a_w) . (x_w - x_i)) | 'adami' (Shepard
+            extrapolation) | None (mirror, or adami with pairing adjoint / operators
+            second_order). surface_extrapolation: grad p* of the surface value and air
+            ghosts, 'gravity' (rho g) | 'lagged' (previous G p). anchor_radius: pairs inside
+            this fraction of the support count as connections when pinning droplets and
+            nearly detached clusters (p = 0 at one particle).
         solver: the validated solver group (method cg is run as gmres; preconditioner
             multigrid | jacobi | none chooses the Schur block; rtol, atol, maxiter, restart,
             divergence_factor, raise_on_fail and the multigrid options are used).
@@ -686,7 +694,7 @@ class VMS(nn.Module):
         u_ref: float = 1.0,
         velocity_block: str = "auto",
         cahouet_chabard: bool = True,
-        walls: str = "mirror",
+        walls: str | None = None,
         surface_extrapolation: str = "gravity",
         anchor_radius: float = 0.9,
         solver: dict | None = None,
@@ -728,6 +736,8 @@ class VMS(nn.Module):
                 "viscous Laplacian reads the walls' ghost velocities)"
             )
         self.operators = operators
+        if walls is None:  # mirrored walls need the consistent difference gradient
+            walls = "mirror" if pairing == "consistent" and operators != "second_order" else "adami"
         if walls not in ("adami", "mirror"):
             raise ValueError(f"scheme.walls = {walls!r}: allowed 'adami', 'mirror'")
         if walls == "mirror" and (pairing != "consistent" or operators == "second_order"):
@@ -742,6 +752,11 @@ class VMS(nn.Module):
                 "'lagged'"
             )
         self.surface_extrapolation = surface_extrapolation
+        if not 0.5 <= anchor_radius <= 1.0:
+            raise ValueError(
+                f"scheme.anchor_radius = {anchor_radius}: allowed [0.5, 1] (fraction of the "
+                "support; below ~0.4 even lattice neighbours would not count as connections)"
+            )
         self.anchor_radius = float(anchor_radius)
         self._n_pinned = None
         self.shifting, self.u_ref = float(shifting), float(u_ref)
@@ -902,9 +917,12 @@ class VMS(nn.Module):
         p_dir = self.surface_pressure(state, gp, normal) if gp is not None else None
         if self.free_surface:  # droplets and nearly detached clusters: p = 0 at one particle
             fluid = state.kind == FLUID
-            anchor = None
-            if self.anchor_radius < 1.0:
-                anchor = pairs.r_ij < self.anchor_radius * self.neighbours.kernel.support
+            if self.domain is not None:  # the owners' surface marks on the ghosts
+                h = self.domain.halo_update(torch.stack([dirichlet.to(V.dtype), p_dir], dim=1))
+                dirichlet, p_dir = h[:, 0] > 0.5, h[:, 1]
+            # the pairs inside anchor_radius x support count as connections (the list holds
+            # pairs out to support + skin: at 1 those beyond the support are left out too)
+            anchor = pairs.r_ij < self.anchor_radius * self.neighbours.kernel.support
             pin = unanchored_roots(
                 pairs.i,
                 pairs.j,
@@ -1191,7 +1209,9 @@ CONFIG_KEYS = {
     "cahouet_chabard": _bool(),
     "walls": _str({"adami", "mirror"}, nullable=True),
     "surface_extrapolation": _str({"gravity", "lagged"}),
-    "anchor_radius": _num(lambda v: 0 < v <= 1, "a number in (0, 1] (fraction of the support)"),
+    "anchor_radius": _num(
+        lambda v: 0.5 <= v <= 1, "a number in [0.5, 1] (fraction of the support)"
+    ),
 }
 
 
@@ -1230,10 +1250,6 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> VMS:
     scene_defaults(kw, scene)
     if kw.get("shifting_walls") is None:
         kw["shifting_walls"] = "tangential" if scene.disordering else "free"
-    if kw.get("walls") is None:  # mirrored walls need the consistent difference gradient
-        plain = kw.get("pairing", "consistent") == "consistent"
-        plain = plain and kw.get("operators", "standard") != "second_order"
-        kw["walls"] = "mirror" if plain else "adami"
     return VMS(
         neighbours=neighbours,
         rho0=scene.rho0,
