@@ -108,8 +108,9 @@ def test_validate_lobovsky_coarse_through_impact(tmp_path):
         pytest.param(
             "vms",
             marks=pytest.mark.xfail(
-                reason="VMS wall pressure at dx = 1 cm is spiky (S1 peak P* 10.5 in one-step "
-                "spikes; the mean level matches the experiment): not solved yet",
+                reason="VMS wall pressure at dx = 1 cm is spiky (mirrored walls: S1 peak P* "
+                "20.6 in one-step spikes, a fast bed layer arrives at t* = 1.98; the S1 "
+                "impulse matches the experiment, 1.24 against 1.23): not solved yet",
                 strict=False,
             ),
         ),
