@@ -20,21 +20,20 @@ import json
 import os
 import time
 
-import h5py
 import numpy as np
 import torch
 
 from torchsph.cli import compose
+from torchsph.io.reader import RunFile
 from torchsph.simulation import Simulation
 
 
 def state_from_frame(sim: Simulation, h5: str, frame: int):
     """The simulation's initial state with x, v, p, rho of ``frame`` (matched by particle id)."""
-    with h5py.File(h5, "r") as f:
-        keys = sorted(f["frames"].keys())
-        fr = f["frames"][keys[frame]]
-        data = {k: torch.as_tensor(fr[k][:]) for k in ("id", "x", "v", "p", "rho")}
-        t = float(fr.attrs["t"])
+    with RunFile(h5) as rf:
+        fr = rf.frame(frame)
+    data = {k: torch.as_tensor(fr[k]) for k in ("id", "x", "v", "p", "rho")}
+    t = fr["t"]
     s0 = sim.initial_state()
     ids = data["id"].long()
     rows = torch.argsort(s0.id)[ids]

@@ -176,7 +176,8 @@ class ParticleLaplacian:
                 i, j, a = i[perm], j[perm], a[perm]
                 anchor = None if anchor is None else anchor[perm]
             del key
-        self._anchor = anchor
+        self._anchor = anchor  # read by _build (anchor pairs among the unknowns' pairs)
+        self._anchor_u = self._anchor_lift = None
         dev = V.device
         act = torch.ones(N, dtype=torch.bool, device=dev) if active is None else active.bool()
         dirm = torch.zeros(N, dtype=torch.bool, device=dev) if dirichlet is None else dirichlet
@@ -212,9 +213,7 @@ class ParticleLaplacian:
                     )
                 self.pinned[self.index[roots]] = True
                 self._build(i, j, a, V, dirm | self.pinned, index_dtype)
-        del self._row_u, self._col_u, self._anchor
-        self.__dict__.pop("_anchor_u", None)
-        self.__dict__.pop("_anchor_lift", None)
+        del self._row_u, self._col_u, self._anchor, self._anchor_u, self._anchor_lift
         self.setup_seconds = time.perf_counter() - t0
 
     def _build(self, i, j, a, V, dirm, index_dtype):

@@ -163,6 +163,24 @@ class _Shifted:
         return self._diag
 
 
+def resolve_walls(walls: str | None, pairing: str, operators: str) -> str:
+    """The wall model for ``scheme.walls`` (None: mirror where the pairing and operator set
+    allow it, else adami); raises ValueError for an unknown or unsupported combination (mirrored
+    walls need the consistent difference gradient)."""
+    plain = pairing == "consistent" and operators != "second_order"
+    if walls is None:
+        return "mirror" if plain else "adami"
+    if walls not in ("adami", "mirror"):
+        raise ValueError(f"scheme.walls = {walls!r}: allowed 'adami', 'mirror'")
+    if walls == "mirror" and not plain:
+        raise ValueError(
+            f"scheme.walls = mirror with scheme.pairing = {pairing}, scheme.operators = "
+            f"{operators}: mirrored walls need pairing = consistent and operators = standard or "
+            "corrected (a difference gradient); use scheme.walls = adami"
+        )
+    return walls
+
+
 class BlockSystem:
     """The scaled VMS block system of one step, applied matrix-free.
 
@@ -247,14 +265,7 @@ class BlockSystem:
         if pairing not in ("adjoint", "consistent"):
             raise ValueError(f"pairing = {pairing!r}: allowed 'adjoint', 'consistent'")
         self.pairing = pairing
-        if walls not in ("adami", "mirror"):
-            raise ValueError(f"walls = {walls!r}: allowed 'adami', 'mirror'")
-        if walls == "mirror" and (pairing != "consistent" or operators == "second_order"):
-            raise ValueError(
-                "walls = 'mirror' needs pairing = 'consistent' and a difference gradient "
-                f"(got pairing = {pairing!r}, operators = {operators!r})"
-            )
-        self.walls = walls
+        self.walls = resolve_walls(walls, pairing, operators)
         self.no_slip = no_slip
         self.v_wall = v_wall
         self.pairs_all = pairs
@@ -450,7 +461,9 @@ class BlockSystem:
         dp = Pf[self.j] - Pf[self.i]
         if self.dp_wall is None:
             return dp
-        return torch.where(self.wj, self.dp_wall if const else torch.zeros_like(dp), dp)
+        if const:
+            return torch.where(self.wj, self.dp_wall, dp)
+        return dp.masked_fill(self.wj, 0.0)
 
     def _grad_pairs(self, Pf: torch.Tensor, dp: torch.Tensor) -> torch.Tensor:
         """Per-pair gradient terms: adjoint V_j (p_i L_i + p_j L_j) gradW_ij, or consistent
@@ -736,16 +749,7 @@ class VMS(nn.Module):
                 "viscous Laplacian reads the walls' ghost velocities)"
             )
         self.operators = operators
-        if walls is None:  # mirrored walls need the consistent difference gradient
-            walls = "mirror" if pairing == "consistent" and operators != "second_order" else "adami"
-        if walls not in ("adami", "mirror"):
-            raise ValueError(f"scheme.walls = {walls!r}: allowed 'adami', 'mirror'")
-        if walls == "mirror" and (pairing != "consistent" or operators == "second_order"):
-            raise ValueError(
-                "scheme.walls = mirror needs scheme.pairing = consistent and operators = standard "
-                f"or corrected (got pairing = {pairing!r}, operators = {operators!r})"
-            )
-        self.walls = walls
+        self.walls = resolve_walls(walls, pairing, operators)
         if surface_extrapolation not in ("gravity", "lagged"):
             raise ValueError(
                 f"scheme.surface_extrapolation = {surface_extrapolation!r}: allowed 'gravity', "
@@ -758,7 +762,6 @@ class VMS(nn.Module):
                 "support; below ~0.4 even lattice neighbours would not count as connections)"
             )
         self.anchor_radius = float(anchor_radius)
-        self._n_pinned = None
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         self._a_shift = 0.0
         self._S_ref = None
@@ -915,6 +918,7 @@ class VMS(nn.Module):
         normal = outward_normal(V, pairs) if self.free_surface else None
         dirichlet = self.dirichlet_mask(state, pairs)
         p_dir = self.surface_pressure(state, gp, normal) if gp is not None else None
+        pin = None
         if self.free_surface:  # droplets and nearly detached clusters: p = 0 at one particle
             fluid = state.kind == FLUID
             if self.domain is not None:  # the owners' surface marks on the ghosts
@@ -932,7 +936,6 @@ class VMS(nn.Module):
                 anchor=anchor,
                 domain=self.domain,
             )
-            self._n_pinned = pin
             dirichlet = dirichlet | pin
             p_dir = torch.where(pin, torch.zeros_like(p_dir), p_dir)
         sysm = BlockSystem(
@@ -964,6 +967,7 @@ class VMS(nn.Module):
             a_wall=state.extra.get("a_wall"),
         )
         sysm.normal = normal  # outward free-surface normals (N, d) or None (shifting)
+        sysm.pinned = pin  # (N,) bool: droplets / detached clusters made Dirichlet, or None
         return sysm
 
     def preconditioner(self, sysm: BlockSystem, pairs: Pairs, state: ParticleState):
@@ -1043,7 +1047,7 @@ class VMS(nn.Module):
             "beta": sysm.beta,
             "velocity_multigrid": int(M.velocity == "multigrid"),
             "n_dirichlet": int(self._count(sysm.dirichlet)),
-            "n_pinned": int(self._count(self._n_pinned)) if self.free_surface else 0,
+            "n_pinned": 0 if sysm.pinned is None else int(self._count(sysm.pinned)),
             "operator_fallback": 0 if sysm.ops is None else sysm.ops.n_fallback,
         }
         finite = torch.isfinite(res.x).all().to(b.dtype).reshape(1)
@@ -1231,14 +1235,10 @@ def cross_check(cfg: dict) -> None:
             "Laplacian needs the no-slip ghost velocities; use operators=standard"
         )
     sch = cfg["scheme"]
-    if sch.get("walls") == "mirror" and (
-        sch.get("pairing", "consistent") != "consistent" or ops == "second_order"
-    ):
-        raise ConfigError(
-            f"scheme.walls = mirror with scheme.pairing = {sch.get('pairing')}, scheme.operators "
-            f"= {ops}: mirrored walls need pairing = consistent and operators = standard or "
-            "corrected (a difference gradient); use scheme.walls = adami"
-        )
+    try:
+        resolve_walls(sch.get("walls"), sch.get("pairing", "consistent"), ops)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     _ = has_free_surface(cfg["scene"])
 
 
