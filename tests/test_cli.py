@@ -303,8 +303,17 @@ def test_interrupt_saves_the_last_completed_step(tmp_path, capsys, monkeypatch):
     ck = run_dir / "checkpoint.interrupted.pt"
     assert ck.exists()
     monkeypatch.setattr(WCSPH, "step", step)
-    rc, _ = _run(tmp_path, "restart", ["scene.t_end=0.05", f"restart={ck}"])
+    rc, _ = _run(tmp_path, "run", ["scene.t_end=0.05", f"restart={ck}"])
     assert rc == 0
+    # the run file keeps one /segments row per process: the interrupted one and the restart,
+    # contiguous in steps and time, each with its wall time
+    with h5py.File(run_dir / "hydrostatic.h5", "r") as f:
+        seg = {k: f["segments"][k][()] for k in f["segments"]}
+        t_last = max(float(f["frames"][k].attrs["t"]) for k in f["frames"])
+    assert seg["step_start"].tolist() == [0, 5] and seg["step_stop"][0] == 5
+    assert seg["t_start"][0] == 0.0 and seg["t_start"][1] == seg["t_stop"][0] > 0
+    assert seg["t_stop"][1] == pytest.approx(0.05) == t_last
+    assert (seg["seconds"] > 0).all() and (seg["threads"] == 1).all()
 
 
 def test_sigterm_saves_the_last_completed_step(tmp_path, capsys, monkeypatch):
@@ -332,3 +341,37 @@ def test_sigterm_saves_the_last_completed_step(tmp_path, capsys, monkeypatch):
     assert "interrupted (SIGTERM) at step" in err
     assert (run_dir / "checkpoint.interrupted.pt").exists()
     assert signal.getsignal(signal.SIGTERM) == before  # handler restored
+
+
+def test_failure_checkpoint_is_the_last_checked_state(tmp_path):
+    """A step failing after the last check saves that checked state with its own step count
+    and output schedule: a restart from it takes the same steps as an unbroken run."""
+    from torchsph.cli import compose
+    from torchsph.io.checkpoint import load_checkpoint
+    from torchsph.simulation import Simulation, SimulationError
+
+    cfg = compose([*BASE, "runtime.on_failure=stop", "runtime.dtype=float64"])
+    sim = Simulation.from_config(cfg)
+    s0 = sim.initial_state()
+    ref, _ = sim.run(s0, n_steps=30, check_every=10)
+    sim = Simulation.from_config(cfg)
+    real_step, calls = sim.scheme.step, {"n": 0}
+
+    def breaks_at_25(state, dt):
+        calls["n"] += 1
+        if calls["n"] == 25:
+            raise RuntimeError("solver blew up")
+        return real_step(state, dt)
+
+    sim.scheme.step = breaks_at_25
+    ck = tmp_path / "checkpoint.pt"
+    with pytest.raises(SimulationError, match="blew up"):
+        sim.run(sim.initial_state(), n_steps=30, check_every=10, checkpoint_path=ck)
+    payload = load_checkpoint(tmp_path / "checkpoint.failed.pt")
+    assert payload["step"] == 20  # the state of the last check, not the failing step's count
+    sim = Simulation.from_config(cfg)
+    state, step0, schedule = sim.restore(payload)
+    out, info = sim.run(state, n_steps=30 - step0, step0=step0, schedule=schedule)
+    assert info.steps == 10 and out.t == pytest.approx(ref.t, rel=1e-12)
+    order_a, order_b = torch.argsort(ref.id), torch.argsort(out.id)
+    assert torch.equal(ref.x[order_a], out.x[order_b])

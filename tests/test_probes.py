@@ -90,6 +90,11 @@ def test_validate_lobovsky_coarse_through_impact(tmp_path):
     # the first-impact peak is the run's peak here (the run ends inside the impact window)
     assert 2.0 <= s1["impact_peak_t*"] <= 3.4
     assert s1["impact_peak_P*"] == pytest.approx(s1["peak_P*"])
+    # the run's cost and particle count come with the metrics (the wall time from /segments)
+    r = m["run_summary"]
+    assert r["segments"] == 1 and r["wall_seconds"] > 0
+    assert r["steps"] > 0 and r["n_lost"] >= 0
+    assert r["n_fluid"] == int(round(0.6 / 0.03)) * int(round(0.3 / 0.03))
     # --t-star-max compares only the start (e.g. of a run that failed later): before the
     # impact no sensor has fired
     from torchsph import validate

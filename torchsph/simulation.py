@@ -387,22 +387,24 @@ class Simulation(nn.Module):
             writer.write_series("probes", self.probes.sample(state))
             next_probe = state.t + self.probe_every
         last_good = state
+        t_begin = state.t
         t0 = time.perf_counter()
         eps = 1e-12 * max(1.0, abs(t_end) if math.isfinite(t_end) else 1.0)
 
         def _save(path, pl):  # distributed: rank 0 holds the gathered payload
             return Path(path) if pl is None else save_checkpoint(path, pl)
 
-        def payload(s, st):
-            return self.checkpoint_payload(
-                s,
-                step=st,
-                schedule={
-                    "next_frame": next_frame,
-                    "next_checkpoint": next_ckpt,
-                    "next_probe": next_probe,
-                },
-            )
+        def _schedule():
+            return {
+                "next_frame": next_frame,
+                "next_checkpoint": next_ckpt,
+                "next_probe": next_probe,
+            }
+
+        def payload(s, st, schedule=None):
+            return self.checkpoint_payload(s, step=st, schedule=schedule or _schedule())
+
+        good = {"step": step0, "schedule": _schedule()}  # of last_good
 
         # SIGTERM (schedulers, kill) and an inherited-ignored SIGINT (a run started in the
         # background) stop the run like Ctrl-C: the last completed step is saved
@@ -441,6 +443,7 @@ class Simulation(nn.Module):
                     state = self.remove_lost(state, step)
                     self.check(state, step)
                     last_good = state
+                    good = {"step": step, "schedule": _schedule()}
                 if writer is not None and state.t >= next_frame - eps:
                     state = self.remove_lost(state, step)
                     self.check(state, step)
@@ -477,10 +480,14 @@ class Simulation(nn.Module):
                 fail = Path(checkpoint_path).with_suffix(".failed.pt")
                 if self.domain is not None:  # no collectives on the failure path
                     fail = fail.with_suffix(f".rank{self.domain.rank}.pt")
-                    pl = self.checkpoint_payload(last_good, step=step, schedule={}, gather=False)
+                    pl = self.checkpoint_payload(
+                        last_good, step=good["step"], schedule={}, gather=False
+                    )
                     save_checkpoint(fail, pl)
                 else:
-                    save_checkpoint(fail, payload(last_good, step))
+                    # the step count and output schedule of that state, so that a restart
+                    # numbers its steps and resamples its probes from there
+                    save_checkpoint(fail, payload(last_good, good["step"], good["schedule"]))
                 raise SimulationError(f"{exc}\nlast good state saved to {fail}") from exc
             if isinstance(exc, SimulationError):
                 raise
@@ -490,6 +497,19 @@ class Simulation(nn.Module):
                 signal.signal(sig, h)
             if bar is not None:
                 bar.close()
+            if writer is not None:  # this process's share of the run (kept across restarts)
+                writer.write_series(
+                    "segments",
+                    {
+                        "t_start": t_begin,
+                        "t_stop": state.t,
+                        "step_start": step0,
+                        "step_stop": step,
+                        "seconds": time.perf_counter() - t0,
+                        "threads": torch.get_num_threads(),
+                        "ranks": 1 if self.domain is None else self.domain.world,
+                    },
+                )
         if writer is not None and (writer.n_frames == 0 or writer.times[-1] < state.t - eps):
             writer.write_frame(state, extra_fields=self._frame_extras(state, writer))
             writer.write_series("diagnostics", self.diagnostics(state, step=step, dt=0.0))

@@ -99,6 +99,40 @@ def _moving_average(t: np.ndarray, y: np.ndarray, window: float) -> np.ndarray:
     return out
 
 
+def run_summary(f) -> dict:
+    """What the run cost and how its solves and particles fared, from an open run file:
+    ``wall_seconds`` (sum of ``/segments``; None for files written before segments were
+    recorded), ``segments``, ``steps`` (last step), per-step solver rows (``converged``
+    fraction, median and maximum ``iterations``, ``fallback`` count where recorded) and the
+    fluid particles removed (``n_lost``, of ``n_fluid`` in the first frame)."""
+    out: dict = {"wall_seconds": None, "segments": 0, "steps": None}
+    if "segments" in f:
+        seg = f["segments"]
+        out["wall_seconds"] = float(np.sum(seg["seconds"][()]))
+        out["segments"] = int(seg["seconds"].shape[0])
+        out["steps"] = int(seg["step_stop"][-1])
+    if "solver" in f:
+        sv = f["solver"]
+        it = sv["iterations"][()] if "iterations" in sv else np.zeros(0)
+        out["solver"] = {
+            "rows": int(sv["t"].shape[0]),
+            "converged_fraction": float(np.mean(sv["converged"][()]))
+            if "converged" in sv
+            else None,
+            "iterations_median": float(np.median(it)) if it.size else None,
+            "iterations_max": int(it.max()) if it.size else None,
+            "fallback": int(np.sum(sv["fallback"][()])) if "fallback" in sv else None,
+        }
+        if out["steps"] is None and "step" in sv:
+            out["steps"] = int(sv["step"][-1])
+    if "diagnostics" in f and "n_lost" in f["diagnostics"]:
+        out["n_lost"] = int(f["diagnostics"]["n_lost"][-1])
+    frames = sorted(f["frames"].keys()) if "frames" in f else []
+    if frames and "kind" in f["frames"][frames[0]]:
+        out["n_fluid"] = int(np.sum(f["frames"][frames[0]]["kind"][()] == 0))
+    return out
+
+
 def metrics(
     run: Path, *, data: Path = DATA, window: float = 1e-3, t_star_max: float | None = None
 ) -> dict:
@@ -113,6 +147,7 @@ def metrics(
             raise KeyError(f"{path}: no /probes series (run the dam_break scene)")
         pr = {k: f["probes"][k][()] for k in f["probes"].keys()}
         cfg = yaml.safe_load(f.attrs["config"])
+        summary = run_summary(f)
     sc = cfg["scene"]
     H, g, rho = float(sc["H"]), float(sc["g"]), float(sc["rho0"])
     if t_star_max is not None:
@@ -130,6 +165,7 @@ def metrics(
         "t_star_end": float(t_star[-1]) if len(t_star) else 0.0,
         "filter_window_s": window,
         "t_star_max": t_star_max,
+        "run_summary": summary,
         "sensors": {},
         "gauges": {},
     }
@@ -260,6 +296,18 @@ def main(argv=None) -> int:
         )
     for gname, v in m["gauges"].items():
         print(f"{gname:>6} RMS h/H {v['rms_h/H_mean']:.3f}")
+    r = m["run_summary"]
+    wall = "-" if r["wall_seconds"] is None else f"{r['wall_seconds']:.0f} s"
+    line = f"  run: {r['steps']} steps, wall {wall} ({r['segments']} segment(s))"
+    if "solver" in r:
+        sv = r["solver"]
+        line += (
+            f"; solves converged {sv['converged_fraction']:.2%}, iterations median "
+            f"{sv['iterations_median']} max {sv['iterations_max']}"
+        )
+    if "n_lost" in r:
+        line += f"; removed {r['n_lost']}" + (f" of {r['n_fluid']} fluid" if "n_fluid" in r else "")
+    print(line)
     print(f"wrote {out / 'lobovsky_metrics.json'} and {out / 'lobovsky_comparison.png'}")
     return 0
 

@@ -9,7 +9,12 @@ Stable layout of a run file ``<stem>.h5`` (outside tools rely on it):
   ``torch_version``, ``h5py_version``, ``hdf5_version``, ``device``, ``dtype``, ``scene``, ``dim``
   and everything passed in ``metadata``.
 - series groups (``/solver``, ``/probes``, ...): one resizable dataset per column, one row per
-  record: (n_rows,) for scalars, (n_rows, k) for 1-D values.
+  record: (n_rows,) for scalars, (n_rows, k) for 1-D values. Rows of groups with a ``t``
+  column after a restart time are dropped on resume; ``/segments`` (no ``t``: one row per
+  process that advanced the run, ``t_start``, ``t_stop`` [s], ``step_start``, ``step_stop``,
+  ``seconds`` of wall time, ``threads``, ``ranks``) keeps them all, so its ``seconds`` sum is
+  the compute spent on the file, recomputed spans after a restart from an earlier checkpoint
+  included.
 
 Crash safety (a kill at any moment leaves a readable file):
 
