@@ -148,9 +148,12 @@ def plot(rows: list[dict], png: Path) -> None:
     ax[2].set(ylabel="impact impulse / experiment's")
     ax[3].axhline(0.05, color="k", lw=0.8)
     ax[3].set(ylabel="gauge RMS h/H (solid t* <= 8, dotted <= 5.5)")
+    ticks = sorted({1e3 * r["dx"] for r in rows})
     for a in ax:
         a.set_xlabel("dx [mm]")
         a.set_xscale("log")
+        a.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        a.minorticks_off()
     ax[0].legend(fontsize=6, ncol=2)
     ax[1].legend(fontsize=7)
     fig.tight_layout()

@@ -375,3 +375,17 @@ def test_failure_checkpoint_is_the_last_checked_state(tmp_path):
     assert info.steps == 10 and out.t == pytest.approx(ref.t, rel=1e-12)
     order_a, order_b = torch.argsort(ref.id), torch.argsort(out.id)
     assert torch.equal(ref.x[order_a], out.x[order_b])
+
+
+def test_report_experiment_composes():
+    """experiment=lobovsky_report composes with every scheme into the report's case."""
+    from torchsph.cli import compose
+    from torchsph.config import validate
+
+    for scheme in ("isph", "vms", "wcsph"):
+        extra = [] if scheme == "wcsph" else ["scheme.dt=1e-4"]
+        c = compose(["experiment=lobovsky_report", f"scheme={scheme}", *extra])
+        validate(c)  # every key known, every value allowed
+        assert c["scene"]["name"] == "dam_break" and c["scene"]["dx"] == 0.0025
+        assert c["scene"]["t_end"] == 1.4 and c["output"]["probe_every"] == 1e-4
+        assert c["neighbours"]["max_lost"] == 0.10

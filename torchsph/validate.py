@@ -125,8 +125,12 @@ def run_summary(f) -> dict:
         }
         if out["steps"] is None and "step" in sv:
             out["steps"] = int(sv["step"][-1])
-    if "diagnostics" in f and "n_lost" in f["diagnostics"]:
-        out["n_lost"] = int(f["diagnostics"]["n_lost"][-1])
+    if "diagnostics" in f:
+        dg = f["diagnostics"]
+        if "n_lost" in dg:
+            out["n_lost"] = int(dg["n_lost"][-1])
+        if out["steps"] is None and "step" in dg:
+            out["steps"] = int(dg["step"][-1])
     frames = sorted(f["frames"].keys()) if "frames" in f else []
     if frames and "kind" in f["frames"][frames[0]]:
         out["n_fluid"] = int(np.sum(f["frames"][frames[0]]["kind"][()] == 0))
