@@ -10,9 +10,10 @@ over the experiment's, gauge RMS).
     python benchmarks/lobovsky_table.py runs/isph_0.01_cond10 runs/vms_0.005_mg ... \\
         [--wall runs/vms_0.005_mg=4282] [--out lobovsky_table]
 
-Wall time comes from the run file's ``/segments`` (every process that advanced the run);
-files written before segments were recorded have none: ``--wall RUN=SECONDS`` supplies it
-(from the run's log, the ``... steps to t = ... s in S s`` line) and the table marks it so.
+Wall time comes from the run file's ``/segments`` (every process that advanced the run) where
+they cover it from step 0; files written before segments were recorded have none (or only
+the later processes'): ``--wall RUN=SECONDS`` supplies it (from the run's log, the ``... steps
+to t = ... s in S s`` line; it wins over ``/segments``) and the table marks it so.
 Writes runs/bench/<out>.csv, .json, .md and .png; prints the markdown table.
 """
 
@@ -41,12 +42,15 @@ def row(run: Path, wall: float | None) -> dict:
         "scheme": m["scheme"],
         "dx": m["dx"],
         "t_star_end": round(m["t_star_end"], 3),
-        "wall_s": r["wall_seconds"] if r["wall_seconds"] is not None else wall,
-        "wall_from": "segments" if r["wall_seconds"] is not None else ("log" if wall else None),
+        # an explicit --wall wins; /segments only where it covers the run from step 0
+        "wall_s": wall if wall is not None else (r["wall_seconds"] if r["wall_complete"] else None),
+        "wall_from": "log" if wall is not None else ("segments" if r["wall_complete"] else None),
         "steps": r["steps"],
         "iterations_median": sv.get("iterations_median"),
         "iterations_max": sv.get("iterations_max"),
         "converged_fraction": sv.get("converged_fraction"),
+        # removed = fluid in the first frame - in the last (the run's own counter beside it)
+        "removed": r["n_fluid"] - r["n_fluid_end"] if "n_fluid_end" in r else r.get("n_lost"),
         "n_lost": r.get("n_lost"),
         "n_fluid": r.get("n_fluid"),
     }
@@ -83,10 +87,10 @@ def markdown(rows: list[dict]) -> str:
         )
         wall = _f(r["wall_s"], "{:,.0f}") + (" (log)" if r["wall_from"] == "log" else "")
         lost = "-"
-        if r["n_lost"] is not None:
-            lost = f"{r['n_lost']:,}"
+        if r["removed"] is not None:
+            lost = f"{r['removed']:,}"
             if r["n_fluid"]:
-                lost += f" ({100 * r['n_lost'] / r['n_fluid']:.1f} %)"
+                lost += f" ({100 * r['removed'] / r['n_fluid']:.1f} %)"
         lines.append(
             f"| {r['scheme']} | {r['dx']:g} | {r['t_star_end']:.2f} | {wall} | "
             f"{_f(r['steps'], '{:,}')} | "
@@ -179,7 +183,12 @@ def main(argv=None) -> int:
         if not sep:
             ap.error(f"--wall {item!r}: expected RUN=SECONDS")
         walls[str(Path(name))] = float(sec)
-    rows = [row(r, walls.get(str(r))) for r in a.runs]
+    unknown = set(walls) - {str(Path(r)) for r in a.runs}
+    if unknown:
+        ap.error(
+            f"--wall for {sorted(unknown)}: not among the runs given ({[str(r) for r in a.runs]})"
+        )
+    rows = [row(r, walls.get(str(Path(r)))) for r in a.runs]
     out = Path("runs/bench")
     out.mkdir(parents=True, exist_ok=True)
     stem = out / a.out

@@ -359,6 +359,8 @@ def test_failure_checkpoint_is_the_last_checked_state(tmp_path):
 
     def breaks_at_25(state, dt):
         calls["n"] += 1
+        if calls["n"] == 22:  # as if 3 particles were removed after the last check
+            sim.n_lost += 3
         if calls["n"] == 25:
             raise RuntimeError("solver blew up")
         return real_step(state, dt)
@@ -368,7 +370,9 @@ def test_failure_checkpoint_is_the_last_checked_state(tmp_path):
     with pytest.raises(SimulationError, match="blew up"):
         sim.run(sim.initial_state(), n_steps=30, check_every=10, checkpoint_path=ck)
     payload = load_checkpoint(tmp_path / "checkpoint.failed.pt")
-    assert payload["step"] == 20  # the state of the last check, not the failing step's count
+    # the state of the last check with its own step count and removal counter, not the
+    # failing step's (a restart would count those particles twice)
+    assert payload["step"] == 20 and payload["counters"]["n_lost"] == 0
     sim = Simulation.from_config(cfg)
     state, step0, schedule = sim.restore(payload)
     out, info = sim.run(state, n_steps=30 - step0, step0=step0, schedule=schedule)

@@ -491,8 +491,8 @@ def _same_run_files(a: Path, b: Path):
                 continue
             assert sorted(fa[grp]) == sorted(fb[grp]), grp
             for col in fb[grp]:
-                if "seconds" in col:  # timings
-                    continue
+                if "seconds" in col or (grp == "segments" and col in ("ranks", "threads")):
+                    continue  # timings and the processes' own make-up
                 y = fb[grp][col][()]
                 np.testing.assert_allclose(fa[grp][col][()], y, rtol=1e-10, atol=1e-12, err_msg=col)
 

@@ -92,9 +92,10 @@ def test_validate_lobovsky_coarse_through_impact(tmp_path):
     assert s1["impact_peak_P*"] == pytest.approx(s1["peak_P*"])
     # the run's cost and particle count come with the metrics (the wall time from /segments)
     r = m["run_summary"]
-    assert r["segments"] == 1 and r["wall_seconds"] > 0
+    assert r["segments"] == 1 and r["wall_seconds"] > 0 and r["wall_complete"]
     assert r["steps"] > 0 and r["n_lost"] >= 0
     assert r["n_fluid"] == int(round(0.6 / 0.03)) * int(round(0.3 / 0.03))
+    assert r["n_fluid"] - r["n_fluid_end"] == r["n_lost"]  # the counter matches the frames
     # --t-star-max compares only the start (e.g. of a run that failed later): before the
     # impact no sensor has fired
     from torchsph import validate

@@ -401,10 +401,20 @@ class Simulation(nn.Module):
                 "next_probe": next_probe,
             }
 
-        def payload(s, st, schedule=None):
-            return self.checkpoint_payload(s, step=st, schedule=schedule or _schedule())
+        def payload(s, st):
+            return self.checkpoint_payload(s, step=st, schedule=_schedule())
 
-        good = {"step": step0, "schedule": _schedule()}  # of last_good
+        def _snapshot(st):  # what a checkpoint of last_good needs besides the state
+            nl = self.neighbours.nl
+            return {
+                "step": st,
+                "schedule": _schedule(),
+                "x_ref": None if nl is None else nl.x_ref,
+                "counters": self._counters(),
+                "scheme": getattr(self.scheme, "checkpoint_state", dict)(),
+            }
+
+        good = _snapshot(step0)  # of last_good
 
         # SIGTERM (schedulers, kill) and an inherited-ignored SIGINT (a run started in the
         # background) stop the run like Ctrl-C: the last completed step is saved
@@ -439,14 +449,14 @@ class Simulation(nn.Module):
                 if writer is not None and stats:  # numeric columns (not e.g. the method name)
                     num = {k: v for k, v in stats.items() if not isinstance(v, str)}
                     writer.write_series("solver", {"t": state.t, "step": step, **num})
-                if check_every and step % check_every == 0:
+                checked = bool(check_every) and step % check_every == 0
+                if checked:
                     state = self.remove_lost(state, step)
                     self.check(state, step)
-                    last_good = state
-                    good = {"step": step, "schedule": _schedule()}
                 if writer is not None and state.t >= next_frame - eps:
                     state = self.remove_lost(state, step)
                     self.check(state, step)
+                    checked = True
                     writer.write_frame(state, extra_fields=self._frame_extras(state, writer))
                     writer.write_series("diagnostics", self.diagnostics(state, step=step, dt=dt))
                     while next_frame <= state.t + eps:
@@ -455,6 +465,8 @@ class Simulation(nn.Module):
                     while next_ckpt <= state.t + eps:
                         next_ckpt += checkpoint_every
                     _save(checkpoint_path, payload(state, step))
+                if checked:  # after this step's frame and checkpoint moved the schedule on
+                    last_good, good = state, _snapshot(step)
                 if bar is not None:
                     el = time.perf_counter() - t0
                     bar.n = state.t
@@ -480,14 +492,12 @@ class Simulation(nn.Module):
                 fail = Path(checkpoint_path).with_suffix(".failed.pt")
                 if self.domain is not None:  # no collectives on the failure path
                     fail = fail.with_suffix(f".rank{self.domain.rank}.pt")
-                    pl = self.checkpoint_payload(
-                        last_good, step=good["step"], schedule={}, gather=False
-                    )
+                    pl = self.checkpoint_payload(last_good, snapshot=good, gather=False)
                     save_checkpoint(fail, pl)
                 else:
-                    # the step count and output schedule of that state, so that a restart
-                    # numbers its steps and resamples its probes from there
-                    save_checkpoint(fail, payload(last_good, good["step"], good["schedule"]))
+                    # with that state's step count, output schedule, list reference, removal
+                    # counters and scheme scalars: a restart continues from it exactly
+                    save_checkpoint(fail, self.checkpoint_payload(last_good, snapshot=good))
                 raise SimulationError(f"{exc}\nlast good state saved to {fail}") from exc
             if isinstance(exc, SimulationError):
                 raise
@@ -560,25 +570,45 @@ class Simulation(nn.Module):
             out["m"] = state.m
         return out or None
 
+    def _counters(self) -> dict:
+        return {"n_lost": self.n_lost, "n_spray": self.n_spray, "bulk": self._bulk_pairs}
+
     def checkpoint_payload(
-        self, state: ParticleState, *, step: int, schedule: dict, gather: bool = True
+        self,
+        state: ParticleState,
+        *,
+        step: int | None = None,
+        schedule: dict | None = None,
+        gather: bool = True,
+        snapshot: dict | None = None,
     ) -> dict | None:
+        """What a restart needs: the state, its step count and output schedule, the
+        neighbour list's reference positions, the removal counters and the scheme's scalars.
+        ``snapshot`` (step, schedule, x_ref, counters, scheme) gives them for an earlier state
+        than the current one (the failure checkpoint's last good state)."""
         from .io.checkpoint import state_to_dict
 
-        nl = self.neighbours.nl
+        snap = snapshot or {
+            "step": step,
+            "schedule": schedule or {},
+            "x_ref": None if self.neighbours.nl is None else self.neighbours.nl.x_ref,
+            "counters": self._counters(),
+            "scheme": getattr(self.scheme, "checkpoint_state", dict)(),
+        }
+        x_ref = snap["x_ref"]
         if self.domain is not None:  # all ranks' particles by global id, on rank 0
-            state, nl = (self.domain.gather(state) if gather else state), None
+            state, x_ref = (self.domain.gather(state) if gather else state), None
             if state is None:
                 return None
         return {
             "state": state_to_dict(state),
-            "step": int(step),
-            "x_ref": None if nl is None else nl.x_ref,
-            "schedule": {k: float(v) for k, v in schedule.items()},
+            "step": int(snap["step"]),
+            "x_ref": x_ref,
+            "schedule": {k: float(v) for k, v in snap["schedule"].items()},
             "config": getattr(self, "config", None) and _yaml(self.config),
             # scalars a scheme carries from step to step (e.g. VMS's tau reference values)
-            "scheme": getattr(self.scheme, "checkpoint_state", dict)(),
-            "counters": {"n_lost": self.n_lost, "n_spray": self.n_spray, "bulk": self._bulk_pairs},
+            "scheme": dict(snap["scheme"]),
+            "counters": dict(snap["counters"]),
         }
 
     def restore(self, payload: dict, *, device=None, dtype=None) -> tuple[ParticleState, int, dict]:

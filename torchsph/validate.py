@@ -102,13 +102,17 @@ def _moving_average(t: np.ndarray, y: np.ndarray, window: float) -> np.ndarray:
 def run_summary(f) -> dict:
     """What the run cost and how its solves and particles fared, from an open run file:
     ``wall_seconds`` (sum of ``/segments``; None for files written before segments were
-    recorded), ``segments``, ``steps`` (last step), per-step solver rows (``converged``
+    recorded; ``wall_complete`` False where the first segments are missing), ``segments``, ``steps`` (last step), per-step solver rows (``converged``
     fraction, median and maximum ``iterations``, ``fallback`` count where recorded) and the
-    fluid particles removed (``n_lost``, of ``n_fluid`` in the first frame)."""
-    out: dict = {"wall_seconds": None, "segments": 0, "steps": None}
+    fluid particles removed (the run's counter ``n_lost``; ``n_fluid`` and ``n_fluid_end`` in
+    the first and last frames)."""
+    out: dict = {"wall_seconds": None, "wall_complete": None, "segments": 0, "steps": None}
     if "segments" in f:
         seg = f["segments"]
         out["wall_seconds"] = float(np.sum(seg["seconds"][()]))
+        # False: the first rows predate /segments (or the run began from another folder's
+        # checkpoint), so the sum is only the later processes' share
+        out["wall_complete"] = bool(np.min(seg["step_start"][()]) == 0)
         out["segments"] = int(seg["seconds"].shape[0])
         out["steps"] = int(seg["step_stop"][-1])
     if "solver" in f:
@@ -123,17 +127,21 @@ def run_summary(f) -> dict:
             "iterations_max": int(it.max()) if it.size else None,
             "fallback": int(np.sum(sv["fallback"][()])) if "fallback" in sv else None,
         }
-        if out["steps"] is None and "step" in sv:
-            out["steps"] = int(sv["step"][-1])
+        if out["steps"] is None:  # one row per step (rows after a restart time are dropped)
+            out["steps"] = int(sv["t"].shape[0])
     if "diagnostics" in f:
         dg = f["diagnostics"]
         if "n_lost" in dg:
             out["n_lost"] = int(dg["n_lost"][-1])
         if out["steps"] is None and "step" in dg:
             out["steps"] = int(dg["step"][-1])
-    frames = sorted(f["frames"].keys()) if "frames" in f else []
-    if frames and "kind" in f["frames"][frames[0]]:
-        out["n_fluid"] = int(np.sum(f["frames"][frames[0]]["kind"][()] == 0))
+    try:  # a linked run file whose frames folder is gone has no readable frames
+        frames = sorted(f["frames"].keys()) if "frames" in f else []
+        if frames and "kind" in f["frames"][frames[0]]:
+            out["n_fluid"] = int(np.sum(f["frames"][frames[0]]["kind"][()] == 0))
+            out["n_fluid_end"] = int(np.sum(f["frames"][frames[-1]]["kind"][()] == 0))
+    except (KeyError, OSError):
+        pass
     return out
 
 
@@ -302,15 +310,20 @@ def main(argv=None) -> int:
         print(f"{gname:>6} RMS h/H {v['rms_h/H_mean']:.3f}")
     r = m["run_summary"]
     wall = "-" if r["wall_seconds"] is None else f"{r['wall_seconds']:.0f} s"
+    if r["wall_complete"] is False:
+        wall += " (later segments only)"
     line = f"  run: {r['steps']} steps, wall {wall} ({r['segments']} segment(s))"
     if "solver" in r:
         sv = r["solver"]
+        conv = sv["converged_fraction"]
         line += (
-            f"; solves converged {sv['converged_fraction']:.2%}, iterations median "
-            f"{sv['iterations_median']} max {sv['iterations_max']}"
+            f"; solves converged {'-' if conv is None else format(conv, '.2%')}, iterations "
+            f"median {sv['iterations_median']} max {sv['iterations_max']}"
         )
+    if "n_fluid_end" in r:
+        line += f"; fluid {r['n_fluid']} -> {r['n_fluid_end']}"
     if "n_lost" in r:
-        line += f"; removed {r['n_lost']}" + (f" of {r['n_fluid']} fluid" if "n_fluid" in r else "")
+        line += f" (removal counter {r['n_lost']})"
     print(line)
     print(f"wrote {out / 'lobovsky_metrics.json'} and {out / 'lobovsky_comparison.png'}")
     return 0
