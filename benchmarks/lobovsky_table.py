@@ -61,6 +61,8 @@ def row(run: Path, wall: float | None) -> dict:
         out[f"{s}_band_hi"] = v["exp_band_P*"][1]
         out[f"{s}_impulse"] = v["impulse_P*t*"]
         out[f"{s}_exp_impulse"] = v["exp_impulse_P*t*"]
+        out[f"{s}_plateau_mean"] = v["plateau_mean_P*"]
+        out[f"{s}_plateau_sd"] = v["plateau_sd_P*"]
     s1 = m["sensors"]["S1"]
     out["S1_first_impact"] = s1["first_impact_t*"]
     out["exp_first_impact"] = s1["exp_first_impact_t*"]
@@ -78,7 +80,7 @@ def markdown(rows: list[dict]) -> str:
     head = (
         "| scheme | dx [m] | t* end | wall [s] | steps | its median / max | removed | "
         "impact peak P* S1 / S2 / S3 / S4 | S1 first impact t* | impulse S1-S4 | "
-        "RMS h/H t* <= 8 | RMS h/H t* <= 5.5 |"
+        "RMS h/H t* <= 8 | RMS h/H t* <= 5.5 | P* t* 2.8-3.7 mean / sd S1, S2, S3 |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
@@ -101,6 +103,10 @@ def markdown(rows: list[dict]) -> str:
             + " / ".join(_f(r[f"{g}_rms"], "{:.3f}") for g in GAUGES)
             + " | "
             + " / ".join(_f(r[f"{g}_rms_5.5"], "{:.3f}") for g in GAUGES)
+            + " | "
+            + ", ".join(
+                _f(r[f"{s}_plateau_mean"]) + " / " + _f(r[f"{s}_plateau_sd"]) for s in SENSORS[:3]
+            )
             + " |"
         )
     return "\n".join(lines)

@@ -90,6 +90,11 @@ def test_validate_lobovsky_coarse_through_impact(tmp_path):
     # the first-impact peak is the run's peak here (the run ends inside the impact window)
     assert 2.0 <= s1["impact_peak_t*"] <= 3.4
     assert s1["impact_peak_P*"] == pytest.approx(s1["peak_P*"])
+    # the post-impact plateau (t* 2.8-3.7) is past this run's end; the experiment's is
+    # P* 0.90 +- 0.16 at S1 (Fig. 18 run)
+    assert s1["plateau_mean_P*"] is None
+    assert s1["exp_plateau_mean_P*"] == pytest.approx(0.90, abs=0.01)
+    assert s1["exp_plateau_sd_P*"] == pytest.approx(0.16, abs=0.01)
     # the run's cost and particle count come with the metrics (the wall time from /segments)
     r = m["run_summary"]
     assert r["segments"] == 1 and r["wall_seconds"] > 0 and r["wall_complete"]

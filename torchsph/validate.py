@@ -17,6 +17,8 @@ Reads the run's ``/probes`` series (pressure sensors S1-S4, gauges H1-H4), non-d
   impact and its decay; the same integral of the representative experimental run beside
   it): for an incompressible model the peak of a wall impact scales with the time resolution,
   the impulse does not;
+- per sensor the mean and standard deviation of the filtered P* over t* in [2.8, 3.7], after
+  the first impact, beside the experiment's (a noisy wall pressure: right mean, large spread);
 - per gauge: RMS error of h/H against each experimental series over t* in [0, 8] (and their
   mean).
 
@@ -53,6 +55,7 @@ GAUGE_FILES = {
 }
 T_STAR_MAX = 8.0
 IMPULSE_WINDOW = (2.0, 3.4)  # t* range of the first-impact impulse
+PLATEAU_WINDOW = (2.8, 3.7)  # t* range after the first impact: mean level and fluctuation
 
 
 def _load(path: Path) -> np.ndarray:
@@ -97,6 +100,21 @@ def _moving_average(t: np.ndarray, y: np.ndarray, window: float) -> np.ndarray:
     hi = np.clip(for_idx + half + 1, 0, len(y))
     out = (c[hi] - c[lo]) / (hi - lo)
     return out
+
+
+def _plateau(t_star, Pf, te, Pe) -> dict:
+    """Mean and standard deviation of the filtered P* over PLATEAU_WINDOW (after the first
+    impact), the run's and the representative experimental run's: a noisy wall pressure has
+    a right mean and a large spread, and its spread sets its peaks."""
+    lo, hi = PLATEAU_WINDOW
+    w, we = (t_star >= lo) & (t_star <= hi), (te >= lo) & (te <= hi)
+    done = len(t_star) and t_star[-1] >= hi
+    return {
+        "plateau_mean_P*": float(Pf[w].mean()) if done else None,
+        "plateau_sd_P*": float(Pf[w].std()) if done else None,
+        "exp_plateau_mean_P*": float(Pe[we].mean()),
+        "exp_plateau_sd_P*": float(Pe[we].std()),
+    }
 
 
 def run_summary(f) -> dict:
@@ -214,6 +232,7 @@ def metrics(
             "exp_first_impact_t*": float(te[first_e[0]]) if first_e.size else None,
             "impulse_P*t*": float(np.trapezoid(P[win], t_star[win])) if covered else None,
             "exp_impulse_P*t*": float(np.trapezoid(Pe[win_e], te[win_e])),
+            **_plateau(t_star, Pf, te, Pe),
         }
     for gname, series in exp["level"].items():
         h = pr[gname] / H
