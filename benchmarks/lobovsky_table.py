@@ -125,21 +125,13 @@ def plot(rows: list[dict], png: Path) -> None:
         rs = sorted((r for r in rows if r["scheme"] == sch), key=lambda r: r["dx"])
         dx = [1e3 * r["dx"] for r in rs]
         c = f"C{k}"
-        for s, mk in marks.items():
-            ax[0].plot(
-                dx,
-                [(r[f"{s}_impact_peak"] or math.nan) / r[f"{s}_band_hi"] for r in rs],
-                marker=mk,
-                color=c,
-                label=f"{sch} {s}",
-            )
-            ax[2].plot(
-                dx,
-                [(r[f"{s}_impulse"] or math.nan) / r[f"{s}_exp_impulse"] for r in rs],
-                marker=mk,
-                color=c,
-                label=f"{sch} {s}",
-            )
+        for s, mk in marks.items():  # ratios: impact peak / band top, impulse / experiment's
+            for a, num, den in (
+                (ax[0], "impact_peak", "band_hi"),
+                (ax[2], "impulse", "exp_impulse"),
+            ):
+                ratio = [(r[f"{s}_{num}"] or math.nan) / r[f"{s}_{den}"] for r in rs]
+                a.plot(dx, ratio, marker=mk, color=c, label=f"{sch} {s}")
         ax[1].plot(
             dx,
             [(r["S1_first_impact"] or math.nan) - r["exp_first_impact"] for r in rs],

@@ -49,18 +49,19 @@ def stats(P: np.ndarray, dt: float) -> dict:
 
 def from_series(run: str, lo: float, hi: float) -> dict:
     """Statistics of the run file's probe series over t* in [lo, hi]."""
-    import h5py
     import yaml
 
+    from torchsph.io.reader import RunFile
     from torchsph.validate import _run_file
 
-    with h5py.File(_run_file(Path(run)), "r") as f:
-        sc = yaml.safe_load(f.attrs["config"])["scene"]
-        t = f["probes/t"][()]
-        H, g, rho = float(sc["H"]), float(sc["g"]), float(sc["rho0"])
-        w = (t / math.sqrt(H / g) >= lo) & (t / math.sqrt(H / g) <= hi)
-        dt = float(np.median(np.diff(t[w])))
-        return {s: stats(f[f"probes/{s}"][()][w] / (rho * g * H), dt) for s in SENSORS}
+    with RunFile(_run_file(Path(run))) as rf:
+        sc = yaml.safe_load(rf.config)["scene"]
+        pr = rf.series("probes")
+    H, g, rho = float(sc["H"]), float(sc["g"]), float(sc["rho0"])
+    t_star = pr["t"] / math.sqrt(H / g)
+    w = (t_star >= lo) & (t_star <= hi)
+    dt = float(np.median(np.diff(pr["t"][w])))
+    return {s: stats(pr[s][w] / (rho * g * H), dt) for s in SENSORS}
 
 
 class _ProbeSink:

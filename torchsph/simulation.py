@@ -404,17 +404,7 @@ class Simulation(nn.Module):
         def payload(s, st):
             return self.checkpoint_payload(s, step=st, schedule=_schedule())
 
-        def _snapshot(st):  # what a checkpoint of last_good needs besides the state
-            nl = self.neighbours.nl
-            return {
-                "step": st,
-                "schedule": _schedule(),
-                "x_ref": None if nl is None else nl.x_ref,
-                "counters": self._counters(),
-                "scheme": getattr(self.scheme, "checkpoint_state", dict)(),
-            }
-
-        good = _snapshot(step0)  # of last_good
+        good = self._snapshot(step0, _schedule())  # what a checkpoint of last_good needs
 
         # SIGTERM (schedulers, kill) and an inherited-ignored SIGINT (a run started in the
         # background) stop the run like Ctrl-C: the last completed step is saved
@@ -466,7 +456,7 @@ class Simulation(nn.Module):
                         next_ckpt += checkpoint_every
                     _save(checkpoint_path, payload(state, step))
                 if checked:  # after this step's frame and checkpoint moved the schedule on
-                    last_good, good = state, _snapshot(step)
+                    last_good, good = state, self._snapshot(step, _schedule())
                 if bar is not None:
                     el = time.perf_counter() - t0
                     bar.n = state.t
@@ -570,8 +560,17 @@ class Simulation(nn.Module):
             out["m"] = state.m
         return out or None
 
-    def _counters(self) -> dict:
-        return {"n_lost": self.n_lost, "n_spray": self.n_spray, "bulk": self._bulk_pairs}
+    def _snapshot(self, step: int, schedule: dict) -> dict:
+        """Everything of a checkpoint but the state, as of now: step count, output schedule,
+        the neighbour list's reference positions, removal counters, the scheme's scalars."""
+        nl = self.neighbours.nl
+        return {
+            "step": step,
+            "schedule": schedule,
+            "x_ref": None if nl is None else nl.x_ref,
+            "counters": {"n_lost": self.n_lost, "n_spray": self.n_spray, "bulk": self._bulk_pairs},
+            "scheme": getattr(self.scheme, "checkpoint_state", dict)(),
+        }
 
     def checkpoint_payload(
         self,
@@ -588,13 +587,7 @@ class Simulation(nn.Module):
         than the current one (the failure checkpoint's last good state)."""
         from .io.checkpoint import state_to_dict
 
-        snap = snapshot or {
-            "step": step,
-            "schedule": schedule or {},
-            "x_ref": None if self.neighbours.nl is None else self.neighbours.nl.x_ref,
-            "counters": self._counters(),
-            "scheme": getattr(self.scheme, "checkpoint_state", dict)(),
-        }
+        snap = snapshot or self._snapshot(step, schedule or {})
         x_ref = snap["x_ref"]
         if self.domain is not None:  # all ranks' particles by global id, on rank 0
             state, x_ref = (self.domain.gather(state) if gather else state), None

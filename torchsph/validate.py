@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .state import FLUID
+
 DATA = Path(__file__).resolve().parent / "data" / "lobovsky2014"
 RHO_G_H_MBAR = 29.34
 # peak pressure over 100 repetitions (mbar): median, 2.5 %, 97.5 % (Lobovsky et al. 2014)
@@ -120,10 +122,10 @@ def _plateau(t_star, Pf, te, Pe) -> dict:
 def run_summary(f) -> dict:
     """What the run cost and how its solves and particles fared, from an open run file:
     ``wall_seconds`` (sum of ``/segments``; None for files written before segments were
-    recorded; ``wall_complete`` False where the first segments are missing), ``segments``, ``steps`` (last step), per-step solver rows (``converged``
-    fraction, median and maximum ``iterations``, ``fallback`` count where recorded) and the
-    fluid particles removed (the run's counter ``n_lost``; ``n_fluid`` and ``n_fluid_end`` in
-    the first and last frames)."""
+    recorded; ``wall_complete`` False where the first segments are missing), ``segments``,
+    ``steps``, per-step solver rows (``converged`` fraction, median and maximum
+    ``iterations``, ``fallback`` count where recorded) and the fluid particles removed (the
+    run's counter ``n_lost``; ``n_fluid`` and ``n_fluid_end`` in the first and last frames)."""
     out: dict = {"wall_seconds": None, "wall_complete": None, "segments": 0, "steps": None}
     if "segments" in f:
         seg = f["segments"]
@@ -156,8 +158,8 @@ def run_summary(f) -> dict:
     try:  # a linked run file whose frames folder is gone has no readable frames
         frames = sorted(f["frames"].keys()) if "frames" in f else []
         if frames and "kind" in f["frames"][frames[0]]:
-            out["n_fluid"] = int(np.sum(f["frames"][frames[0]]["kind"][()] == 0))
-            out["n_fluid_end"] = int(np.sum(f["frames"][frames[-1]]["kind"][()] == 0))
+            n = {k: int(np.sum(f["frames"][frames[k]]["kind"][()] == FLUID)) for k in (0, -1)}
+            out["n_fluid"], out["n_fluid_end"] = n[0], n[-1]
     except (KeyError, OSError):
         pass
     return out
