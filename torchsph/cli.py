@@ -29,7 +29,7 @@ def run_from_config(cfg, run_dir: Path) -> Path:
     import torch
     from omegaconf import OmegaConf
 
-    from .config import ConfigError, validate
+    from .config.validate import ConfigError, validate
     from .io.checkpoint import load_checkpoint
     from .io.writer import RunWriter
     from .simulation import DTYPES, Simulation
@@ -198,7 +198,7 @@ def _hydra_main(argv: list[str]) -> int:
     import hydra
     from hydra.core.hydra_config import HydraConfig
 
-    from .config import ConfigError
+    from .errors import ConfigError
     from .io.checkpoint import CheckpointError
     from .simulation import RunInterrupted, SimulationError
 

@@ -16,7 +16,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .config import ConfigError, validate
+from .config.validate import validate
+from .errors import ConfigError, RunInterrupted, SimulationError
 from .kernels import make_kernel
 from .neighbours import NeighbourSearch
 from .operators import Neighbourhood
@@ -24,14 +25,6 @@ from .scenes import Scene, build_scene
 from .state import FLUID, ParticleState
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
-
-
-class SimulationError(RuntimeError):
-    """The run stopped: non-finite fields, particles outside the domain, solver failure."""
-
-
-class RunInterrupted(SimulationError):
-    """The run was interrupted (Ctrl-C / SIGINT); the last completed step was saved."""
 
 
 def make_scheme(

@@ -20,7 +20,7 @@ import torch
 
 from torchsph.state import ParticleState
 
-from .writer import atomic_replace, torchsph_version
+from .files import atomic_replace, torchsph_version
 
 __all__ = [
     "CHECKPOINT_VERSION",

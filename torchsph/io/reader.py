@@ -12,7 +12,7 @@ import pathlib
 import h5py
 import numpy as np
 
-from .writer import _sort_frame_names
+from .files import sort_frame_names
 
 __all__ = ["RunFile"]
 
@@ -41,7 +41,7 @@ class RunFile:
         if "frames" not in self._f:
             self._f.close()
             raise ValueError(f"{self.path} has no /frames group; not a torchsph run file")
-        self._names = _sort_frame_names(self._f["frames"].keys())
+        self._names = sort_frame_names(self._f["frames"].keys())
 
     # ------------------------------------------------------------------ frames
     def frames(self) -> list[str]:

@@ -32,18 +32,18 @@ Crash safety (a kill at any moment leaves a readable file):
 from __future__ import annotations
 
 import json
-import math
 import os
 import pathlib
 import shutil
-import sys
 import warnings
 from dataclasses import dataclass
-from importlib import metadata as _importlib_metadata
 
 import h5py
 import numpy as np
 import torch
+
+from .files import atomic_replace, fsync_dir, sort_frame_names, torchsph_version
+from .xdmf import write_xdmf
 
 __all__ = ["RunWriter", "DEFAULT_FIELDS", "atomic_replace", "fsync_dir", "torchsph_version"]
 
@@ -55,46 +55,6 @@ _SERIES_CHUNK_ROWS = 256
 
 
 # ---------------------------------------------------------------------------------- helpers
-def torchsph_version() -> str:
-    """The installed torchsph version, or ``torchsph.__version__``, or ``"unknown"``."""
-    try:
-        return _importlib_metadata.version("torchsph")
-    except _importlib_metadata.PackageNotFoundError:
-        pkg = sys.modules.get("torchsph")
-        return str(getattr(pkg, "__version__", "unknown"))
-
-
-def fsync_dir(directory: os.PathLike | str) -> None:
-    """fsync a directory so a rename in it is durable (no-op where unsupported)."""
-    try:
-        fd = os.open(os.fspath(directory), os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: os.PathLike | str) -> None:
-    fd = os.open(os.fspath(path), os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_replace(tmp: os.PathLike | str, dst: os.PathLike | str, *, fsync: bool = True) -> None:
-    """Move the finished file ``tmp`` over ``dst`` atomically (fsync file, rename, fsync dir)."""
-    if fsync:
-        _fsync_file(tmp)
-    os.replace(tmp, dst)
-    if fsync:
-        fsync_dir(pathlib.Path(dst).parent)
-
-
 def _to_numpy(value) -> np.ndarray:
     if isinstance(value, torch.Tensor):
         t = value.detach()
@@ -128,10 +88,6 @@ def _attr_value(value):
 
 def _frame_name(k: int) -> str:
     return f"{k:06d}"
-
-
-def _sort_frame_names(names) -> list[str]:
-    return sorted(names, key=lambda s: (int(s), s) if s.isdigit() else (math.inf, s))
 
 
 @dataclass
@@ -388,8 +344,6 @@ class RunWriter:
             self._write_main()
         self._closed = True
         if xdmf:
-            from .xdmf import write_xdmf
-
             write_xdmf(self._path, fsync=self._fsync)
         return self._path
 
@@ -538,7 +492,7 @@ class RunWriter:
             if "frames" not in f:
                 raise ValueError(f"cannot resume {self._path}: it has no /frames group")
             group = f["frames"]
-            for name in _sort_frame_names(group.keys()):
+            for name in sort_frame_names(group.keys()):
                 link = group.get(name, getlink=True)
                 try:
                     t = float(group[name].attrs["t"])

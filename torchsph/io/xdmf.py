@@ -18,7 +18,7 @@ import xml.etree.ElementTree as ET
 import h5py
 import numpy as np
 
-from .writer import _sort_frame_names, atomic_replace
+from .files import atomic_replace, sort_frame_names
 
 __all__ = ["write_xdmf", "write_xdmf_ranks"]
 
@@ -104,7 +104,7 @@ def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pa
     )
     files = [h5py.File(p, "r") for p in paths]
     try:
-        names = _sort_frame_names(files[0]["frames"].keys())
+        names = sort_frame_names(files[0]["frames"].keys())
         for f, p in zip(files, paths, strict=True):
             if sorted(f["frames"].keys()) != sorted(names):
                 raise ValueError(f"{p}: frames differ from {paths[0]}'s")
@@ -142,6 +142,6 @@ def write_xdmf(h5_path: os.PathLike | str, *, fsync: bool = True) -> pathlib.Pat
     with h5py.File(h5_path, "r") as f:
         if "frames" not in f:
             raise ValueError(f"{h5_path} has no /frames group; not a torchsph run file")
-        for name in _sort_frame_names(f["frames"].keys()):
+        for name in sort_frame_names(f["frames"].keys()):
             _frame_grid(series, f["frames"][name], f"{h5_path.name}:/frames/{name}", name)
     return _write(root, out, fsync)

@@ -55,7 +55,7 @@ CYCLES = ("V", "W")
 
 
 # ---------------------------------------------------------------------------- sparse helpers
-def _csr(crow, col, val, shape, index_dtype=torch.int32) -> torch.Tensor:
+def make_csr(crow, col, val, shape, index_dtype=torch.int32) -> torch.Tensor:
     if index_dtype == torch.int32 and max(shape) < 2**31 and val.numel() < 2**31:
         crow, col = crow.to(torch.int32), col.to(torch.int32)
     else:
@@ -80,7 +80,7 @@ def csr_from_coo(row, col, val, shape, *, index_dtype=torch.int32, coalesce=Fals
     c = key - r * n_cols
     crow = torch.zeros(n_rows + 1, device=val.device, dtype=torch.int64)
     crow[1:] = torch.cumsum(torch.bincount(r, minlength=n_rows), 0)
-    return _csr(crow, c, val, shape, index_dtype)
+    return make_csr(crow, c, val, shape, index_dtype)
 
 
 def csr_rows(A: torch.Tensor) -> torch.Tensor:
@@ -121,7 +121,7 @@ def csr_matmul(A: torch.Tensor, B: torch.Tensor, *, index_dtype=torch.int32) -> 
             C = A @ B
     if C.layout != torch.sparse_csr:
         C = C.to_sparse_csr()
-    return _csr(C.crow_indices(), C.col_indices(), C.values(), tuple(C.shape), index_dtype)
+    return make_csr(C.crow_indices(), C.col_indices(), C.values(), tuple(C.shape), index_dtype)
 
 
 def _col(v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -173,7 +173,9 @@ def hat_prolongation(
         if bool((dof < 0).any()):
             raise RuntimeError("constant prolongation: a fine point's own cell was dropped")
         crow = torch.arange(n + 1, device=dev, dtype=torch.int64)
-        return _csr(crow, dof, torch.ones(n, device=dev, dtype=dtype), (n, n_coarse), index_dtype)
+        return make_csr(
+            crow, dof, torch.ones(n, device=dev, dtype=dtype), (n, n_coarse), index_dtype
+        )
     if kind != "bilinear":
         raise ValueError(f"prolongation must be one of {PROLONGATIONS}, got {kind!r}")
     t = offset.clamp(-0.5, 0.5)
@@ -218,7 +220,7 @@ def hat_prolongation(
         )
     crow = torch.zeros(n + 1, device=dev, dtype=torch.int64)
     crow[1:] = torch.cumsum(valid.sum(1), 0)
-    return _csr(crow, col[valid], w[valid], (n, n_coarse), index_dtype)
+    return make_csr(crow, col[valid], w[valid], (n, n_coarse), index_dtype)
 
 
 def _coarsen_shape(shape):

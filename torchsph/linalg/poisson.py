@@ -63,8 +63,8 @@ from .multigrid import (
     CYCLES,
     PROLONGATIONS,
     BackgroundCellMultigrid,
-    _csr,
     csr_rows,
+    make_csr,
     spmv,
 )
 from .reduce import Reducer
@@ -230,7 +230,7 @@ class ParticleLaplacian:
         # diagonal by one SpMV of the (N x N) conductance matrix with ones (rows sorted)
         crow_all = torch.zeros(N + 1, device=dev, dtype=torch.int64)
         crow_all[1:] = torch.cumsum(torch.bincount(i, minlength=N), 0)
-        C = _csr(crow_all, j, w, (N, N), torch.int64)
+        C = make_csr(crow_all, j, w, (N, N), torch.int64)
         diag = spmv(C, torch.ones(N, device=dev, dtype=dtype))
         del C
         self.index = torch.nonzero(unk).flatten()
@@ -268,7 +268,7 @@ class ParticleLaplacian:
         cols.index_copy_(0, new_diag, ar)
         vals.index_copy_(0, new_diag, self.diag)
         crow = crow_off + torch.arange(n + 1, device=dev)
-        self._A = _csr(crow, cols, vals, (n, n), index_dtype)
+        self._A = make_csr(crow, cols, vals, (n, n), index_dtype)
         # ---- Dirichlet lift: b_i += sum_{j Dirichlet} V_i |a_ij| g_j
         self._lift_row = sel(pos, 0, sel(i, 0, ud))
         self._lift_j = sel(j, 0, ud)
@@ -401,7 +401,7 @@ class ParticleLaplacian:
 PRECONDITIONERS = ("none", "jacobi", "multigrid")
 FALLBACKS = ("none", "jacobi")
 
-_MG_KEYS = {
+MULTIGRID_KEYS = {
     "cycle": "cycle",
     "pre_sweeps": "pre_sweeps",
     "post_sweeps": "post_sweeps",
@@ -565,7 +565,7 @@ class PoissonSolver:
         self.reducer = reducer
 
     def multigrid_options(self) -> dict:
-        return {k: self.cfg[k] for k in _MG_KEYS}
+        return {k: self.cfg[k] for k in MULTIGRID_KEYS}
 
     def preconditioner(self, op: ParticleLaplacian, *, grid=None, x=None) -> Preconditioner:
         """The configured preconditioner for ``op`` (grid and x needed for multigrid)."""

@@ -10,32 +10,9 @@ validated ``solver`` group (implicit schemes) or None. A module may also define
 
 from __future__ import annotations
 
-import importlib
-from types import ModuleType
+from .registry import SCHEMES, available, scheme_module
 
-SCHEMES = {
-    "wcsph": "torchsph.schemes.wcsph",  # explicit weakly compressible SPH
-    "isph": "torchsph.schemes.isph",  # projection incompressible SPH
-    "vms": "torchsph.schemes.vms",  # velocity-pressure monolithic implicit, VMS-stabilised
-}
-
-
-def available() -> list[str]:
-    """Scheme names whose module is present."""
-    out = []
-    for name, mod in SCHEMES.items():
-        if importlib.util.find_spec(mod) is not None:
-            out.append(name)
-    return out
-
-
-def scheme_module(name) -> ModuleType:
-    """The module of scheme ``name``; ConfigError if the name is unknown."""
-    from ..config import ConfigError
-
-    if name not in SCHEMES or importlib.util.find_spec(SCHEMES[name]) is None:
-        raise ConfigError(f"scheme.name = {name!r}: allowed {available()}")
-    return importlib.import_module(SCHEMES[name])
+__all__ = ["SCHEMES", "available", "scheme_module", "scene_defaults"]
 
 
 def scene_defaults(kw: dict, scene, *, cond_max_free_surface: float = 0.0) -> dict:

@@ -79,7 +79,7 @@ from torch import nn
 
 from .. import free_surface
 from ..boundary import WallPairs, extrapolate_wall
-from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
+from ..config.keys import NONNEG, POS, ConfigError, boolean, has_free_surface, number, string
 from ..consistent import OPERATOR_SETS, Operators
 from ..distributed.solve import HaloOperator, owned_sum
 from ..linalg import (
@@ -801,32 +801,32 @@ class ISPH(nn.Module):
 
 # ---------------------------------------------------------------- configuration
 CONFIG_KEYS = {
-    "name": _str({"isph"}),
-    "alpha": _num(lambda v: 0 <= v <= 1, "a number in [0, 1]"),
-    "density": _str({"continuity", "summation"}),
-    "kernel_correction": _bool(),
-    "viscosity": _str({"explicit", "implicit"}),
-    "no_slip": _bool(),
-    "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
-    "dt": _num(*POS, nullable=True),
-    "u_floor": _num(*NONNEG),
-    "surface_method": _str(set(free_surface.METHODS)),
-    "surface_threshold": _num(*POS, nullable=True),
-    "surface_offset": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
-    "surface_extrapolation": _str({"none", "gravity", "lagged"}),
-    "walls": _str({"active", "mirror"}, nullable=True),
-    "time_integration": _str({"midpoint", "euler"}),
-    "pressure_gradient": _str({"sum", "difference"}),
-    "wall_guard": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx; 0 = off)"),
-    "anchor_radius": _num(
+    "name": string({"isph"}),
+    "alpha": number(lambda v: 0 <= v <= 1, "a number in [0, 1]"),
+    "density": string({"continuity", "summation"}),
+    "kernel_correction": boolean(),
+    "viscosity": string({"explicit", "implicit"}),
+    "no_slip": boolean(),
+    "cfl": number(lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "dt": number(*POS, nullable=True),
+    "u_floor": number(*NONNEG),
+    "surface_method": string(set(free_surface.METHODS)),
+    "surface_threshold": number(*POS, nullable=True),
+    "surface_offset": number(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
+    "surface_extrapolation": string({"none", "gravity", "lagged"}),
+    "walls": string({"active", "mirror"}, nullable=True),
+    "time_integration": string({"midpoint", "euler"}),
+    "pressure_gradient": string({"sum", "difference"}),
+    "wall_guard": number(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx; 0 = off)"),
+    "anchor_radius": number(
         lambda v: 0.5 <= v <= 1, "a number in [0.5, 1] (fraction of the support)"
     ),
-    "shifting": _num(
+    "shifting": number(
         lambda v: 0 <= v <= 10, "a number in [0, 10] or null (scene default)", nullable=True
     ),
-    "shifting_correction": _bool(),
-    "operators": _str(set(OPERATOR_SETS)),
-    "correction_cond_max": _num(
+    "shifting_correction": boolean(),
+    "operators": string(set(OPERATOR_SETS)),
+    "correction_cond_max": number(
         lambda v: v == 0 or v >= 1, "0 (off), a number >= 1, or null", nullable=True
     ),
 }

@@ -85,13 +85,13 @@ import torch
 from torch import nn
 
 from ..boundary import WallPairs
-from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
+from ..config.keys import NONNEG, POS, ConfigError, boolean, has_free_surface, number, string
 from ..consistent import OPERATOR_SETS, Operators
 from ..distributed.solve import owned_sum, unanchored_roots
 from ..free_surface import detect, outward_normal
 from ..linalg.adjoint import solve_with_adjoint
 from ..linalg.krylov import SolverError, bicgstab, gmres
-from ..linalg.multigrid import BackgroundCellMultigrid, _csr, csr_rows
+from ..linalg.multigrid import BackgroundCellMultigrid, csr_rows, make_csr
 from ..linalg.poisson import ParticleLaplacian
 from ..operators import Neighbourhood, Pairs, correction_matrix, dot, morris_weights, scatter_sum
 from ..shifting import fluid_speed_max, shift_displacement
@@ -152,7 +152,7 @@ class _Shifted:
         cols = A.col_indices().to(torch.int64)
         vals = c * A.values()
         vals = vals + torch.where(rows == cols, shift[rows], torch.zeros_like(vals))
-        self._A = _csr(A.crow_indices(), cols, vals, tuple(A.shape))
+        self._A = make_csr(A.crow_indices(), cols, vals, tuple(A.shape))
         self._diag = shift + c * lap.diagonal()
         self.index = lap.index
 
@@ -769,12 +769,12 @@ class VMS(nn.Module):
             raise ValueError(f"scheme.velocity_block = {velocity_block!r}")
         self.velocity_block = velocity_block
         self.cahouet_chabard = bool(cahouet_chabard)
-        from ..linalg.poisson import _MG_KEYS, DEFAULTS, validate_config
+        from ..linalg.poisson import DEFAULTS, MULTIGRID_KEYS, validate_config
 
         sol = validate_config(dict(solver or {k: v for k, v in DEFAULTS.items() if k != "name"}))
         self.solver_cfg = sol
         self.method = "bicgstab" if sol["method"] == "bicgstab" else "gmres"
-        self.mg_options = {k: sol[k] for k in _MG_KEYS}
+        self.mg_options = {k: sol[k] for k in MULTIGRID_KEYS}
         self.last_stats: dict = {}
 
     @property
@@ -1179,41 +1179,41 @@ class VMS(nn.Module):
 
 # ---------------------------------------------------------------- configuration
 CONFIG_KEYS = {
-    "name": _str({"vms"}),
-    "tau_dyn": _num(*POS),
-    "c1": _num(*NONNEG),
-    "c2": _num(*NONNEG),
-    "h_e": _num(*POS, nullable=True),
-    "dt": _num(*POS, nullable=True),
-    "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
-    "force_factor": _num(*POS),
-    "dt_max": _num(*POS, nullable=True),
-    "u_floor": _num(*NONNEG),
-    "correction": _bool(),
-    "no_slip": _bool(),
-    "fs_method": _str({"divergence", "number_density"}),
-    "fs_threshold": _num(*POS, nullable=True),
-    "fs_offset": _num(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
-    "pairing": _str({"adjoint", "consistent"}),
-    "dry_walls": _bool(),
-    "alpha": _num(lambda v: 0 <= v <= 1, "a number in [0, 1]"),
-    "air_ghosts": _bool(),
-    "oss": _bool(),
-    "wall_guard": _num(*NONNEG),
-    "shifting_walls": _str({"tangential", "free"}, nullable=True),
-    "correction_cond_max": _num(
+    "name": string({"vms"}),
+    "tau_dyn": number(*POS),
+    "c1": number(*NONNEG),
+    "c2": number(*NONNEG),
+    "h_e": number(*POS, nullable=True),
+    "dt": number(*POS, nullable=True),
+    "cfl": number(lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "force_factor": number(*POS),
+    "dt_max": number(*POS, nullable=True),
+    "u_floor": number(*NONNEG),
+    "correction": boolean(),
+    "no_slip": boolean(),
+    "fs_method": string({"divergence", "number_density"}),
+    "fs_threshold": number(*POS, nullable=True),
+    "fs_offset": number(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
+    "pairing": string({"adjoint", "consistent"}),
+    "dry_walls": boolean(),
+    "alpha": number(lambda v: 0 <= v <= 1, "a number in [0, 1]"),
+    "air_ghosts": boolean(),
+    "oss": boolean(),
+    "wall_guard": number(*NONNEG),
+    "shifting_walls": string({"tangential", "free"}, nullable=True),
+    "correction_cond_max": number(
         lambda v: v == 0 or v >= 1, "0 (off), a number >= 1, or null", nullable=True
     ),
-    "time_integration": _str({"euler", "midpoint"}),
-    "operators": _str(set(OPERATOR_SETS)),
-    "shifting": _num(
+    "time_integration": string({"euler", "midpoint"}),
+    "operators": string(set(OPERATOR_SETS)),
+    "shifting": number(
         lambda v: 0 <= v <= 5, "a number in [0, 5] or null (scene default)", nullable=True
     ),
-    "velocity_block": _str({"auto", "multigrid", "jacobi"}),
-    "cahouet_chabard": _bool(),
-    "walls": _str({"adami", "mirror"}, nullable=True),
-    "surface_extrapolation": _str({"gravity", "lagged"}),
-    "anchor_radius": _num(
+    "velocity_block": string({"auto", "multigrid", "jacobi"}),
+    "cahouet_chabard": boolean(),
+    "walls": string({"adami", "mirror"}, nullable=True),
+    "surface_extrapolation": string({"gravity", "lagged"}),
+    "anchor_radius": number(
         lambda v: 0.5 <= v <= 1, "a number in [0.5, 1] (fraction of the support)"
     ),
 }

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from ..boundary import adami_values, extrapolate_wall
-from ..config import NONNEG, POS, ConfigError, _bool, _num, _str, has_free_surface
+from ..config.keys import NONNEG, POS, ConfigError, boolean, has_free_surface, number, string
 from ..consistent import OPERATOR_SETS, Operators
 from ..fused import FusedRates, ell_table
 from ..operators import (
@@ -421,25 +421,25 @@ class WCSPH(nn.Module):
 
 # ---------------------------------------------------------------- configuration
 CONFIG_KEYS = {
-    "name": _str({"wcsph"}),
-    "c0_factor": _num(lambda v: v >= 1, "a number >= 1 (c0 / velocity scale)"),
-    "eos": _str({"tait", "linear"}),
-    "gamma": _num(lambda v: v >= 1, "a number >= 1"),
-    "delta": _num(*NONNEG),
-    "delta_form": _str({"antuono", "molteni"}),
-    "alpha": _num(*NONNEG),
-    "cfl": _num(lambda v: 0 < v <= 1, "a number in (0, 1]"),
-    "dt": _num(*POS, nullable=True),
-    "no_slip": _bool(),
-    "density": _str({"continuity", "summation"}),
-    "shifting": _num(
+    "name": string({"wcsph"}),
+    "c0_factor": number(lambda v: v >= 1, "a number >= 1 (c0 / velocity scale)"),
+    "eos": string({"tait", "linear"}),
+    "gamma": number(lambda v: v >= 1, "a number >= 1"),
+    "delta": number(*NONNEG),
+    "delta_form": string({"antuono", "molteni"}),
+    "alpha": number(*NONNEG),
+    "cfl": number(lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "dt": number(*POS, nullable=True),
+    "no_slip": boolean(),
+    "density": string({"continuity", "summation"}),
+    "shifting": number(
         lambda v: 0 <= v <= 2.5,
         "a number in [0, 2.5] (above ~2.5 shifting is unstable) or null",
         nullable=True,
     ),
-    "p_background": _num(*NONNEG),
-    "compile": _bool(),
-    "operators": _str(set(OPERATOR_SETS)),
+    "p_background": number(*NONNEG),
+    "compile": boolean(),
+    "operators": string(set(OPERATOR_SETS)),
 }
 
 

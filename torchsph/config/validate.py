@@ -8,84 +8,51 @@ unpacks into keyword arguments.
 from __future__ import annotations
 
 import inspect
-import math
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
 from typing import Any
 
-
-class ConfigError(ValueError):
-    """A configuration key or value is invalid."""
-
-
-@dataclass(frozen=True)
-class Key:
-    """One allowed key: its types, a check and the text saying what is allowed."""
-
-    types: tuple
-    check: Callable[[Any], bool] | None = None
-    allowed: str = ""
-    nullable: bool = False
-
-
-def _num(check=None, allowed="a number", nullable=False):
-    return Key((int, float), check, allowed, nullable)
-
-
-def _int(check=None, allowed="an integer", nullable=False):
-    return Key((int,), check, allowed, nullable)
-
-
-def _bool():
-    return Key((bool,), None, "true or false")
-
-
-def _str(choices=None, nullable=False):
-    if choices is None:
-        return Key((str,), None, "a string", nullable)
-    return Key((str,), lambda v: v in choices, f"one of {sorted(choices)}", nullable)
-
-
-POS = (lambda v: v > 0, "a number > 0")
-NONNEG = (lambda v: v >= 0, "a number >= 0")
+from ..errors import ConfigError
+from ..scenes import SCENES
+from ..schemes.registry import scheme_module
+from .keys import NONNEG, POS, Key, boolean, check_group, integer, number, string
 
 KERNEL_KEYS = {
-    "name": _str({"cubic_spline", "wendland_c2", "quintic_spline"}),
-    "h_factor": _num(
+    "name": string({"cubic_spline", "wendland_c2", "quintic_spline"}),
+    "h_factor": number(
         lambda v: 1.0 <= v <= 3.0,
         "a number in [1, 3] (support 2h must hold enough neighbours; h < dx has too few)",
     ),
 }
 
 NEIGHBOUR_KEYS = {
-    "skin": _num(lambda v: 0 <= v <= 1, "a fraction of the support in [0, 1]"),
-    "sort": _bool(),
-    "max_candidates": _int(lambda v: v >= 1000, "an integer >= 1000"),
-    "out_of_domain": _str({"remove", "error"}),
-    "max_lost": _num(lambda v: 0 <= v <= 1, "a fraction in [0, 1]"),
-    "spray_speed": _num(lambda v: v >= 0, "a number >= 0 (0 = off) or null", nullable=True),
-    "spray_neighbours": _num(lambda v: 0 < v < 1, "a fraction in (0, 1)"),
+    "skin": number(lambda v: 0 <= v <= 1, "a fraction of the support in [0, 1]"),
+    "sort": boolean(),
+    "max_candidates": integer(lambda v: v >= 1000, "an integer >= 1000"),
+    "out_of_domain": string({"remove", "error"}),
+    "max_lost": number(lambda v: 0 <= v <= 1, "a fraction in [0, 1]"),
+    "spray_speed": number(lambda v: v >= 0, "a number >= 0 (0 = off) or null", nullable=True),
+    "spray_neighbours": number(lambda v: 0 < v < 1, "a fraction in (0, 1)"),
 }
 
 RUNTIME_KEYS = {
-    "device": _str(),
-    "dtype": _str({"float32", "float64"}),
-    "threads": _int(lambda v: v >= 0, "an integer >= 0"),
-    "seed": _int(),
-    "on_failure": _str({"stop", "retry"}),
-    "max_retries": _int(lambda v: 0 <= v <= 20, "an integer in [0, 20]"),
-    "retry_factor": _num(lambda v: 0 < v < 1, "a number in (0, 1)"),
+    "device": string(),
+    "dtype": string({"float32", "float64"}),
+    "threads": integer(lambda v: v >= 0, "an integer >= 0"),
+    "seed": integer(),
+    "on_failure": string({"stop", "retry"}),
+    "max_retries": integer(lambda v: 0 <= v <= 20, "an integer in [0, 20]"),
+    "retry_factor": number(lambda v: 0 < v < 1, "a number in (0, 1)"),
 }
 
 OUTPUT_KEYS = {
-    "every": _num(*NONNEG),
-    "checkpoint_every": _num(*NONNEG),
+    "every": number(*NONNEG),
+    "checkpoint_every": number(*NONNEG),
     "fields": Key((list, tuple), None, "a list of field names"),
-    "progress": _bool(),
-    "name": _str(nullable=True),
-    "max_steps": _int(lambda v: v >= 0, "an integer >= 0", nullable=True),
-    "probe_every": _num(*NONNEG),
-    "per_rank": _bool(),
+    "progress": boolean(),
+    "name": string(nullable=True),
+    "max_steps": integer(lambda v: v >= 0, "an integer >= 0", nullable=True),
+    "probe_every": number(*NONNEG),
+    "per_rank": boolean(),
 }
 
 FRAME_FIELDS = {"x", "v", "p", "rho", "kind", "id", "speed", "m"}
@@ -107,65 +74,29 @@ SCENE_POSITIVE = {
 SCENE_NONNEG = {"nu", "g", "F", "disorder"}
 
 
-FREE_SURFACE_SCENES = ("dam_break", "hydrostatic", "step_tank", "viscous_gravity_current")
-
-
-def has_free_surface(scene_cfg: Mapping) -> bool:
-    """Whether the configured scene has a free surface (decided before the scene is built)."""
-    return scene_cfg["name"] in FREE_SURFACE_SCENES
-
-
-def _check_group(group: str, cfg: Mapping, spec: Mapping[str, Key]) -> dict:
-    out = {}
-    for k in cfg:
-        if k not in spec:
-            raise ConfigError(f"{group}.{k}: unknown key; allowed keys are {sorted(spec)}")
-    for k, key in spec.items():
-        if k not in cfg:
-            raise ConfigError(f"{group}.{k}: missing; expected {key.allowed}")
-        v = cfg[k]
-        if v is None:
-            if not key.nullable:
-                raise ConfigError(f"{group}.{k} = null: expected {key.allowed}")
-            out[k] = None
-            continue
-        if isinstance(v, bool) and bool not in key.types:
-            raise ConfigError(f"{group}.{k} = {v!r}: expected {key.allowed}")
-        if not isinstance(v, key.types):
-            raise ConfigError(f"{group}.{k} = {v!r} ({type(v).__name__}): expected {key.allowed}")
-        if isinstance(v, float) and not math.isfinite(v):
-            raise ConfigError(f"{group}.{k} = {v!r}: expected a finite {key.allowed}")
-        if key.check is not None and not key.check(v):
-            raise ConfigError(f"{group}.{k} = {v!r}: expected {key.allowed}")
-        out[k] = list(v) if isinstance(v, (list, tuple)) else v
-    return out
-
-
 def scene_spec(name: str) -> dict[str, Key]:
     """Allowed keys of scene ``name``, from its builder's keyword arguments."""
-    from .scenes import SCENES
-
     if name not in SCENES:
         raise ConfigError(f"scene.name = {name!r}: allowed {sorted(SCENES)}")
-    spec: dict[str, Key] = {"name": _str(set(SCENES))}
+    spec: dict[str, Key] = {"name": string(set(SCENES))}
     for pname, par in inspect.signature(SCENES[name]).parameters.items():
         if pname in ("support", "device", "dtype"):
             continue
         d = par.default
         if pname == "dim":
-            spec[pname] = _int(lambda v: v in (2, 3), "2 or 3")
+            spec[pname] = integer(lambda v: v in (2, 3), "2 or 3")
         elif isinstance(d, bool):
-            spec[pname] = _bool()
+            spec[pname] = boolean()
         elif isinstance(d, int) and pname != "seed":
-            spec[pname] = _int()
+            spec[pname] = integer()
         elif pname == "seed":
-            spec[pname] = _int()
+            spec[pname] = integer()
         elif pname in SCENE_POSITIVE:
-            spec[pname] = _num(*POS)
+            spec[pname] = number(*POS)
         elif pname in SCENE_NONNEG:
-            spec[pname] = _num(*NONNEG)
+            spec[pname] = number(*NONNEG)
         else:
-            spec[pname] = _num()
+            spec[pname] = number()
     return spec
 
 
@@ -208,7 +139,7 @@ def _check_solver(cfg) -> dict | None:
         return None
     if not isinstance(cfg, Mapping):
         raise ConfigError(f"solver = {cfg!r}: expected a config group (e.g. solver=mgcg)")
-    from .linalg import make_solver
+    from ..linalg import make_solver
 
     try:
         make_solver(dict(cfg))
@@ -239,18 +170,16 @@ def validate(cfg: Mapping) -> dict:
             raise ConfigError(f"{g}: missing config group")
     out: dict[str, Any] = {}
     scene = dict(cfg["scene"])
-    out["scene"] = _check_group("scene", scene, scene_spec(scene.get("name")))
-    from .schemes import scheme_module
-
+    out["scene"] = check_group("scene", scene, scene_spec(scene.get("name")))
     scheme = dict(cfg["scheme"])
     smod = scheme_module(scheme.get("name"))
-    out["scheme"] = _check_group("scheme", scheme, smod.CONFIG_KEYS)
+    out["scheme"] = check_group("scheme", scheme, smod.CONFIG_KEYS)
     out["solver"] = _check_solver(cfg.get("solver"))
-    out["kernel"] = _check_group("kernel", cfg["kernel"], KERNEL_KEYS)
-    out["neighbours"] = _check_group("neighbours", cfg.get("neighbours", {}), NEIGHBOUR_KEYS)
-    out["runtime"] = _check_group("runtime", cfg["runtime"], RUNTIME_KEYS)
+    out["kernel"] = check_group("kernel", cfg["kernel"], KERNEL_KEYS)
+    out["neighbours"] = check_group("neighbours", cfg.get("neighbours", {}), NEIGHBOUR_KEYS)
+    out["runtime"] = check_group("runtime", cfg["runtime"], RUNTIME_KEYS)
     _check_device(out["runtime"]["device"])
-    out["output"] = _check_group("output", cfg["output"], OUTPUT_KEYS)
+    out["output"] = check_group("output", cfg["output"], OUTPUT_KEYS)
     bad = [f for f in out["output"]["fields"] if f not in FRAME_FIELDS]
     if bad:
         raise ConfigError(

@@ -1,0 +1,119 @@
+"""The contract between a scheme and the run loop.
+
+A scheme is a ``torch.nn.Module`` that holds constants (never particle data) and advances a
+:class:`~torchsph.state.ParticleState`: ``step(state, dt) -> state``. It declares what the run
+loop needs to know in a :class:`Contract` (the model is PySPH's ``Scheme``, which declares its
+equations and the particle properties it needs); the run loop asks the contract and never the
+scheme's name or its attributes.
+
+Distributed capability (``Contract.distributed``):
+
+- ``"halo"``: the step has no communication inside; it runs on owned + ghost particles and the
+  domain refreshes the ghosts whenever the step asks for pairs (explicit schemes);
+- ``"collective"``: the step's solves communicate over the domain themselves (dot products,
+  halo updates inside Krylov iterations); the run binds the domain with :meth:`Scheme.bind_domain`
+  and every rank must hold particles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from torch import nn
+
+from ..state import ParticleState
+
+
+@dataclass(frozen=True)
+class Contract:
+    """What a scheme reads, writes and needs from the run loop.
+
+    Attributes:
+        name: the scheme's config name (``scheme.name``).
+        reads / writes: particle fields the step reads / writes (state attributes or extras).
+        start_fields: extra fields the step needs before its first step; the run loop calls
+            ``initialise`` on the (halo-exchanged) state when one is missing.
+        halo_depth: ghost layers, in kernel supports, that one step needs.
+        distributed: ``"halo"`` or ``"collective"`` (module docstring).
+        implicit: the step solves linear systems (it reports a :class:`SolveRecord`).
+    """
+
+    name: str
+    reads: frozenset = frozenset({"x", "v", "p", "rho", "m", "kind"})
+    writes: frozenset = frozenset({"x", "v", "p", "rho"})
+    start_fields: tuple = ()
+    halo_depth: int = 4
+    distributed: str = "collective"
+    implicit: bool = False
+
+    def __post_init__(self):
+        if self.distributed not in ("halo", "collective"):
+            raise ValueError(f"Contract.distributed = {self.distributed!r}: halo or collective")
+        if self.halo_depth < 1:
+            raise ValueError(f"Contract.halo_depth = {self.halo_depth}: expected >= 1")
+
+
+@dataclass
+class SolveRecord:
+    """The linear solves of one step (PhiML's ``SolveInfo``): statistics the run loop writes
+    to ``/solver`` (numeric columns) and shows in the progress bar.
+
+    Attributes:
+        stats: per-step statistics, e.g. ``iterations``, ``residual``, ``seconds``,
+            ``converged`` and scheme-specific counts; strings (method names) are kept but not
+            written as columns.
+    """
+
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def iterations(self) -> int | None:
+        return self.stats.get("iterations")
+
+    def columns(self) -> dict:
+        """The numeric statistics (the ``/solver`` columns)."""
+        return {k: v for k, v in self.stats.items() if not isinstance(v, str)}
+
+    def __bool__(self) -> bool:
+        return bool(self.stats)
+
+
+class Scheme(nn.Module):
+    """Base of every scheme: the contract's defaults.
+
+    Subclasses set :attr:`contract` (a property where it depends on settings) and implement
+    ``step`` and ``stable_dt``.
+    """
+
+    contract: Contract
+
+    def step(self, state: ParticleState, dt: float) -> ParticleState:  # pragma: no cover
+        raise NotImplementedError
+
+    def stable_dt(self, state: ParticleState) -> float:  # pragma: no cover
+        raise NotImplementedError
+
+    def forward(self, state: ParticleState, dt: float) -> ParticleState:
+        """One step of dt [s] (``step``)."""
+        return self.step(state, dt)
+
+    def initialise(self, state: ParticleState) -> ParticleState:
+        """The state with the fields of ``contract.start_fields`` (default: unchanged)."""
+        return state
+
+    @property
+    def last_solve(self) -> SolveRecord | None:
+        """The linear solves of the last step (None for schemes without solves)."""
+        return None
+
+    def bind_domain(self, domain) -> None:
+        """Use ``domain`` (a :class:`torchsph.distributed.Domain`) inside the step's solves;
+        only for ``contract.distributed == "collective"``."""
+        raise NotImplementedError(f"{self.contract.name}: no collective solves")
+
+    def checkpoint_state(self) -> dict:
+        """Scalars the scheme carries from step to step, for a checkpoint (default: none)."""
+        return {}
+
+    def restored(self, saved: dict) -> None:
+        """Take back :meth:`checkpoint_state`'s scalars; a continued run skips start-up."""
