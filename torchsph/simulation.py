@@ -108,23 +108,16 @@ class Simulation(nn.Module):
         )
         from .distributed.domain import make_domain
 
-        # None unless torch.distributed runs with > 1 rank. WCSPH: ghosts are refreshed when the
-        # step asks for pairs after its drift, so the halo needs only the passes between two
-        # refreshes: 2 supports (continuity: density gradient, then the wall extrapolation),
-        # 3 with summation density (sum, wall extrapolation, force).
-        explicit = getattr(scheme, "name", "") == "wcsph"
-        depth = getattr(scheme, "halo_depth", None) or (
-            (2 if getattr(scheme, "density", "") == "continuity" else 3) if explicit else 4
+        # None unless torch.distributed runs with > 1 rank
+        contract = scheme.contract
+        domain = make_domain(
+            search,
+            support=kernel.support,
+            depth=contract.halo_depth,
+            sync_updates=contract.distributed == "halo",
         )
-        domain = make_domain(search, support=kernel.support, depth=depth, sync_updates=explicit)
-        if domain is not None:  # schemes run on owned + ghost particles (see distributed/)
-            if getattr(scheme, "domain_aware", False):
-                scheme.domain = domain  # it exchanges halos inside its solves itself
-            elif getattr(scheme, "name", "") != "wcsph":
-                raise ConfigError(
-                    f"scheme.name = {scheme.name}: not yet runnable on {domain.world} ranks "
-                    "(needs halo_update/DistributedReducer in its solves); run it on 1 rank"
-                )
+        if domain is not None and contract.distributed == "collective":
+            scheme.bind_domain(domain)  # it exchanges halos inside its solves itself
         sim = cls(scene=scene, scheme=scheme, neighbours=neighbours, domain=domain)
         sim.out_of_domain, sim.max_lost = nb_cfg["out_of_domain"], nb_cfg["max_lost"]
         spray = nb_cfg["spray_speed"]
@@ -160,13 +153,14 @@ class Simulation(nn.Module):
         if self.domain is None:
             return self.scheme.step(state, dt)
         d = self.domain
-        if getattr(self.scheme, "name", "") == "wcsph" and "dv_dt" not in state.extra:
-            state = d.strip(self.scheme.initialise(d.exchange(state)))  # exact first rates
+        contract = self.scheme.contract
+        if any(f not in state.extra for f in contract.start_fields):  # e.g. the first rates
+            state = d.strip(self.scheme.initialise(d.exchange(state)))
         local = d.exchange(state)
         if local.n == 0:  # nothing here (yet): keep time with the other ranks
-            if getattr(self.scheme, "domain_aware", False):  # its solves are collective
+            if contract.distributed == "collective":
                 raise SimulationError(
-                    f"rank {d.rank} of {d.world} holds no particles: {self.scheme.name} solves "
+                    f"rank {d.rank} of {d.world} holds no particles: {contract.name} solves "
                     "need every rank; run on fewer ranks"
                 )
             return d.strip(local.replace(t=local.t + dt))
@@ -428,10 +422,10 @@ class Simulation(nn.Module):
                             next_probe += self.probe_every
                     else:  # every step
                         next_probe = state.t
-                stats = getattr(self.scheme, "last_stats", None)  # implicit schemes' solves
+                solve = self.scheme.last_solve  # implicit schemes' solves
+                stats = solve.stats if solve else None
                 if writer is not None and stats:  # numeric columns (not e.g. the method name)
-                    num = {k: v for k, v in stats.items() if not isinstance(v, str)}
-                    writer.write_series("solver", {"t": state.t, "step": step, **num})
+                    writer.write_series("solver", {"t": state.t, "step": step, **solve.columns()})
                 checked = bool(check_every) and step % check_every == 0
                 if checked:
                     state = self.remove_lost(state, step)
@@ -562,7 +556,7 @@ class Simulation(nn.Module):
             "schedule": schedule,
             "x_ref": None if nl is None else nl.x_ref,
             "counters": {"n_lost": self.n_lost, "n_spray": self.n_spray, "bulk": self._bulk_pairs},
-            "scheme": getattr(self.scheme, "checkpoint_state", dict)(),
+            "scheme": self.scheme.checkpoint_state(),
         }
 
     def checkpoint_payload(
@@ -608,8 +602,7 @@ class Simulation(nn.Module):
         counters = payload.get("counters") or {}
         self.n_lost, self.n_spray = counters.get("n_lost", 0), counters.get("n_spray", 0)
         self._bulk_pairs = counters.get("bulk")
-        if hasattr(self.scheme, "restored"):  # no start-up initialisation of a continued run
-            self.scheme.restored(payload.get("scheme") or {})
+        self.scheme.restored(payload.get("scheme") or {})  # no start-up initialisation
         if self.domain is not None:  # any rank count: re-decompose the saved particles
             return (
                 self.domain.distribute(state),

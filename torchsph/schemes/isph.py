@@ -75,7 +75,6 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import nn
 
 from .. import free_surface
 from ..boundary import WallPairs, extrapolate_wall
@@ -106,9 +105,10 @@ from ..operators import gradient as operators_gradient
 from ..shifting import fluid_speed_max, shift_displacement
 from ..state import FLUID, WALL, ParticleState
 from . import scene_defaults
+from .base import Contract, Scheme, SolveRecord
 
 
-class ISPH(nn.Module):
+class ISPH(Scheme):
     """Projection ISPH. Holds constants only; ``step(state, dt)`` returns a new state.
 
     Args:
@@ -146,12 +146,20 @@ class ISPH(nn.Module):
     """
 
     name = "isph"
-    # distributed runs (torchsph.distributed): the run loop sets ``domain``; the step refreshes
-    # ghost values of its intermediate fields (u*, surface data, u^{n+1}) and of every Krylov
-    # vector, so the halo needs only the dependent passes between two refreshes (3 supports)
-    domain_aware = True
     domain = None
-    halo_depth = 3
+    # distributed runs (torchsph.distributed): the step refreshes ghost values of its
+    # intermediate fields (u*, surface data, u^{n+1}) and of every Krylov vector, so the halo
+    # needs only the dependent passes between two refreshes (3 supports)
+    contract = Contract(name="isph", halo_depth=3, distributed="collective", implicit=True)
+
+    def bind_domain(self, domain) -> None:
+        """Exchange halos and reduce over ``domain`` inside the step's solves."""
+        self.domain = domain
+
+    @property
+    def last_solve(self) -> SolveRecord:
+        return SolveRecord(dict(self.last_stats))
+
     _warned_dt = False
 
     def __init__(
@@ -794,9 +802,6 @@ class ISPH(nn.Module):
         if self.surface_extrapolation == "lagged":
             out = out.with_extra(grad_p=grad_p)
         return out
-
-    def forward(self, state: ParticleState, dt: float) -> ParticleState:
-        return self.step(state, dt)
 
 
 # ---------------------------------------------------------------- configuration

@@ -82,7 +82,6 @@ import math
 import time
 
 import torch
-from torch import nn
 
 from ..boundary import WallPairs
 from ..config.keys import NONNEG, POS, ConfigError, boolean, has_free_surface, number, string
@@ -97,6 +96,7 @@ from ..operators import Neighbourhood, Pairs, correction_matrix, dot, morris_wei
 from ..shifting import fluid_speed_max, shift_displacement
 from ..state import FLUID, WALL, ParticleState
 from . import scene_defaults
+from .base import Contract, Scheme, SolveRecord
 
 
 # ---------------------------------------------------------------------- operator pair
@@ -629,7 +629,7 @@ class BlockPreconditioner:
 
 
 # ---------------------------------------------------------------------- the scheme
-class VMS(nn.Module):
+class VMS(Scheme):
     """Monolithic velocity-pressure implicit SPH with VMS stabilisation (see module doc).
 
     Distributed runs (``domain`` set by the run loop): the block vector lives on the owned
@@ -781,9 +781,18 @@ class VMS(nn.Module):
     def h(self) -> float:
         return self.neighbours.kernel.h
 
-    domain_aware = True
     domain = None
-    halo_depth = 3
+    # distributed runs: the step refreshes ghost values of its intermediate fields and of every
+    # Krylov vector, so the halo needs only the dependent passes between two refreshes
+    contract = Contract(name="vms", halo_depth=3, distributed="collective", implicit=True)
+
+    def bind_domain(self, domain) -> None:
+        """Exchange halos and reduce over ``domain`` inside the step's solves."""
+        self.domain = domain
+
+    @property
+    def last_solve(self) -> SolveRecord:
+        return SolveRecord(dict(self.last_stats))
 
     def _allreduce(self, t: torch.Tensor, op: str = "sum") -> torch.Tensor:
         return t if self.domain is None else self.domain.allreduce(t, op)
@@ -1172,9 +1181,6 @@ class VMS(nn.Module):
         dx = V ** (1.0 / state.dim)
         close = (dmin < self.wall_guard * dx) & (state.kind == FLUID) & (un < 0)
         return torch.where(close[:, None], v - un[:, None] * nrm, v)
-
-    def forward(self, state: ParticleState, dt: float) -> ParticleState:
-        return self.step(state, dt)
 
 
 # ---------------------------------------------------------------- configuration

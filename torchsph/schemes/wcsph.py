@@ -21,7 +21,6 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import nn
 
 from ..boundary import adami_values, extrapolate_wall
 from ..config.keys import NONNEG, POS, ConfigError, boolean, has_free_surface, number, string
@@ -39,6 +38,7 @@ from ..operators import (
     morris_coefficient,
 )
 from ..state import FLUID, WALL, ParticleState
+from .base import Contract, Scheme
 
 # what scheme.compile = true (the fused kernels of torchsph.fused) supports
 FUSED_NEEDS = {"operators": "standard", "density": "continuity"}
@@ -65,7 +65,7 @@ class EquationOfState:
         return self.rho0 * (p / self.B + 1.0).clamp(min=1e-3) ** (1.0 / self.gamma)
 
 
-class WCSPH(nn.Module):
+class WCSPH(Scheme):
     """Explicit WCSPH scheme. Holds constants only; ``step(state, dt)`` returns a new state.
 
     Args:
@@ -89,6 +89,20 @@ class WCSPH(nn.Module):
     """
 
     name = "wcsph"
+
+    @property
+    def contract(self) -> Contract:
+        """Explicit: no communication inside the step; the domain refreshes the ghosts when
+        the step asks for pairs after its drift, so the halo needs the passes between two
+        refreshes: 2 supports (continuity: density gradient, then the wall extrapolation), 3
+        with summation density (sum, wall extrapolation, force)."""
+        return Contract(
+            name="wcsph",
+            writes=frozenset({"x", "v", "p", "rho", "dv_dt"}),
+            start_fields=("dv_dt",),
+            halo_depth=2 if self.density == "continuity" else 3,
+            distributed="halo",
+        )
 
     def __init__(
         self,
@@ -414,9 +428,6 @@ class WCSPH(nn.Module):
             v_new = torch.where(is_fluid[:, None], v_new, s.extra["v_wall"])
         rho_new = torch.where(is_fluid, s.rho, r["rho"])
         return s.replace(v=v_new, rho=rho_new, p=r["p"], t=s.t + dt).with_extra(dv_dt=r["dv_dt"])
-
-    def forward(self, state: ParticleState, dt: float) -> ParticleState:
-        return self.step(state, dt)
 
 
 # ---------------------------------------------------------------- configuration
