@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .operators import Pairs, scatter_sum
+from .pairs import Pairs, scatter_sum
 
 
 @dataclass

@@ -173,6 +173,12 @@ def validate(cfg: Mapping) -> dict:
     out["scene"] = check_group("scene", scene, scene_spec(scene.get("name")))
     scheme = dict(cfg["scheme"])
     smod = scheme_module(scheme.get("name"))
+    for old, new in getattr(smod, "RENAMED_KEYS", {}).items():  # one spelling per setting
+        if old in scheme:
+            raise ConfigError(
+                f"scheme.{old}: renamed to scheme.{new} (the same setting in every scheme); "
+                f"use scheme.{new}={scheme[old]!r}"
+            )
     out["scheme"] = check_group("scheme", scheme, smod.CONFIG_KEYS)
     out["solver"] = _check_solver(cfg.get("solver"))
     out["kernel"] = check_group("kernel", cfg["kernel"], KERNEL_KEYS)

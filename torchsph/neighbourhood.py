@@ -1,0 +1,87 @@
+"""The neighbour-list life cycle of a run: rebuild when the skin is exceeded, reorder the state
+on rebuild, the pair geometry at the current positions, the fluid-wall pairs per rebuild."""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+from .boundary import WallPairs
+from .kernels import Kernel
+from .neighbours import NeighbourList, NeighbourSearch
+from .pairs import Pairs, pair_geometry
+from .state import FLUID, WALL
+
+
+class Neighbourhood:
+    """The neighbour-list life cycle for a scheme: rebuild when the skin is exceeded (the
+    caller's decision, jax-md style), reorder the state on rebuild, then the pair geometry.
+
+    Holds topology only (the current :class:`NeighbourList`), never particle fields.
+
+    Args:
+        search: a :class:`NeighbourSearch`. kernel: the smoothing kernel.
+        sort: reorder particles by cell on every rebuild (locality).
+    """
+
+    def __init__(self, search: NeighbourSearch, kernel: Kernel, *, sort: bool = True):
+        self.search = search
+        self.kernel = kernel
+        self.sort = sort
+        self.nl: NeighbourList | None = None
+        self.n_builds = 0
+        self.build_seconds = 0.0  # wall time spent in builds (synchronised on CUDA)
+        self.version = 0  # bumped on every rebuild (caches keyed on it)
+        self._last = None  # (x, version, pairs) of the last update
+        self._walls = None  # (version, WallPairs | None)
+
+    def rebuild(self, state):
+        """Build a new list from ``state.x``; returns the state in the list's order."""
+        t0 = time.perf_counter()
+        self.nl = self.search.build(state.x, sort=self.sort)
+        if state.x.is_cuda:
+            torch.cuda.synchronize(state.x.device)
+        self.build_seconds += time.perf_counter() - t0
+        self.n_builds += 1
+        self.version += 1
+        state = state.permute(self.nl.order) if self.sort else state
+        x = self.search.wrap(state.x)
+        return state.replace(x=x)
+
+    def update(self, state, *, force: bool = False, geometry: bool = True):
+        """Rebuild if needed; return (state, pairs) with pairs at ``state.x``.
+
+        The pair geometry of the last call is reused when ``state.x`` is the very tensor it
+        was computed from (a scheme asking again at unchanged positions costs nothing).
+        ``geometry=False`` only keeps the list valid and returns (state, None) (for fused
+        kernels that form the geometry themselves, ``torchsph.fused``).
+        """
+        last = self._last
+        if not force and last is not None and last[0] is state.x and last[1] == self.version:
+            return state, last[2]
+        if force or self.nl is None or self.search.needs_rebuild(self.nl, state.x):
+            state = self.rebuild(state)
+        elif any(self.search.periodic):
+            state = state.replace(x=self.search.wrap(state.x))
+        if not geometry:
+            return state, None
+        pairs = pair_geometry(state.x, self.nl, self.kernel, self.search)
+        self._last = (state.x, self.version, pairs)
+        return state, pairs
+
+    def wall_pairs(self, kind: torch.Tensor, pairs: Pairs):
+        """The fluid-wall pairs (:class:`torchsph.boundary.WallPairs`, None without walls) of
+        the current list, built once per rebuild and shared by every scheme."""
+        if self._walls is not None and self._walls[0] == self.version:
+            return self._walls[1]
+        wall = kind == WALL
+        wp = WallPairs.from_pairs(pairs, wall, kind == FLUID) if bool(wall.any()) else None
+        self._walls = (self.version, wp)
+        return wp
+
+    def restore(self, x_ref: torch.Tensor) -> None:
+        """Rebuild the list exactly as it was from its build positions (restart)."""
+        self.nl = self.search.build(x_ref, sort=False)
+        self.n_builds += 1
+        self.version += 1
