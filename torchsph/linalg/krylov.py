@@ -27,89 +27,40 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import torch
 
+from .preconditioners import IdentityPreconditioner, JacobiPreconditioner, Preconditioner
 from .reduce import Reducer, as_reducer
+from .result import (
+    SolverBreakdown,
+    SolverDivergence,
+    SolverError,
+    SolveResult,
+    SolverNotConverged,
+)
+
+__all__ = [
+    "DEFAULT_MAXITER",
+    "METHODS",
+    "IdentityPreconditioner",
+    "JacobiPreconditioner",
+    "Operator",
+    "Preconditioner",
+    "SolveResult",
+    "SolverBreakdown",
+    "SolverDivergence",
+    "SolverError",
+    "SolverNotConverged",
+    "bicgstab",
+    "cg",
+    "gmres",
+    "solve",
+]
 
 Operator = Callable[[torch.Tensor], torch.Tensor]
 
 DEFAULT_MAXITER = 10_000
-
-
-# ---------------------------------------------------------------------------- results, errors
-@dataclass
-class SolveResult:
-    """Outcome of a Krylov solve.
-
-    Attributes:
-        x: the solution (shape of ``b``).
-        iterations: iterations done (CG/GMRES: one operator application each; BiCGStab: two).
-        residual_history: ||r|| after each iteration, starting with the initial residual
-            (unscaled; divide by ``b_norm`` for relative values). For GMRES the entries are
-            the Arnoldi estimates, and the true residual at each restart.
-        converged: the (true, if checked) residual met the tolerance.
-        seconds: wall time of the solve (host clock, includes the final synchronisation).
-        reason: why it stopped, in words.
-        method: "cg", "bicgstab" or "gmres".
-        matvecs: operator applications. precond: preconditioner applications.
-        true_residual: ||b - A x|| recomputed at exit (None where not computed).
-        b_norm: ||b||. tolerance: the absolute tolerance max(rtol ||b||, atol).
-    """
-
-    x: torch.Tensor
-    iterations: int
-    residual_history: list[float]
-    converged: bool
-    seconds: float
-    reason: str
-    method: str = ""
-    matvecs: int = 0
-    precond: int = 0
-    true_residual: float | None = None
-    b_norm: float = 0.0
-    tolerance: float = 0.0
-    info: dict = field(default_factory=dict)
-
-    @property
-    def relative_residual(self) -> float:
-        """Final residual / ||b|| (the true residual where it was computed)."""
-        r = self.true_residual if self.true_residual is not None else self.residual_history[-1]
-        return r / self.b_norm if self.b_norm > 0 else r
-
-    def summary(self) -> dict:
-        """The statistics without the solution tensor (for logs and HDF5 attributes)."""
-        return {
-            "method": self.method,
-            "iterations": self.iterations,
-            "converged": self.converged,
-            "reason": self.reason,
-            "seconds": self.seconds,
-            "matvecs": self.matvecs,
-            "precond": self.precond,
-            "relative_residual": self.relative_residual,
-        }
-
-
-class SolverError(RuntimeError):
-    """A Krylov solve failed; ``result`` holds the state at the failure (may be None)."""
-
-    def __init__(self, message: str, result: SolveResult | None = None):
-        super().__init__(message)
-        self.result = result
-
-
-class SolverDivergence(SolverError):
-    """Non-finite residual, or residual growth beyond the divergence factor."""
-
-
-class SolverBreakdown(SolverError):
-    """A Krylov breakdown (zero/negative curvature, vanishing inner product)."""
-
-
-class SolverNotConverged(SolverError):
-    """Maximum iterations reached (raised only with ``raise_on_fail=True``)."""
 
 
 def _identity(r: torch.Tensor) -> torch.Tensor:
@@ -211,6 +162,36 @@ class _Monitor:
         return res
 
 
+def _initial(mon, red, A, b, x0):
+    """x, r, ||r|| of the initial guess, and the result if it already meets the tolerance."""
+    x, r, mv = _start(A, b, x0)
+    mon.matvecs += mv
+    bn, rn = red.host(red.norm(b), red.norm(r))
+    mon.start(bn, rn)
+    if rn <= mon.tol:
+        return x, r, rn, mon.result(x, True, "initial residual within tolerance", rn)
+    return x, r, rn, None
+
+
+def _exit_check(mon, red, A, b, x, converged: bool, check_true_residual: bool):
+    """After a cycle of CG / BiCGStab: (result, r, true residual), the result None when the
+    recursive residual converged but the true one b - A x misses the tolerance (restart)."""
+    if not converged:
+        tr = None
+        if check_true_residual:
+            tr = red.host(red.norm(b - A(x)))[0]
+            mon.matvecs += 1
+        return mon.fail(x, f"maximum iterations ({mon.maxiter}) reached", tr), None, tr
+    if not check_true_residual:
+        return mon.result(x, True, "converged"), None, None
+    r = b - A(x)
+    mon.matvecs += 1
+    tr = red.host(red.norm(r))[0]
+    if tr <= mon.tol:
+        return mon.result(x, True, "converged", tr), r, tr
+    return None, r, tr
+
+
 def _start(A, b, x0):
     """x, r for the initial guess (x0 None -> zeros, r = b without an operator call)."""
     if x0 is None:
@@ -256,69 +237,15 @@ def cg(
     red = as_reducer(reducer)
     M = _identity if M is None else M
     mon = _Monitor("cg", b, b, rtol, atol, maxiter, divergence_factor, raise_on_fail)
-    x, r, mv = _start(A, b, x0)
-    mon.matvecs += mv
-    bn, rn = red.host(red.norm(b), red.norm(r))
-    mon.start(bn, rn)
-    if rn <= mon.tol:
-        return mon.result(x, True, "initial residual within tolerance", rn)
+    x, r, rn, done = _initial(mon, red, A, b, x0)
+    if done is not None:
+        return done
     restarts = 0
     while True:
-        z = M(r)
-        mon.precond += 1
-        rz = red.dot(r, z)
-        p = z
-        converged = False
-        while mon.iterations < mon.maxiter:
-            Ap = A(p)
-            mon.matvecs += 1
-            pAp = red.dot(p, Ap)
-            alpha = rz / pAp
-            x.add_(alpha * p)
-            r = r - alpha * Ap  # out of place: r may alias p (identity preconditioner)
-            rr = red.dot(r, r)
-            rr_h, pAp_h, rz_h = red.host(rr, pAp, rz)
-            mon.iterations += 1
-            if not (_finite(pAp_h) and _finite(rz_h)):
-                raise SolverDivergence(
-                    f"cg: non-finite inner products at iteration {mon.iterations} "
-                    f"(<p, A p> = {pAp_h}, <r, M r> = {rz_h})",
-                    mon.result(x, False, "non-finite"),
-                )
-            if not (rz_h > 0) or not (pAp_h > 0):
-                if pAp_h != 0:
-                    x.sub_(alpha * p)  # undo the step
-                what = (
-                    f"<r, M r> = {rz_h:.3e} (preconditioner not positive definite)"
-                    if not rz_h > 0
-                    else f"<p, A p> = {pAp_h:.3e} (operator not positive definite)"
-                )
-                raise mon.breakdown(x, what)
-            rn = math.sqrt(max(rr_h, 0.0))
-            mon.record(rn, x)
-            if callback is not None:
-                callback(mon.iterations, rn)
-            if rn <= mon.tol:
-                converged = True
-                break
-            z = M(r)
-            mon.precond += 1
-            rz_new = red.dot(r, z)
-            p = z + (rz_new / rz) * p
-            rz = rz_new
-        if not converged:
-            tr = None
-            if check_true_residual:
-                tr = red.host(red.norm(b - A(x)))[0]
-                mon.matvecs += 1
-            return mon.fail(x, f"maximum iterations ({mon.maxiter}) reached", tr)
-        if not check_true_residual:
-            return mon.result(x, True, "converged")
-        r = b - A(x)
-        mon.matvecs += 1
-        tr = red.host(red.norm(r))[0]
-        if tr <= mon.tol:
-            return mon.result(x, True, "converged", tr)
+        x, r, rn, converged = _cg_cycle(A, M, red, mon, x, r, callback)
+        out, r, tr = _exit_check(mon, red, A, b, x, converged, check_true_residual)
+        if out is not None:
+            return out
         if restarts >= max_restarts or mon.iterations >= mon.maxiter:
             return mon.fail(
                 x,
@@ -328,6 +255,57 @@ def cg(
             )
         restarts += 1
         mon.history.append(tr)
+
+
+def _cg_cycle(A, M, red, mon, x, r, callback):
+    """CG iterations from residual r until convergence or maxiter: (x, r, ||r||, converged)."""
+    z = M(r)
+    mon.precond += 1
+    rz = red.dot(r, z)
+    p = z
+    rn = mon.history[-1]
+    while mon.iterations < mon.maxiter:
+        Ap = A(p)
+        mon.matvecs += 1
+        pAp = red.dot(p, Ap)
+        alpha = rz / pAp
+        x.add_(alpha * p)
+        r = r - alpha * Ap  # out of place: r may alias p (identity preconditioner)
+        rr = red.dot(r, r)
+        rr_h, pAp_h, rz_h = red.host(rr, pAp, rz)
+        mon.iterations += 1
+        _cg_check(mon, x, p, alpha, pAp_h, rz_h)
+        rn = math.sqrt(max(rr_h, 0.0))
+        mon.record(rn, x)
+        if callback is not None:
+            callback(mon.iterations, rn)
+        if rn <= mon.tol:
+            return x, r, rn, True
+        z = M(r)
+        mon.precond += 1
+        rz_new = red.dot(r, z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x, r, rn, False
+
+
+def _cg_check(mon, x, p, alpha, pAp_h: float, rz_h: float) -> None:
+    """Raise on non-finite or non-positive CG inner products (undoing the last step)."""
+    if not (_finite(pAp_h) and _finite(rz_h)):
+        raise SolverDivergence(
+            f"cg: non-finite inner products at iteration {mon.iterations} "
+            f"(<p, A p> = {pAp_h}, <r, M r> = {rz_h})",
+            mon.result(x, False, "non-finite"),
+        )
+    if not (rz_h > 0) or not (pAp_h > 0):
+        if pAp_h != 0:
+            x.sub_(alpha * p)  # undo the step
+        what = (
+            f"<r, M r> = {rz_h:.3e} (preconditioner not positive definite)"
+            if not rz_h > 0
+            else f"<p, A p> = {pAp_h:.3e} (operator not positive definite)"
+        )
+        raise mon.breakdown(x, what)
 
 
 # ---------------------------------------------------------------------------- BiCGStab
@@ -358,73 +336,14 @@ def bicgstab(
     red = as_reducer(reducer)
     M = _identity if M is None else M
     mon = _Monitor("bicgstab", b, b, rtol, atol, maxiter, divergence_factor, raise_on_fail)
-    x, r, mv = _start(A, b, x0)
-    mon.matvecs += mv
-    bn, rn = red.host(red.norm(b), red.norm(r))
-    mon.start(bn, rn)
-    if rn <= mon.tol:
-        return mon.result(x, True, "initial residual within tolerance", rn)
+    x, r, rn, done = _initial(mon, red, A, b, x0)
+    if done is not None:
+        return done
     restarts = 0
     while True:
-        r_hat = r.clone()
-        rhat_n = rn
-        rho_old = alpha = omega = None
-        p = v = None
-        converged = False
-        trouble = None
-        while mon.iterations < mon.maxiter:
-            rho = red.dot(r_hat, r)
-            if p is None:
-                p = r.clone()
-            else:
-                beta = (rho / rho_old) * (alpha / omega)
-                p = r + beta * (p - omega * v)
-            phat = M(p)
-            v = A(phat)
-            rv = red.dot(r_hat, v)
-            alpha = rho / rv
-            s = r - alpha * v
-            shat = M(s)
-            t = A(shat)
-            mon.matvecs += 2
-            mon.precond += 2
-            ts, tt, ss = red.dots([(t, s), (t, t), (s, s)])
-            omega = torch.where(tt > 0, ts / torch.where(tt > 0, tt, torch.ones_like(tt)), 0 * tt)
-            x_new = x + alpha * phat + omega * shat
-            r_new = s - omega * t
-            rr = red.dot(r_new, r_new)
-            rho_h, rv_h, ss_h, rr_h, om_h = red.host(rho, rv, ss, rr, omega)
-            mon.iterations += 1
-            scale = rhat_n * math.sqrt(max(rr_h, ss_h, 0.0)) + 1e-300
-            if not (_finite(rho_h) and _finite(rv_h)):
-                raise SolverDivergence(
-                    f"bicgstab: non-finite inner products at iteration {mon.iterations}",
-                    mon.result(x, False, "non-finite"),
-                )
-            if abs(rho_h) <= breakdown_tol * rhat_n * mon.history[-1] or abs(rv_h) <= (
-                breakdown_tol * scale
-            ):
-                trouble = f"<r_hat, r> = {rho_h:.3e}, <r_hat, v> = {rv_h:.3e}"
-                break
-            sn = math.sqrt(max(ss_h, 0.0))
-            if _finite(sn) and sn <= mon.tol:
-                # converged at the half step: x_half = x + alpha phat
-                x = x_new - omega * shat
-                mon.record(sn, x)
-                converged = True
-                break
-            x, r = x_new, r_new
-            rn = math.sqrt(max(rr_h, 0.0))
-            mon.record(rn, x)
-            if callback is not None:
-                callback(mon.iterations, rn)
-            if rn <= mon.tol:
-                converged = True
-                break
-            if om_h == 0.0:
-                trouble = "omega = 0 (stagnation)"
-                break
-            rho_old = rho
+        x, r, rn, converged, trouble = _bicgstab_cycle(
+            A, M, red, mon, x, r, rn, breakdown_tol, callback
+        )
         if trouble is not None:
             if restarts >= max_restarts:
                 raise mon.breakdown(x, trouble)
@@ -434,19 +353,9 @@ def bicgstab(
             rn = red.host(red.norm(r))[0]
             mon.history.append(rn)
             continue
-        if not converged:
-            tr = None
-            if check_true_residual:
-                tr = red.host(red.norm(b - A(x)))[0]
-                mon.matvecs += 1
-            return mon.fail(x, f"maximum iterations ({mon.maxiter}) reached", tr)
-        if not check_true_residual:
-            return mon.result(x, True, "converged")
-        r = b - A(x)
-        mon.matvecs += 1
-        tr = red.host(red.norm(r))[0]
-        if tr <= mon.tol:
-            return mon.result(x, True, "converged", tr)
+        out, r, tr = _exit_check(mon, red, A, b, x, converged, check_true_residual)
+        if out is not None:
+            return out
         if restarts >= max_restarts or mon.iterations >= mon.maxiter:
             return mon.fail(
                 x, f"true residual {tr:.3e} stays above the tolerance {mon.tol:.3e}", tr
@@ -454,6 +363,65 @@ def bicgstab(
         restarts += 1
         rn = tr
         mon.history.append(tr)
+
+
+def _bicgstab_cycle(A, M, red, mon, x, r, rn, breakdown_tol, callback):
+    """BiCGStab iterations with the shadow vector r_hat = r: (x, r, ||r||, converged,
+    trouble), ``trouble`` naming a breakdown (the caller restarts) or None."""
+    r_hat = r.clone()
+    rhat_n = rn
+    rho_old = alpha = omega = None
+    p = v = None
+    while mon.iterations < mon.maxiter:
+        rho = red.dot(r_hat, r)
+        if p is None:
+            p = r.clone()
+        else:
+            beta = (rho / rho_old) * (alpha / omega)
+            p = r + beta * (p - omega * v)
+        phat = M(p)
+        v = A(phat)
+        rv = red.dot(r_hat, v)
+        alpha = rho / rv
+        s = r - alpha * v
+        shat = M(s)
+        t = A(shat)
+        mon.matvecs += 2
+        mon.precond += 2
+        ts, tt, ss = red.dots([(t, s), (t, t), (s, s)])
+        omega = torch.where(tt > 0, ts / torch.where(tt > 0, tt, torch.ones_like(tt)), 0 * tt)
+        x_new = x + alpha * phat + omega * shat
+        r_new = s - omega * t
+        rr = red.dot(r_new, r_new)
+        rho_h, rv_h, ss_h, rr_h, om_h = red.host(rho, rv, ss, rr, omega)
+        mon.iterations += 1
+        scale = rhat_n * math.sqrt(max(rr_h, ss_h, 0.0)) + 1e-300
+        if not (_finite(rho_h) and _finite(rv_h)):
+            raise SolverDivergence(
+                f"bicgstab: non-finite inner products at iteration {mon.iterations}",
+                mon.result(x, False, "non-finite"),
+            )
+        if abs(rho_h) <= breakdown_tol * rhat_n * mon.history[-1] or abs(rv_h) <= (
+            breakdown_tol * scale
+        ):
+            return x, r, rn, False, f"<r_hat, r> = {rho_h:.3e}, <r_hat, v> = {rv_h:.3e}"
+        sn = math.sqrt(max(ss_h, 0.0))
+        if _finite(sn) and sn <= mon.tol:
+            # converged at the half step: x_half = x + alpha phat
+            x = x_new - omega * shat
+            mon.record(sn, x)
+            return x, r, rn, True, None
+        x, r = x_new, r_new
+        rn = math.sqrt(max(rr_h, 0.0))
+        mon.record(rn, x)
+        if callback is not None:
+            callback(mon.iterations, rn)
+        if rn <= mon.tol:
+            return x, r, rn, True, None
+        if om_h == 0.0:
+            return x, r, rn, False, "omega = 0 (stagnation)"
+        rho_old = rho
+    return x, r, rn, False, None
 
 
 # ---------------------------------------------------------------------------- FGMRES
@@ -510,62 +478,7 @@ def gmres(
     stagnant_cycles = 0
     while True:
         V[0] = r / beta
-        H = torch.zeros((m + 1, m), dtype=torch.float64)
-        cs = [0.0] * m
-        sn = [0.0] * m
-        g = [0.0] * (m + 1)
-        g[0] = beta
-        k_used = 0
-        happy = False
-        est = beta
-        for k in range(m):
-            if mon.iterations >= mon.maxiter:
-                break
-            Z[k] = Mf(V[k])
-            w = Af(Z[k])
-            mon.matvecs += 1
-            mon.precond += 1
-            Vk = V[: k + 1]
-            h1 = red.inner(Vk, w)
-            w = w - h1 @ Vk
-            h2 = red.inner(Vk, w)
-            w = w - h2 @ Vk
-            hcol = h1 + h2
-            hn = red.norm(w)
-            vals = red.host(hcol, hn)
-            mon.iterations += 1
-            k_used = k + 1
-            hk = vals[:-1]
-            hnext = vals[-1]
-            if not all(_finite(v) for v in vals):
-                raise SolverDivergence(
-                    f"gmres: non-finite Arnoldi coefficients at iteration {mon.iterations}",
-                    mon.result(x.view(shape), False, "non-finite"),
-                )
-            # apply the previous rotations to the new column
-            for i in range(k):
-                a, c = hk[i], hk[i + 1]
-                hk[i] = cs[i] * a + sn[i] * c
-                hk[i + 1] = -sn[i] * a + cs[i] * c
-            denom = math.hypot(hk[k], hnext)
-            if denom == 0.0:
-                raise mon.breakdown(x.view(shape), "zero Hessenberg column (A M singular?)")
-            cs[k], sn[k] = hk[k] / denom, hnext / denom
-            hk[k] = denom
-            g[k + 1] = -sn[k] * g[k]
-            g[k] = cs[k] * g[k]
-            H[: k + 1, k] = torch.tensor(hk, dtype=torch.float64)
-            est = abs(g[k + 1])
-            mon.record(est, x.view(shape))
-            if callback is not None:
-                callback(mon.iterations, est)
-            tiny = hnext <= 1e-14 * max(abs(v) for v in vals)
-            if tiny:
-                happy = True
-            else:
-                V[k + 1] = w / hn
-            if est <= mon.tol or happy:
-                break
+        H, g, k_used = _arnoldi_cycle(Af, Mf, red, mon, V, Z, beta, x.view(shape), callback)
         if k_used > 0:
             y = torch.linalg.solve_triangular(
                 H[:k_used, :k_used],
@@ -595,52 +508,69 @@ def gmres(
         beta = new_beta
 
 
-# ---------------------------------------------------------------------------- preconditioners
-class Preconditioner:
-    """Base class: ``__call__(r) -> z`` (a fixed linear map), ``setup_seconds``, ``info()``."""
+def _arnoldi_cycle(Af, Mf, red, mon, V, Z, beta: float, x_view, callback):
+    """One FGMRES cycle from V[0] = r / beta: fills V, Z and returns (H, g, k_used), the
+    rotated (m+1, m) Hessenberg matrix (host, float64), the rotated right-hand side and the
+    number of Arnoldi steps taken. ``x_view`` is the cycle's start (for error results)."""
+    m = Z.shape[0]
+    H = torch.zeros((m + 1, m), dtype=torch.float64)
+    cs = [0.0] * m
+    sn = [0.0] * m
+    g = [0.0] * (m + 1)
+    g[0] = beta
+    k_used = 0
+    for k in range(m):
+        if mon.iterations >= mon.maxiter:
+            break
+        Z[k] = Mf(V[k])
+        w = Af(Z[k])
+        mon.matvecs += 1
+        mon.precond += 1
+        Vk = V[: k + 1]
+        h1 = red.inner(Vk, w)
+        w = w - h1 @ Vk
+        h2 = red.inner(Vk, w)
+        w = w - h2 @ Vk
+        hcol = h1 + h2
+        hn = red.norm(w)
+        vals = red.host(hcol, hn)
+        mon.iterations += 1
+        k_used = k + 1
+        hk = vals[:-1]
+        hnext = vals[-1]
+        if not all(_finite(v) for v in vals):
+            raise SolverDivergence(
+                f"gmres: non-finite Arnoldi coefficients at iteration {mon.iterations}",
+                mon.result(x_view, False, "non-finite"),
+            )
+        _givens(hk, hnext, k, cs, sn, g, mon, x_view)
+        H[: k + 1, k] = torch.tensor(hk, dtype=torch.float64)
+        est = abs(g[k + 1])
+        mon.record(est, x_view)
+        if callback is not None:
+            callback(mon.iterations, est)
+        happy = hnext <= 1e-14 * max(abs(v) for v in vals)
+        if not happy:
+            V[k + 1] = w / hn
+        if est <= mon.tol or happy:
+            break
+    return H, g, k_used
 
-    setup_seconds: float = 0.0
-    symmetric: bool = True
 
-    def __call__(self, r: torch.Tensor) -> torch.Tensor:  # pragma: no cover - interface
-        raise NotImplementedError
-
-    def info(self) -> dict:
-        return {"type": type(self).__name__, "setup_seconds": self.setup_seconds}
-
-
-class IdentityPreconditioner(Preconditioner):
-    """z = r."""
-
-    def __call__(self, r):
-        return r
-
-
-class JacobiPreconditioner(Preconditioner):
-    """z = r / diag(A), from the operator's diagonal (no assembly).
-
-    Args:
-        diag: (n,) diagonal of A (rows of an (n, k) residual share it). Entries <= 0 or
-            non-finite (rows without couplings) get z = 0 there, so the map stays SPD on
-            the remaining unknowns.
-    """
-
-    def __init__(self, diag: torch.Tensor):
-        t0 = time.perf_counter()
-        ok = (diag > 0) & torch.isfinite(diag)
-        safe = torch.where(ok, diag, torch.ones_like(diag))
-        self.inv_diag = torch.where(ok, 1.0 / safe, torch.zeros_like(diag))
-        self.n_bad = int((~ok).sum())
-        self.setup_seconds = time.perf_counter() - t0
-
-    def __call__(self, r):
-        d = self.inv_diag
-        if r.dim() > 1:
-            d = d.reshape(-1, *([1] * (r.dim() - 1)))
-        return d * r
-
-    def info(self) -> dict:
-        return {**super().info(), "zero_rows": self.n_bad}
+def _givens(hk: list, hnext: float, k: int, cs: list, sn: list, g: list, mon, x_view) -> None:
+    """Apply the previous rotations to the new Hessenberg column hk (in place), form the
+    k-th rotation from (hk[k], hnext) and rotate the right-hand side g."""
+    for i in range(k):
+        a, c = hk[i], hk[i + 1]
+        hk[i] = cs[i] * a + sn[i] * c
+        hk[i + 1] = -sn[i] * a + cs[i] * c
+    denom = math.hypot(hk[k], hnext)
+    if denom == 0.0:
+        raise mon.breakdown(x_view, "zero Hessenberg column (A M singular?)")
+    cs[k], sn[k] = hk[k] / denom, hnext / denom
+    hk[k] = denom
+    g[k + 1] = -sn[k] * g[k]
+    g[k] = cs[k] * g[k]
 
 
 METHODS = {"cg": cg, "bicgstab": bicgstab, "gmres": gmres}

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .krylov import Preconditioner
+from .preconditioners import Preconditioner
 
 PROLONGATIONS = ("bilinear", "constant")
 COARSE_SOLVERS = ("cholesky", "jacobi")
@@ -245,6 +245,29 @@ class Level:
         return int(self.A.values().numel())
 
 
+def _check_options(
+    prolongation, coarse_solver, cycle, omega, pre_sweeps, post_sweeps, max_levels, coarse_size
+) -> None:
+    """ValueError naming the multigrid option and what is allowed."""
+    if prolongation not in PROLONGATIONS:
+        raise ValueError(f"prolongation must be one of {PROLONGATIONS}, got {prolongation!r}")
+    if coarse_solver not in COARSE_SOLVERS:
+        raise ValueError(f"coarse_solver must be one of {COARSE_SOLVERS}, got {coarse_solver!r}")
+    if cycle not in CYCLES:
+        raise ValueError(f"cycle must be one of {CYCLES}, got {cycle!r}")
+    if not 0 < omega <= 1.0:
+        raise ValueError(f"omega must be in (0, 1], got {omega}")
+    if pre_sweeps < 0 or post_sweeps < 0 or pre_sweeps + post_sweeps < 1:
+        raise ValueError(
+            f"need pre_sweeps, post_sweeps >= 0 and at least one sweep in all, got "
+            f"{pre_sweeps}, {post_sweeps}"
+        )
+    if int(max_levels) < 2:
+        raise ValueError(f"max_levels must be >= 2 (particles + cells), got {max_levels}")
+    if int(coarse_size) < 1:
+        raise ValueError(f"coarse_size must be >= 1, got {coarse_size}")
+
+
 class BackgroundCellMultigrid(Preconditioner):
     """Geometric multigrid preconditioner on the neighbour-search cell grid.
 
@@ -295,25 +318,16 @@ class BackgroundCellMultigrid(Preconditioner):
         max_dense: int = 5000,
     ):
         t0 = time.perf_counter()
-        if prolongation not in PROLONGATIONS:
-            raise ValueError(f"prolongation must be one of {PROLONGATIONS}, got {prolongation!r}")
-        if coarse_solver not in COARSE_SOLVERS:
-            raise ValueError(
-                f"coarse_solver must be one of {COARSE_SOLVERS}, got {coarse_solver!r}"
-            )
-        if cycle not in CYCLES:
-            raise ValueError(f"cycle must be one of {CYCLES}, got {cycle!r}")
-        if not 0 < omega <= 1.0:
-            raise ValueError(f"omega must be in (0, 1], got {omega}")
-        if pre_sweeps < 0 or post_sweeps < 0 or pre_sweeps + post_sweeps < 1:
-            raise ValueError(
-                f"need pre_sweeps, post_sweeps >= 0 and at least one sweep in all, got "
-                f"{pre_sweeps}, {post_sweeps}"
-            )
-        if int(max_levels) < 2:
-            raise ValueError(f"max_levels must be >= 2 (particles + cells), got {max_levels}")
-        if int(coarse_size) < 1:
-            raise ValueError(f"coarse_size must be >= 1, got {coarse_size}")
+        _check_options(
+            prolongation,
+            coarse_solver,
+            cycle,
+            omega,
+            pre_sweeps,
+            post_sweeps,
+            max_levels,
+            coarse_size,
+        )
         self.pre_sweeps, self.post_sweeps = int(pre_sweeps), int(post_sweeps)
         self.omega = float(omega)
         self.cycle = cycle
@@ -332,47 +346,56 @@ class BackgroundCellMultigrid(Preconditioner):
         n0 = A0.shape[0]
         if index.numel() != n0:
             raise ValueError(f"index has {index.numel()} entries, the operator {n0} rows")
-        dev, dtype = A0.values().device, A0.values().dtype
-        d = grid.dim
-        self.dim = d
-
+        self.dim = grid.dim
         diag0 = op.diagonal() if hasattr(op, "diagonal") else csr_diagonal(A0)
         levels = [Level(A=A0, dinv=self._dinv(diag0), n=n0)]
         if n0 > 0:
-            # ---- level 0 -> 1: particles -> neighbour-search cells
-            cell = grid.cell[index]
-            coords = grid.coords(cell)
-            u = (x[index].to(dtype) - grid.lo.to(dtype)) / grid.cell_size.to(dtype)
-            offset = u - coords.to(dtype) - 0.5
-            shape = tuple(grid.shape)
-            periodic = tuple(grid.periodic)
-            while len(levels) < max_levels and levels[-1].n > coarse_size:
-                kept = torch.bincount(self._lin(coords, shape), minlength=math.prod(shape)) > 0
-                n_c = int(kept.sum())
-                if n_c >= levels[-1].n:  # no reduction (tiny problem): stop
-                    break
-                dof = torch.full((math.prod(shape),), -1, device=dev, dtype=torch.int64)
-                dof[kept] = torch.arange(n_c, device=dev)
-                P = hat_prolongation(coords, offset, shape, periodic, dof, n_c, kind=prolongation)
-                R = csr_transpose(P)
-                Ac = csr_matmul(R, csr_matmul(levels[-1].A, P))
-                levels[-1].P, levels[-1].R = P, R
-                levels.append(Level(A=Ac, dinv=self._dinv(csr_diagonal(Ac)), n=n_c, shape=shape))
-                # ---- next: this level's kept cells become the fine points
-                cells = torch.nonzero(kept).flatten()
-                coords = self._coords(cells, shape)
-                new_shape = _coarsen_shape(shape)
-                periodic = tuple(p and s % 2 == 0 for p, s in zip(periodic, shape))
-                offset = (
-                    (coords.to(dtype) + 0.5) / 2.0
-                    - torch.div(coords, 2, rounding_mode="floor").to(dtype)
-                    - 0.5
-                )
-                coords = torch.div(coords, 2, rounding_mode="floor")
-                shape = new_shape
+            self._coarsen(levels, grid, x, index, max_levels, coarse_size)
         self.levels = levels
-        # ---- coarsest solve
-        Lc = levels[-1]
+        self._factor_coarsest(coarse_solver, max_dense)
+        self.setup_seconds = time.perf_counter() - t0
+
+    def _coarsen(self, levels, grid, x, index, max_levels: int, coarse_size: int) -> None:
+        """Append the cell levels to ``levels``: particles -> neighbour-search cells, then
+        cells coarsened by 2 per axis, Galerkin R A P on each (P: hat or constant weights)."""
+        A0 = levels[0].A
+        dev, dtype = A0.values().device, A0.values().dtype
+        cell = grid.cell[index]
+        coords = grid.coords(cell)
+        u = (x[index].to(dtype) - grid.lo.to(dtype)) / grid.cell_size.to(dtype)
+        offset = u - coords.to(dtype) - 0.5
+        shape = tuple(grid.shape)
+        periodic = tuple(grid.periodic)
+        while len(levels) < max_levels and levels[-1].n > coarse_size:
+            kept = torch.bincount(self._lin(coords, shape), minlength=math.prod(shape)) > 0
+            n_c = int(kept.sum())
+            if n_c >= levels[-1].n:  # no reduction (tiny problem): stop
+                break
+            dof = torch.full((math.prod(shape),), -1, device=dev, dtype=torch.int64)
+            dof[kept] = torch.arange(n_c, device=dev)
+            P = hat_prolongation(coords, offset, shape, periodic, dof, n_c, kind=self.prolongation)
+            R = csr_transpose(P)
+            Ac = csr_matmul(R, csr_matmul(levels[-1].A, P))
+            levels[-1].P, levels[-1].R = P, R
+            levels.append(Level(A=Ac, dinv=self._dinv(csr_diagonal(Ac)), n=n_c, shape=shape))
+            # ---- next: this level's kept cells become the fine points
+            cells = torch.nonzero(kept).flatten()
+            coords = self._coords(cells, shape)
+            new_shape = _coarsen_shape(shape)
+            periodic = tuple(p and s % 2 == 0 for p, s in zip(periodic, shape))
+            offset = (
+                (coords.to(dtype) + 0.5) / 2.0
+                - torch.div(coords, 2, rounding_mode="floor").to(dtype)
+                - 0.5
+            )
+            coords = torch.div(coords, 2, rounding_mode="floor")
+            shape = new_shape
+
+    def _factor_coarsest(self, coarse_solver: str, max_dense: int) -> None:
+        """Dense Cholesky of the coarsest level (a symmetric pseudo-inverse if it is
+        singular), or Jacobi sweeps above ``max_dense`` unknowns."""
+        Lc = self.levels[-1]
+        dtype = Lc.A.values().dtype
         self._chol = None
         self.coarse_solver = coarse_solver
         if coarse_solver == "cholesky" and 0 < Lc.n <= max_dense:
@@ -390,7 +413,6 @@ class BackgroundCellMultigrid(Preconditioner):
                 self.coarse_solver = "pinv"
         elif coarse_solver == "cholesky":
             self.coarse_solver = "jacobi"
-        self.setup_seconds = time.perf_counter() - t0
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
