@@ -86,7 +86,7 @@ def check_group(group: str, cfg: Mapping, spec: Mapping[str, Key]) -> dict:
         if not isinstance(v, key.types):
             raise ConfigError(f"{group}.{k} = {v!r} ({type(v).__name__}): expected {key.allowed}")
         if isinstance(v, float) and not math.isfinite(v):
-            raise ConfigError(f"{group}.{k} = {v!r}: expected a finite {key.allowed}")
+            raise ConfigError(f"{group}.{k} = {v!r}: expected a finite value ({key.allowed})")
         if key.check is not None and not key.check(v):
             raise ConfigError(f"{group}.{k} = {v!r}: expected {key.allowed}")
         out[k] = list(v) if isinstance(v, (list, tuple)) else v

@@ -186,6 +186,11 @@ def validate(cfg: Mapping) -> dict:
     out["runtime"] = check_group("runtime", cfg["runtime"], RUNTIME_KEYS)
     _check_device(out["runtime"]["device"])
     out["output"] = check_group("output", cfg["output"], OUTPUT_KEYS)
+    if "x" not in out["output"]["fields"]:  # frames without positions open nowhere
+        raise ConfigError(
+            f"output.fields = {out['output']['fields']}: must include x (the positions); "
+            f"allowed fields {sorted(FRAME_FIELDS)}"
+        )
     bad = [f for f in out["output"]["fields"] if f not in FRAME_FIELDS]
     if bad:
         raise ConfigError(
