@@ -72,3 +72,23 @@ def test_check_group_types_nulls_and_missing():
         check_group("g", {"n": 1}, spec)
     with pytest.raises(ConfigError, match=r"g\.x = null: expected a number"):
         check_group("g", {"x": None}, {"x": number()})
+
+
+def test_taylor_green_takes_the_stable_nu_key():
+    """scene.nu (README's stable interface) sets the Taylor-Green viscosity; Re follows."""
+    from torchsph.scenes import build_scene
+
+    c = validate(compose(["scene=taylor_green", "scene.nu=0.004", "scene.dx=0.1"]))
+    sc = dict(c["scene"])
+    scene = build_scene(sc.pop("name"), support=0.26, **sc)
+    assert scene.nu == 0.004 and scene.info["Re"] == pytest.approx(250.0)
+    c = validate(compose(["scene=taylor_green", "scene.dx=0.1"]))  # nu null: from Re
+    sc = dict(c["scene"])
+    assert build_scene(sc.pop("name"), support=0.26, **sc).nu == pytest.approx(0.01)
+    with pytest.raises(ConfigError, match=r"scene\.nu = -1"):
+        validate(compose(["scene=taylor_green", "scene.nu=-1"]))
+
+
+def test_disorder_is_bounded():
+    with pytest.raises(ConfigError, match=r"scene\.disorder = 0.7: expected a fraction of dx in"):
+        validate(compose(["scene=taylor_green", "scene.disorder=0.7"]))

@@ -71,7 +71,7 @@ SCENE_POSITIVE = {
     "tank_height",
     "width",
 }
-SCENE_NONNEG = {"nu", "g", "F", "disorder"}
+SCENE_NONNEG = {"nu", "g", "F"}
 
 
 def scene_spec(name: str) -> dict[str, Key]:
@@ -91,6 +91,13 @@ def scene_spec(name: str) -> dict[str, Key]:
             spec[pname] = integer()
         elif pname == "seed":
             spec[pname] = integer()
+        elif pname == "disorder":
+            spec[pname] = number(
+                lambda v: 0 <= v <= 0.5, "a fraction of dx in [0, 0.5] (more lets particles swap)"
+            )
+        elif d is None:  # optional: null = derived from the other keys
+            check = NONNEG if pname in SCENE_NONNEG else (None, "a number")
+            spec[pname] = number(check[0], f"{check[1]} or null", nullable=True)
         elif pname in SCENE_POSITIVE:
             spec[pname] = number(*POS)
         elif pname in SCENE_NONNEG:

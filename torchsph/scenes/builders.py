@@ -90,6 +90,7 @@ def taylor_green(
     L: float = 1.0,
     U: float = 1.0,
     Re: float = 100.0,
+    nu: float | None = None,
     rho0: float = 1.0,
     t_end: float = 1.0,
     disorder: float = 0.0,
@@ -101,10 +102,14 @@ def taylor_green(
     """2D Taylor-Green vortex in the periodic box [0, L]^2 (NUMERICS §7):
     u = -U e^{-2 nu k^2 t} cos kx sin ky, v = U e^{-2 nu k^2 t} sin kx cos ky, k = 2 pi / L,
     p = -(rho U^2 / 4) e^{-4 nu k^2 t} (cos 2kx + cos 2ky), nu = U L / Re.
+    ``nu`` [m^2/s], when given, sets the viscosity instead of ``Re`` (Re = U L / nu).
     """
     if dim != 2:
         raise ValueError(f"scene.dim = {dim}: taylor_green is 2D only (allowed: 2)")
-    nu = U * L / Re
+    if nu is None:
+        nu = U * L / Re
+    else:
+        Re = U * L / nu if nu > 0 else math.inf
     k = 2 * math.pi / L
     x = _perturb(lattice([0.0, 0.0], [L, L], dx, device=device, dtype=dtype), dx, disorder, seed)
     x = torch.remainder(x, L)
