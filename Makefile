@@ -17,7 +17,7 @@ $(BIN)/torchsph: pyproject.toml
 
 install: $(BIN)/torchsph  ## create .venv and install torchsph with the test tools
 
-run: install  ## run the default scene (2D dam break at dx = 0.01 m, about a minute)
+run: install  ## run the default scene (the 2D dam break at dx = 0.01 m)
 	$(BIN)/torchsph $(ARGS)
 
 test: install  ## the default test run (fast tests; slow/gpu ones are deselected)
