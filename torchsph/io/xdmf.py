@@ -15,10 +15,10 @@ import os
 import pathlib
 import xml.etree.ElementTree as ET
 
-import h5py
 import numpy as np
 
-from .files import atomic_replace, sort_frame_names
+from .files import atomic_replace
+from .reader import RunFile, RunFileError
 
 __all__ = ["write_xdmf", "write_xdmf_ranks"]
 
@@ -33,12 +33,12 @@ def _number_type(dtype: np.dtype) -> tuple[str, int]:
     raise ValueError(f"no XDMF number type for {dtype}")
 
 
-def _data_item(parent: ET.Element, ds: h5py.Dataset, ref: str) -> ET.Element:
-    number_type, precision = _number_type(ds.dtype)
+def _data_item(parent: ET.Element, shape: tuple[int, ...], dtype, ref: str) -> ET.Element:
+    number_type, precision = _number_type(np.dtype(dtype))
     item = ET.SubElement(
         parent,
         "DataItem",
-        Dimensions=" ".join(str(n) for n in ds.shape),
+        Dimensions=" ".join(str(n) for n in shape),
         NumberType=number_type,
         Precision=str(precision),
         Format="HDF",
@@ -47,35 +47,35 @@ def _data_item(parent: ET.Element, ds: h5py.Dataset, ref: str) -> ET.Element:
     return item
 
 
-def _frame_grid(parent: ET.Element, g, ref: str, name: str, *, with_time: bool = True):
-    """One Uniform Polyvertex grid for the frame group ``g`` (data under ``ref``)."""
-    if "x" not in g:
+def _frame_grid(parent: ET.Element, fields: dict, name: str, ref: str, t: float | None = None):
+    """One Uniform Polyvertex grid for frame ``name`` (``fields``: dataset name -> (shape,
+    dtype), data under ``ref``), with its time ``t`` [s] where given."""
+    if "x" not in fields:
         raise ValueError(f"{ref}: frame {name} has no dataset 'x'")
-    x = g["x"]
-    n, dim = x.shape
+    x_shape, x_dtype = fields["x"]
+    n, dim = x_shape
     grid = ET.SubElement(parent, "Grid", Name=f"frame_{name}", GridType="Uniform")
-    if with_time:
-        ET.SubElement(grid, "Time", Value=repr(float(g.attrs["t"])))
+    if t is not None:
+        ET.SubElement(grid, "Time", Value=repr(float(t)))
     ET.SubElement(
         grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n), NodesPerElement="1"
     )
     geom = ET.SubElement(grid, "Geometry", GeometryType="XY" if dim == 2 else "XYZ")
-    _data_item(geom, x, f"{ref}/x")
-    for field in g:
-        ds = g[field]
-        if field == "x" or not isinstance(ds, h5py.Dataset) or ds.ndim not in (1, 2):
+    _data_item(geom, x_shape, x_dtype, f"{ref}/x")
+    for field, (shape, dtype) in fields.items():
+        if field == "x" or len(shape) not in (1, 2):
             continue
-        if ds.shape[0] != n or ds.dtype.kind not in "fiub":
+        if shape[0] != n or dtype.kind not in "fiub":
             continue
-        if ds.ndim == 1:
+        if len(shape) == 1:
             kind = "Scalar"
-        elif ds.shape[1] in (dim, 3):
+        elif shape[1] in (dim, 3):
             kind = "Vector"
         else:
             kind = "Matrix"
         attr = ET.SubElement(grid, "Attribute", Name=field, AttributeType=kind)
         attr.set("Center", "Node")
-        _data_item(attr, ds, f"{ref}/{field}")
+        _data_item(attr, shape, dtype, f"{ref}/{field}")
     return grid
 
 
@@ -102,14 +102,16 @@ def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pa
     series = ET.SubElement(
         domain, "Grid", Name="frames", GridType="Collection", CollectionType="Temporal"
     )
-    files = [h5py.File(p, "r") for p in paths]
+    files = []
     try:
-        names = sort_frame_names(files[0]["frames"].keys())
-        for f, p in zip(files, paths, strict=True):
-            if sorted(f["frames"].keys()) != sorted(names):
-                raise ValueError(f"{p}: frames differ from {paths[0]}'s")
-        for name in names:
-            g0 = files[0]["frames"][name]
+        for p in paths:
+            files.append(RunFile(p))
+        names = files[0].frames()
+        times = files[0].times()
+        for rf in files[1:]:
+            if sorted(rf.frames()) != sorted(names):
+                raise RunFileError(rf.path, f"frames differ from {paths[0]}'s")
+        for name, t in zip(names, times, strict=True):
             step = ET.SubElement(
                 series,
                 "Grid",
@@ -117,16 +119,16 @@ def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pa
                 GridType="Collection",
                 CollectionType="Spatial",
             )
-            ET.SubElement(step, "Time", Value=repr(float(g0.attrs["t"])))
-            for f, p in zip(files, paths, strict=True):
-                g = f["frames"][name]
-                if g["x"].shape[0] == 0:
+            ET.SubElement(step, "Time", Value=repr(float(t)))
+            for rf, p in zip(files, paths, strict=True):
+                fields = rf.frame_fields(name)
+                if fields["x"][0][0] == 0:
                     continue
-                grid = _frame_grid(step, g, f"{p.name}:/frames/{name}", name, with_time=False)
+                grid = _frame_grid(step, fields, name, f"{p.name}:/frames/{name}")
                 grid.set("Name", f"{p.stem}_{name}")
     finally:
-        for f in files:
-            f.close()
+        for rf in files:
+            rf.close()
     return _write(root, out, fsync)
 
 
@@ -139,9 +141,8 @@ def write_xdmf(h5_path: os.PathLike | str, *, fsync: bool = True) -> pathlib.Pat
     series = ET.SubElement(
         domain, "Grid", Name="frames", GridType="Collection", CollectionType="Temporal"
     )
-    with h5py.File(h5_path, "r") as f:
-        if "frames" not in f:
-            raise ValueError(f"{h5_path} has no /frames group; not a torchsph run file")
-        for name in sort_frame_names(f["frames"].keys()):
-            _frame_grid(series, f["frames"][name], f"{h5_path.name}:/frames/{name}", name)
+    with RunFile(h5_path) as rf:
+        for name, t in zip(rf.frames(), rf.times(), strict=True):
+            ref = f"{h5_path.name}:/frames/{name}"
+            _frame_grid(series, rf.frame_fields(name), name, ref, t)
     return _write(root, out, fsync)
