@@ -16,8 +16,12 @@ if str(ROOT) not in sys.path:  # run from a checkout without installing
 from PIL import Image  # noqa: E402
 
 from torchsph import viz  # noqa: E402
+from torchsph.viz import movie  # noqa: E402
+from torchsph.viz.render import WALL_RGBA, particle_spacing  # noqa: E402
+from torchsph.viz.source import open_run  # noqa: E402
+from torchsph.viz.timeseries import frame_series  # noqa: E402
 
-GREY = round(viz._WALL_RGBA[0] * 255)
+GREY = round(WALL_RGBA[0] * 255)
 
 
 # --------------------------------------------------------------------------------------
@@ -219,21 +223,21 @@ def test_plot_external_links_and_dangling_frame(tmp_path):
 
 def test_scene_name_fallbacks(tmp_path, run3d):
     run = make_run(tmp_path / "a.h5")
-    with viz._open_run(run) as r:
+    with open_run(run) as r:
         assert r.scene == "dam_break_test"  # from the config YAML
-    with viz._open_run(run3d) as r:
+    with open_run(run3d) as r:
         assert r.scene == "scene_from_attr" and r.dim == 3
     with h5py.File(run, "a") as f:
         del f.attrs["config"]
-    with viz._open_run(run) as r:
+    with open_run(run) as r:
         assert r.scene == "a"  # file stem
 
 
 def test_spacing_estimate():
     x, kind = _dam_break_2d(dx=0.02)
-    assert viz._spacing(x[kind == 0]) == pytest.approx(0.02, rel=0.15)
+    assert particle_spacing(x[kind == 0]) == pytest.approx(0.02, rel=0.15)
     x, kind = _dam_break_3d(dx=0.05)
-    assert viz._spacing(x[kind == 0]) == pytest.approx(0.05, rel=0.2)
+    assert particle_spacing(x[kind == 0]) == pytest.approx(0.05, rel=0.2)
 
 
 # --------------------------------------------------------------------------------------
@@ -262,7 +266,7 @@ def test_animate_python_api_default_name(run3d):
 
 
 def test_animate_mp4_needs_ffmpeg(run2d, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(viz.shutil, "which", lambda name: None)
+    monkeypatch.setattr(movie.shutil, "which", lambda name: None)
     assert viz.main(["animate", str(run2d), "--out", str(tmp_path / "m.mp4")]) != 0
     assert "ffmpeg" in capsys.readouterr().err
 
@@ -294,8 +298,8 @@ def test_report_all_groups(tmp_path):
 def test_report_frames_only(tmp_path):
     run = make_run(tmp_path / "bare.h5", solver=False)
     panels = None
-    with viz._open_run(run) as r:
-        panels = viz._frame_series(r)
+    with open_run(run) as r:
+        panels = frame_series(r)
         assert {p["name"] for p in panels} >= {"ke", "nfluid"}
         assert len(panels[0]["y"]) == 3
     out = viz.report(run)
@@ -386,5 +390,5 @@ def test_reads_files_from_the_run_writer(tmp_path):
     assert viz.main(["plot", str(path), "--field", "p", "--dpi", "40"]) == 0  # linked frames
     w.close()
     assert viz.plot_frame(path, frame=0, dpi=40).exists()  # consolidated file
-    with viz._open_run(path) as r:
+    with open_run(path) as r:
         assert r.scene == "live_scene" and len(r.frames) == 2
