@@ -52,9 +52,8 @@ def from_series(run: str, lo: float, hi: float) -> dict:
     import yaml
 
     from torchsph.io.reader import RunFile
-    from torchsph.validate import _run_file
 
-    with RunFile(_run_file(Path(run))) as rf:
+    with RunFile(run) as rf:
         sc = yaml.safe_load(rf.config)["scene"]
         pr = rf.series("probes")
     H, g, rho = float(sc["H"]), float(sc["g"]), float(sc["rho0"])

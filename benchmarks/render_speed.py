@@ -17,15 +17,17 @@ import platform
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
-import h5py
 import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
 from torchsph import viz  # noqa: E402
+from torchsph.io.writer import RunWriter  # noqa: E402
 
 OUT_DIR = ROOT / "runs" / "bench"
 
@@ -61,15 +63,16 @@ def write_run(path: Path, n_particles: int, seed: int = 0) -> int:
     v[fl, 0] = np.sqrt(2 * 9.81 * (D - x[fl, 1]).clip(0)) * x[fl, 0] / W
     v[fl, 1] = -0.3 * x[fl, 0] / W
     p = np.where(fl, 1000.0 * 9.81 * (D - x[:, 1]), 0.0)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with h5py.File(path, "w") as f:
-        f.attrs["scene"] = "bench_dam_break"
-        f.attrs["dim"] = 2
-        g = f.create_group("frames").create_group("000000")
-        g.attrs["t"] = 0.5
-        g["x"], g["v"], g["p"] = x, v, p
-        g["rho"] = 1000.0 + p / 1e4
-        g["kind"], g["id"] = kind, np.arange(n)
+    state = SimpleNamespace(
+        **{k: torch.as_tensor(a) for k, a in dict(x=x, v=v, p=p, kind=kind).items()},
+        rho=torch.as_tensor(1000.0 + p / 1e4),
+        id=torch.arange(n),
+        t=0.5,
+    )
+    meta = {"scene": "bench_dam_break", "dim": 2}
+    w = RunWriter(path, config_yaml="", metadata=meta, fsync=False)
+    w.write_frame(state)
+    w.close(xdmf=False)  # one consolidated file, nothing beside it
     return n
 
 

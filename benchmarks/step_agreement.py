@@ -29,7 +29,8 @@ from torchsph.simulation import Simulation
 
 
 def state_from_frame(sim: Simulation, h5: str, frame: int):
-    """The simulation's initial state with x, v, p, rho of ``frame`` (matched by particle id)."""
+    """The simulation's initial state with x, v, p, rho of ``frame`` (matched by particle id)
+    of the run ``h5`` (a run file, its folder or its .xdmf)."""
     with RunFile(h5) as rf:
         fr = rf.frame(frame)
     data = {k: torch.as_tensor(fr[k]) for k in ("id", "x", "v", "p", "rho")}
@@ -74,7 +75,7 @@ def main(argv=None):
     ap.add_argument("--out", default="runs/bench/step_agreement", help="output stem")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    h5 = next(os.path.join(a.run, f) for f in sorted(os.listdir(a.run)) if f.endswith(".h5"))
+    h5 = a.run  # the run folder: RunFile finds its run file (or per-rank set)
     sims = {}
     for spec in a.schemes:
         label, _, ov = spec.partition(":")

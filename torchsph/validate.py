@@ -36,7 +36,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
+from .io.reader import RunFile, RunFileError
 from .state import FLUID
 
 DATA = Path(__file__).resolve().parent / "data" / "lobovsky2014"
@@ -77,16 +79,6 @@ def experiment(data: Path = DATA) -> dict:
     return {"pressure": pres, "level": lev}
 
 
-def _run_file(run: Path) -> Path:
-    run = Path(run)
-    if run.is_dir():
-        h5 = sorted(run.glob("*.h5"))
-        if not h5:
-            raise FileNotFoundError(f"no .h5 run file in {run}")
-        return h5[0]
-    return run
-
-
 def _moving_average(t: np.ndarray, y: np.ndarray, window: float) -> np.ndarray:
     if window <= 0 or len(t) < 3:
         return y
@@ -119,7 +111,7 @@ def _plateau(t_star, Pf, te, Pe) -> dict:
     }
 
 
-def run_summary(f) -> dict:
+def run_summary(rf: RunFile) -> dict:
     """What the run cost and how its solves and particles fared, from an open run file:
     ``wall_seconds`` (sum of ``/segments``; None for files written before segments were
     recorded; ``wall_complete`` False where the first segments are missing), ``segments``,
@@ -127,42 +119,86 @@ def run_summary(f) -> dict:
     ``iterations``, ``fallback`` count where recorded) and the fluid particles removed (the
     run's counter ``n_lost``; ``n_fluid`` and ``n_fluid_end`` in the first and last frames)."""
     out: dict = {"wall_seconds": None, "wall_complete": None, "segments": 0, "steps": None}
-    if "segments" in f:
-        seg = f["segments"]
-        out["wall_seconds"] = float(np.sum(seg["seconds"][()]))
+    if rf.has_series("segments"):
+        seg = rf.series("segments")
+        out["wall_seconds"] = float(np.sum(seg["seconds"]))
         # False: the first rows predate /segments (or the run began from another folder's
         # checkpoint), so the sum is only the later processes' share
-        out["wall_complete"] = bool(np.min(seg["step_start"][()]) == 0)
+        out["wall_complete"] = bool(np.min(seg["step_start"]) == 0)
         out["segments"] = int(seg["seconds"].shape[0])
         out["steps"] = int(seg["step_stop"][-1])
-    if "solver" in f:
-        sv = f["solver"]
-        it = sv["iterations"][()] if "iterations" in sv else np.zeros(0)
+    if rf.has_series("solver"):
+        sv = rf.series("solver")
+        it = sv.get("iterations", np.zeros(0))
         out["solver"] = {
             "rows": int(sv["t"].shape[0]),
-            "converged_fraction": float(np.mean(sv["converged"][()]))
-            if "converged" in sv
-            else None,
+            "converged_fraction": float(np.mean(sv["converged"])) if "converged" in sv else None,
             "iterations_median": float(np.median(it)) if it.size else None,
             "iterations_max": int(it.max()) if it.size else None,
-            "fallback": int(np.sum(sv["fallback"][()])) if "fallback" in sv else None,
+            "fallback": int(np.sum(sv["fallback"])) if "fallback" in sv else None,
         }
         if out["steps"] is None:  # one row per step (rows after a restart time are dropped)
             out["steps"] = int(sv["t"].shape[0])
-    if "diagnostics" in f:
-        dg = f["diagnostics"]
+    if rf.has_series("diagnostics"):
+        dg = rf.series("diagnostics")
         if "n_lost" in dg:
             out["n_lost"] = int(dg["n_lost"][-1])
         if out["steps"] is None and "step" in dg:
             out["steps"] = int(dg["step"][-1])
     try:  # a linked run file whose frames folder is gone has no readable frames
-        frames = sorted(f["frames"].keys()) if "frames" in f else []
-        if frames and "kind" in f["frames"][frames[0]]:
-            n = {k: int(np.sum(f["frames"][frames[k]]["kind"][()] == FLUID)) for k in (0, -1)}
-            out["n_fluid"], out["n_fluid_end"] = n[0], n[-1]
-    except (KeyError, OSError):
+        kinds = [rf.frame(k, ("kind",)).get("kind") for k in (0, -1)] if rf.n_frames else []
+        if kinds and all(k is not None for k in kinds):
+            out["n_fluid"], out["n_fluid_end"] = (int(np.sum(k == FLUID)) for k in kinds)
+    except (KeyError, RunFileError):
         pass
     return out
+
+
+def _probes(rf: RunFile) -> dict[str, np.ndarray]:
+    """The run's ``/probes`` series (a KeyError naming the scene that records them)."""
+    if not rf.has_series("probes"):
+        raise KeyError(f"{rf.path}: no /probes series (run the dam_break scene)")
+    return rf.series("probes")
+
+
+def _sensor(s: str, t: np.ndarray, P: np.ndarray, t_star: np.ndarray, e: np.ndarray, window):
+    """Metrics of pressure sensor ``s``: its ``P*`` = p / (rho g H) against time ``t`` [s] and
+    ``t_star`` (filtered over ``window`` [s]) beside the experimental run ``e`` (t*, P*) and
+    the 100-repetition peak statistics."""
+    med, lo, hi = PEAK_STATS_MBAR[s]
+    Pf = _moving_average(t, P, window)
+    k = int(np.argmax(Pf))
+    te, Pe = e[:, 0], e[:, 1]
+    first = np.nonzero(Pf > 0.5)[0]
+    first_e = np.nonzero(Pe > 0.5)[0]
+    peak = float(Pf[k])
+    lo_w, hi_w = IMPULSE_WINDOW
+    win = (t_star >= lo_w) & (t_star <= hi_w)
+    win_e = (te >= lo_w) & (te <= hi_w)
+    covered = len(t_star) and t_star[-1] >= hi_w
+    ki = np.nonzero(win)[0]
+    k_imp = int(ki[np.argmax(Pf[ki])]) if ki.size else None
+    imp_peak = float(Pf[k_imp]) if k_imp is not None else None
+    return {
+        "peak_P*": peak,
+        "impact_peak_P*": imp_peak,
+        "impact_peak_t*": float(t_star[k_imp]) if k_imp is not None else None,
+        "impact_in_band": None
+        if imp_peak is None
+        else bool(lo / RHO_G_H_MBAR <= imp_peak <= hi / RHO_G_H_MBAR),
+        "peak_P*_unfiltered": float(P.max()),
+        "peak_t*": float(t_star[k]),
+        "exp_median_P*": med / RHO_G_H_MBAR,
+        "exp_band_P*": [lo / RHO_G_H_MBAR, hi / RHO_G_H_MBAR],
+        "in_band": bool(lo / RHO_G_H_MBAR <= peak <= hi / RHO_G_H_MBAR),
+        "exp_run_peak_P*": float(Pe.max()),
+        "exp_run_peak_t*": float(te[int(np.argmax(Pe))]),
+        "first_impact_t*": float(t_star[first[0]]) if first.size else None,
+        "exp_first_impact_t*": float(te[first_e[0]]) if first_e.size else None,
+        "impulse_P*t*": float(np.trapezoid(P[win], t_star[win])) if covered else None,
+        "exp_impulse_P*t*": float(np.trapezoid(Pe[win_e], te[win_e])),
+        **_plateau(t_star, Pf, te, Pe),
+    }
 
 
 def metrics(
@@ -170,16 +206,11 @@ def metrics(
 ) -> dict:
     """The comparison metrics of a run (see the module docstring); ``t_star_max`` compares
     only the part of the run with t* <= t_star_max (e.g. before a run failed)."""
-    import h5py
-    import yaml
-
-    path = _run_file(run)
-    with h5py.File(path, "r") as f:
-        if "probes" not in f:
-            raise KeyError(f"{path}: no /probes series (run the dam_break scene)")
-        pr = {k: f["probes"][k][()] for k in f["probes"].keys()}
-        cfg = yaml.safe_load(f.attrs["config"])
-        summary = run_summary(f)
+    with RunFile(run) as rf:
+        path, pr, summary = rf.path, _probes(rf), run_summary(rf)
+        cfg = yaml.safe_load(rf.config) if rf.config else None
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("scene"), dict):
+        raise RunFileError(path, "no resolved config with a scene (root attribute 'config')")
     sc = cfg["scene"]
     H, g, rho = float(sc["H"]), float(sc["g"]), float(sc["rho0"])
     if t_star_max is not None:
@@ -201,41 +232,9 @@ def metrics(
         "sensors": {},
         "gauges": {},
     }
-    for s, (med, lo, hi) in PEAK_STATS_MBAR.items():
+    for s in PEAK_STATS_MBAR:
         P = pr[s] / (rho * g * H)
-        Pf = _moving_average(pr["t"], P, window)
-        k = int(np.argmax(Pf))
-        te, Pe = exp["pressure"][s][:, 0], exp["pressure"][s][:, 1]
-        first = np.nonzero(Pf > 0.5)[0]
-        first_e = np.nonzero(Pe > 0.5)[0]
-        peak = float(Pf[k])
-        lo_w, hi_w = IMPULSE_WINDOW
-        win = (t_star >= lo_w) & (t_star <= hi_w)
-        win_e = (te >= lo_w) & (te <= hi_w)
-        covered = len(t_star) and t_star[-1] >= hi_w
-        ki = np.nonzero(win)[0]
-        k_imp = int(ki[np.argmax(Pf[ki])]) if ki.size else None
-        imp_peak = float(Pf[k_imp]) if k_imp is not None else None
-        out["sensors"][s] = {
-            "peak_P*": peak,
-            "impact_peak_P*": imp_peak,
-            "impact_peak_t*": float(t_star[k_imp]) if k_imp is not None else None,
-            "impact_in_band": None
-            if imp_peak is None
-            else bool(lo / RHO_G_H_MBAR <= imp_peak <= hi / RHO_G_H_MBAR),
-            "peak_P*_unfiltered": float(P.max()),
-            "peak_t*": float(t_star[k]),
-            "exp_median_P*": med / RHO_G_H_MBAR,
-            "exp_band_P*": [lo / RHO_G_H_MBAR, hi / RHO_G_H_MBAR],
-            "in_band": bool(lo / RHO_G_H_MBAR <= peak <= hi / RHO_G_H_MBAR),
-            "exp_run_peak_P*": float(Pe.max()),
-            "exp_run_peak_t*": float(te[int(np.argmax(Pe))]),
-            "first_impact_t*": float(t_star[first[0]]) if first.size else None,
-            "exp_first_impact_t*": float(te[first_e[0]]) if first_e.size else None,
-            "impulse_P*t*": float(np.trapezoid(P[win], t_star[win])) if covered else None,
-            "exp_impulse_P*t*": float(np.trapezoid(Pe[win_e], te[win_e])),
-            **_plateau(t_star, Pf, te, Pe),
-        }
+        out["sensors"][s] = _sensor(s, pr["t"], P, t_star, exp["pressure"][s], window)
     for gname, series in exp["level"].items():
         h = pr[gname] / H
         rms = []
@@ -248,14 +247,13 @@ def metrics(
 
 
 def plot(run: Path, m: dict, png: Path, *, data: Path = DATA, window: float = 1e-3) -> None:
-    import h5py
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    with h5py.File(_run_file(run), "r") as f:
-        pr = {k: f["probes"][k][()] for k in f["probes"].keys()}
+    with RunFile(run) as rf:
+        pr = _probes(rf)
     H, g, rho = 0.3, 9.81, 1000.0
     ts = math.sqrt(H / g)
     t_star = pr["t"] / ts
@@ -307,7 +305,7 @@ def main(argv=None) -> int:
     except (FileNotFoundError, KeyError, ValueError) as exc:
         print(f"torchsph.validate: error: {exc}", file=sys.stderr)
         return 2
-    out = a.out or _run_file(a.run).parent
+    out = a.out or Path(m["run"]).parent
     out.mkdir(parents=True, exist_ok=True)
     (out / "lobovsky_metrics.json").write_text(json.dumps(m, indent=2))
     plot(a.run, m, out / "lobovsky_comparison.png", data=a.data, window=a.window)
