@@ -1,7 +1,9 @@
 """Compare a dam-break run with the Lobovsky et al. (2014) experiment (H = 300 mm).
 
-    python -m torchsph.validate lobovsky RUN_DIR_OR_H5 [--out DIR] [--data DIR]
+    python -m torchsph.validate lobovsky RUN [--out DIR] [--data DIR]
 
+``RUN`` is a run folder, its .h5 file or its .xdmf (read through ``torchsph.io.reader``; a
+file that is missing, corrupt, truncated or not HDF5 is one error line and exit status 2).
 Reads the run's ``/probes`` series (pressure sensors S1-S4, gauges H1-H4), non-dimensionalises
 (t* = t sqrt(g/H), P* = p/(rho g H), h/H), and writes ``lobovsky_metrics.json`` and
 ``lobovsky_comparison.png`` next to the run file (or in ``--out``):
@@ -212,6 +214,11 @@ def metrics(
     if not isinstance(cfg, dict) or not isinstance(cfg.get("scene"), dict):
         raise RunFileError(path, "no resolved config with a scene (root attribute 'config')")
     sc = cfg["scene"]
+    missing = [f"scene.{k}" for k in ("H", "g", "rho0", "dx") if k not in sc]
+    if not isinstance(cfg.get("scheme"), dict) or "name" not in cfg["scheme"]:
+        missing.append("scheme.name")
+    if missing:
+        raise RunFileError(path, f"config lacks {', '.join(missing)}: not a dam-break run")
     H, g, rho = float(sc["H"]), float(sc["g"]), float(sc["rho0"])
     if t_star_max is not None:
         keep = pr["t"] / math.sqrt(H / g) <= t_star_max
@@ -287,7 +294,7 @@ def main(argv=None) -> int:
         prog="python -m torchsph.validate", description=__doc__.split("\n")[0]
     )
     ap.add_argument("case", choices=["lobovsky"])
-    ap.add_argument("run", type=Path, help="run folder or .h5 file")
+    ap.add_argument("run", type=Path, help="run folder, .h5 file or .xdmf")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: the run's)")
     ap.add_argument("--data", type=Path, default=DATA, help="experimental data folder")
     ap.add_argument("--window", type=float, default=1e-3, help="pressure filter window [s]")

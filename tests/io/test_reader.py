@@ -34,7 +34,9 @@ def _run(path, n_frames: int = 3, n: int = 40, consolidate: bool = True, **kw):
     for k, s in enumerate(states):
         w.write_frame(s, extra_fields={"speed": s.v.norm(dim=1)})
         w.write_series("solver", {"t": s.t, "iterations": 3 + k, "residual": 1e-9})
-    w.write_series("segments", {"t_start": 0.0, "t_stop": 0.2, "step_start": 0, "seconds": 1.5})
+    w.write_series(
+        "segments", {"t_start": 0.0, "t_stop": 0.2, "step_start": 0, "step_stop": 2, "seconds": 1.5}
+    )
     if consolidate:
         w.close()
     else:
@@ -220,3 +222,13 @@ def test_validate_and_viz_report_bad_files_in_one_line(tmp_path, capsys):
         assert viz.main(["report", str(tmp_path / name)]) == 1
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and name in err and problem in err
+
+
+def test_validate_refuses_a_run_that_is_not_a_dam_break(tmp_path, capsys):
+    path, _ = _run(tmp_path / "case.h5")
+    with h5py.File(path, "a") as f:
+        pr = f.create_group("probes")
+        pr["t"] = np.zeros(2)
+    assert validate.main(["lobovsky", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "config lacks scene.H" in err

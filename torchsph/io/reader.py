@@ -274,7 +274,7 @@ class RunFile:
         """Frame ``k`` (index, negative allowed, or name): dataset name -> numpy array, + ``t``.
 
         ``fields`` limits it to those names (the ones the frame lacks are absent). A per-rank
-        set's frame is its ranks' rows in global ``id`` order.
+        set's frame is its ranks' rows in global ``id`` order (rank order without ``id``).
         """
         name = self._name(k)
         groups = self._groups(name)
