@@ -13,7 +13,7 @@ from .checkpoint import (
     state_from_dict,
     state_to_dict,
 )
-from .reader import RunFile
+from .reader import RunFile, RunFileError, RunFileNotFoundError, run_paths
 from .writer import DEFAULT_FIELDS, RunWriter
 from .xdmf import write_xdmf
 
@@ -21,8 +21,11 @@ __all__ = [
     "DEFAULT_FIELDS",
     "CheckpointError",
     "RunFile",
+    "RunFileError",
+    "RunFileNotFoundError",
     "RunWriter",
     "load_checkpoint",
+    "run_paths",
     "save_checkpoint",
     "state_from_dict",
     "state_to_dict",
