@@ -11,6 +11,8 @@ from torchsph.config import ConfigError
 from torchsph.linalg.krylov import gmres
 from torchsph.operators import correction_matrix, morris_weights
 from torchsph.schemes.vms import (
+    CONFIG_KEYS,
+    RENAMED_KEYS,
     BlockPreconditioner,
     difference_divergence,
     element_length,
@@ -166,7 +168,7 @@ def test_matrix_free_operator_matches_dense_oracle_and_solve(nu, pairing, corr, 
             f"scene.nu={nu}",
             "scene.disorder=0.1",
             f"scheme.pairing={pairing}",
-            f"scheme.correction={str(corr).lower()}",
+            f"scheme.kernel_correction={str(corr).lower()}",
             f"scheme.walls={walls}",
         ]
     )
@@ -335,7 +337,7 @@ def test_dam_break_coarse_agrees_with_isph():
 def test_viscous_gravity_current_front_follows_huppert():
     """Huppert (1982): x_N = 1.411 (g A^3 t / (3 nu))^(1/5) within 5% once thin (aspect
     ratio < 0.22), at steps far above the explicit viscous limit 0.125 h^2 / nu. Shifting
-    (A = 3) and the density-invariance source (alpha = 0.5) keep the particle volume: without
+    (A = 3) and the density-invariance source (density_relaxation = 0.5) keep the particle volume: without
     them the kernel sum compresses by 30-45% and the front lags the law by 14% at t = 27 s."""
     sim = make(
         [
@@ -343,7 +345,7 @@ def test_viscous_gravity_current_front_follows_huppert():
             "scheme.force_factor=100",
             "scheme.dt_max=0.5",
             "scheme.shifting=3.0",
-            "scheme.alpha=0.5",
+            "scheme.density_relaxation=0.5",
         ]
     )
     sc = sim.scene
@@ -485,3 +487,16 @@ def test_unanchored_fluid_gets_one_dirichlet_row():
     assert float(sysm.p_dir[pinned]) == 0.0
     _, X = vms.solve(s, pairs, 1e-3)
     assert vms.last_stats["converged"] and vms.last_stats["n_pinned"] == 1
+
+
+@pytest.mark.parametrize("old, new", sorted(RENAMED_KEYS.items()))
+def test_renamed_keys_are_refused_naming_the_new_key(old, new):
+    """One spelling per setting across schemes: the old VMS names are refused with the new."""
+    assert new in CONFIG_KEYS and old not in CONFIG_KEYS
+    with pytest.raises(ConfigError, match=f"scheme.{old}: renamed to scheme.{new}"):
+        make(["scene=hydrostatic", f"+scheme.{old}=0.5"])
+
+
+def test_fs_method_is_refused_naming_surface_method():
+    with pytest.raises(ConfigError, match="scheme.surface_method"):
+        make(["scene=hydrostatic", "+scheme.fs_method=divergence"])

@@ -11,14 +11,14 @@ cfl: 0.25              # advective CFL number of the adaptive step: dt <= cfl h 
 force_factor: 0.1      # body-force step limit dt <= force_factor sqrt(h/|g|) (0.25 was unstable at beta ~ 1)
 u_floor: 0.1           # CFL velocity floor as a fraction of the scene velocity scale (first steps from rest)
 dt_max: null           # largest adaptive step [s]; null = no cap
-correction: true       # Bonet-Lok correction L_i in G and D (false: plain kernel gradients)
+kernel_correction: true  # Bonet-Lok correction L_i in G and D (false: plain kernel gradients)
 no_slip: true          # true: no-slip walls (Adami ghost velocity); false: free slip
-fs_method: divergence  # free-surface detection: divergence | number_density (Dirichlet p = 0)
-fs_threshold: null     # detection threshold; null = torchsph.free_surface default per method/dim
-fs_offset: 0.5         # surface lies fs_offset*dx beyond marked particles: p_s = fs_offset dx |grad p*| (0: p_s = 0)
+surface_method: divergence  # free-surface detection: divergence | number_density (Dirichlet p = 0)
+surface_threshold: null     # detection threshold; null = torchsph.free_surface default per method/dim
+surface_offset: 0.5         # surface lies surface_offset*dx beyond marked particles: p_s = surface_offset dx |grad p*| (0: p_s = 0)
 pairing: consistent    # adjoint: sum gradient with D = -G^T (V-weighted); consistent: difference gradient (exact for linear p)
 dry_walls: false       # true: walls whose extrapolated pressure is < 0 (above the free surface) get p_w = 0 for the step
-alpha: 0.0             # relaxed density invariance (Asai 2012): row-2 source rho alpha max(S/S_ref - 1, 0)/dt
+density_relaxation: 0.0  # relaxed density invariance (Asai 2012): row-2 source rho density_relaxation max(S/S_ref - 1, 0)/dt
 air_ghosts: true       # free surface: the missing support holds ghosts p_i + grad p*.x (lagged grad p) in L_p
 oss: false             # orthogonal subscales: stabilise with -beta dt (L_p p - D pi^n), pi^n the previous G p
 wall_guard: 0.8        # fluid closer than this x dx to a wall particle loses its velocity into the wall (0 = off)
