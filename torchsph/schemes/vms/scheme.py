@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import torch
 
@@ -363,7 +364,7 @@ class VMS(Scheme):
             if pi is None:
                 pi = g_rho
             elif sysm.has_walls:  # walls: Shepard extrapolation of the fluid's pi
-                pi = torch.where(sysm.fluid[:, None], pi, sysm._extrap(pi))
+                pi = torch.where(sysm.fluid[:, None], pi, sysm.extrapolate(pi))
             div_pi = divergence(pi, sysm.V, pairs, sysm.L)[sysm.fidx]
         return sysm.rhs(state.v, None if comp is None else comp[sysm.fidx], div_pi)
 
@@ -405,7 +406,7 @@ class VMS(Scheme):
         else:
             res = self._krylov(op, b, kw)
         if self.domain is not None:  # the owners' values on the ghost rows
-            res.x = self.domain.halo_update(res.x, sysm.fidx)
+            res = replace(res, x=self.domain.halo_update(res.x, sysm.fidx))
         self.last_stats = self._stats(sysm, M, res, time.perf_counter() - t0)
         finite = torch.isfinite(res.x).all().to(b.dtype).reshape(1)
         if not res.converged and float(self._allreduce(finite, "min")[0]) == 0.0:

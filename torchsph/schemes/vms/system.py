@@ -280,7 +280,7 @@ class BlockSystem:
         self.diag_Lv = scatter_sum(-self.a_v, self.row, self.nf)
 
     # ------------------------------------------------------------------ closures
-    def _extrap(self, f: torch.Tensor) -> torch.Tensor:
+    def extrapolate(self, f: torch.Tensor) -> torch.Tensor:
         """Shepard extrapolation onto wall rows: sum_f f_f W_wf / sum_f W_wf, (N, ...)
         (pressure: dry walls get 0; velocity (N, d): all walls)."""
         wp = self.wp
@@ -300,12 +300,12 @@ class BlockSystem:
             wall = self.wall[:, None]
             vw = self.v_wall if (const and self.v_wall is not None) else None
             if self.walls == "adami" or const:  # mirror: wall values for output only
-                Pw = self._extrap(Pf)
+                Pw = self.extrapolate(Pf)
                 if const:
                     Pw = Pw + self.p_hydro
                 Pf = torch.where(self.wall, Pw, Pf)
             if self.no_slip:
-                ghost = -self._extrap(Uf)
+                ghost = -self.extrapolate(Uf)
                 if vw is not None:
                     ghost = ghost + 2.0 * vw
                 Uv = torch.where(wall, ghost, Uf)
@@ -391,7 +391,7 @@ class BlockSystem:
         P = self.p_scale * q
         Pf = P.new_zeros(self.N).index_copy_(0, self.fidx, P * self.unk_f)
         if self.has_walls and self.walls == "adami":
-            Pf = torch.where(self.wall, self._extrap(Pf), Pf)
+            Pf = torch.where(self.wall, self.extrapolate(Pf), Pf)
         grad = self._grad_pairs(Pf, self._dp(Pf, const=False))
         return (self.dt / self.rho) * scatter_sum(grad, self.row, self.nf)
 
