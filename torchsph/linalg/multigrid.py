@@ -112,7 +112,7 @@ def csr_matmul(A: torch.Tensor, B: torch.Tensor, *, index_dtype=torch.int32) -> 
 
     The direct CSR @ CSR product leaks memory on the CPU build (torch 2.13: about 85 MB per
     product at 2e4 rows, never freed; a dx = 0.0025 m ISPH dam break was OOM-killed at 19 GB
-    after 3500 multigrid set-ups); the COO product does not (tests/test_multigrid.py)."""
+    after 3500 multigrid set-ups); the COO product does not (tests/linalg/test_multigrid.py)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if A.layout == torch.sparse_csr and A.device.type == "cpu":

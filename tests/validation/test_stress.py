@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "stress.py"
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks" / "stress.py"
 
 
 @pytest.mark.slow
