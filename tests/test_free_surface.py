@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from torchsph import free_surface
+from torchsph.physics import free_surface
 from torchsph.cli import compose
 from torchsph.simulation import Simulation
 

@@ -50,7 +50,7 @@ def test_ell_table_holds_the_csr_rows():
 VARIANTS = [
     ({"name": "dam_break", "dx": 0.02}, {}),  # Antuono delta-SPH, Morris viscosity, walls
     ({"name": "dam_break", "dx": 0.02}, {"delta_form": "molteni", "no_slip": "false"}),
-    ({"name": "dam_break", "dx": 0.02, "nu": 0.0}, {"alpha": 0.05, "delta": 0.0}),
+    ({"name": "dam_break", "dx": 0.02, "nu": 0.0}, {"artificial_viscosity": 0.05, "delta": 0.0}),
     ({"name": "taylor_green", "dx": 0.05}, {"shifting": 0.0}),  # periodic minimum image
     ({"name": "hydrostatic", "dim": 3, "dx": 0.05, "H": 0.2, "W": 0.2}, {}),  # 3D walls
     ({"name": "couette"}, {}),  # a moving wall (v_wall), periodic along it

@@ -1,7 +1,7 @@
 # Projection incompressible SPH (Cummins & Rudman 1999; Shao & Lo 2003): predictor, pressure
 # Poisson equation (solved with the `solver` group, default multigrid-PCG), correction.
 name: isph                 # scheme name (fixed for this file)
-alpha: 0.0                 # density-invariance relaxation (Asai et al. 2012) in [0, 1]; 0 = divergence-free source only
+density_relaxation: 0.0    # density-invariance relaxation (Asai et al. 2012) in [0, 1]; 0 = divergence-free source only
 density: continuity        # continuity (accumulated discrete compression) | summation (kernel sum, Asai's form)
 kernel_correction: true    # Bonet-Lok corrected gradient and divergence (exact for linear fields)
 viscosity: explicit        # explicit (dt <= 0.125 h^2/nu) | implicit (backward Euler, no viscous dt limit)

@@ -5,7 +5,7 @@ eos: tait            # tait | linear
 gamma: 7.0           # Tait exponent
 delta: 0.1           # delta-SPH density diffusion coefficient (0 = off)
 delta_form: antuono  # antuono (renormalised gradient term) | molteni
-alpha: 0.0           # Monaghan artificial viscosity coefficient (0 = off)
+artificial_viscosity: 0.0  # Monaghan artificial viscosity coefficient alpha (0 = off)
 cfl: 0.25            # acoustic CFL number for the adaptive time step
 dt: null             # fixed time step [s]; null = adaptive (CFL, viscous, body-force limits)
 no_slip: true        # true: no-slip walls; false: free slip

@@ -328,3 +328,62 @@ class RestrictedSchwarz(Preconditioner):
 
     def info(self) -> dict:
         return {"kind": "restricted-schwarz"}
+
+
+def solve_poisson(
+    solver,
+    A,
+    b: torch.Tensor,
+    *,
+    domain,
+    x0: torch.Tensor,
+    grid,
+    x: torch.Tensor,
+    b_norm: float | None = None,
+    sub=None,
+    graph=None,
+):
+    """The pressure solve A p = b of a :class:`~torchsph.linalg.PoissonSolver`, on one process
+    (``domain`` None) or across ranks, with the solver's fallbacks (its
+    :meth:`~torchsph.linalg.PoissonSolver.solve_or_rescue`).
+
+    Across ranks: halo-refreshed products (:class:`HaloOperator`), owned-row reductions and the
+    configured preconditioner over ranks (multigrid: additive Schwarz of the local V-cycles
+    with ``distributed_overlap`` layers, plus the replicated global coarse correction when
+    ``distributed_coarse`` > 0; Jacobi: the serial iterates up to round-off). ``sub(keep)``:
+    the Poisson matrix on the unknowns in ``keep`` (N,), Dirichlet 0 elsewhere; ``graph``: its
+    pairs (i, j) inside the support (the overlap layers follow them). x0 (n,) over the unknowns;
+    b_norm: ||b|| over all ranks (the rescue's absolute tolerance).
+    """
+    if domain is None:
+        return solver.solve_or_rescue(A, b, matrix=A, x0=x0, grid=grid, x=x)
+    rows = A.index
+    own = domain.owned_mask()[rows]
+    op, red = HaloOperator(A, domain, rows), domain.reducer(own)
+    spec = solver.spec
+    if spec.preconditioner == "multigrid":
+        keep = overlap_mask(domain.owned_mask(), *graph, spec.distributed_overlap)
+        As = sub(keep)
+        M = SchwarzPreconditioner(solver.preconditioner(As, grid=grid, x=x), As.index, rows, domain)
+        if spec.distributed_coarse > 0:
+            coarse = ReplicatedCoarse(A, domain, rows, x, target=spec.distributed_coarse)
+            M = HybridPreconditioner(M, coarse, op)
+    else:
+        M = OwnedPreconditioner(solver.preconditioner(A, grid=grid, x=x), own)
+    return solver.solve_or_rescue(op, b, matrix=A, b_norm=b_norm, x0=x0, M=M, reducer=red)
+
+
+def halo_sync(domain, *fields: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Ghost rows of per-particle fields (N, ...) replaced by the owners' values, in one
+    message for all (bool fields travel as 0/1). Identity on one process (``domain`` None)."""
+    if domain is None:
+        return fields
+    ref = next(f for f in fields if f.is_floating_point())
+    cols = [f.reshape(f.shape[0], -1).to(ref.dtype) for f in fields]
+    out = domain.halo_update(torch.cat(cols, dim=1))
+    res, k = [], 0
+    for f, c in zip(fields, cols, strict=True):
+        v = out[:, k : k + c.shape[1]].reshape(f.shape)
+        res.append(v > 0.5 if f.dtype == torch.bool else v.to(f.dtype))
+        k += c.shape[1]
+    return tuple(res)

@@ -1,5 +1,6 @@
 """Linear solvers: Krylov methods, preconditioners (Jacobi, background-cell multigrid), the
-particle Poisson operator and a configurable Poisson solver.
+particle Poisson operator, a configurable Poisson solver and its spec (:class:`SolveSpec`,
+:class:`SolveInfo`).
 
     from torchsph.linalg import ParticleLaplacian, BackgroundCellMultigrid, cg
     A = ParticleLaplacian.from_pairs(pairs, V, dirichlet=free_surface, active=fluid)
@@ -31,6 +32,7 @@ from .poisson import (
     validate_config,
 )
 from .reduce import LOCAL, Reducer
+from .spec import SOLVER_KEYS, SolveInfo, SolveSpec
 
 __all__ = [
     "BackgroundCellMultigrid",
@@ -41,7 +43,10 @@ __all__ = [
     "PoissonSolver",
     "Preconditioner",
     "Reducer",
+    "SOLVER_KEYS",
+    "SolveInfo",
     "SolveResult",
+    "SolveSpec",
     "SolverBreakdown",
     "SolverDivergence",
     "SolverError",

@@ -45,7 +45,6 @@ prints both).
 
 from __future__ import annotations
 
-import math
 import time
 
 import torch
@@ -57,17 +56,24 @@ from .krylov import (
     Preconditioner,
     SolverError,
     SolveResult,
+    SolverNotConverged,
+    cg,
 )
 from .multigrid import (
-    COARSE_SOLVERS,
-    CYCLES,
-    PROLONGATIONS,
     BackgroundCellMultigrid,
     csr_rows,
     make_csr,
     spmv,
 )
 from .reduce import Reducer
+from .spec import (  # noqa: F401  (the config names VMS and the tests import from here)
+    DEFAULTS,
+    FALLBACKS,
+    MULTIGRID_KEYS,
+    PRECONDITIONERS,
+    SolveSpec,
+    validate_config,
+)
 
 
 # ---------------------------------------------------------------------------- components
@@ -397,179 +403,31 @@ class ParticleLaplacian:
         )
 
 
-# ---------------------------------------------------------------------------- configuration
-PRECONDITIONERS = ("none", "jacobi", "multigrid")
-FALLBACKS = ("none", "jacobi")
-
-MULTIGRID_KEYS = {
-    "cycle": "cycle",
-    "pre_sweeps": "pre_sweeps",
-    "post_sweeps": "post_sweeps",
-    "omega": "omega",
-    "max_levels": "max_levels",
-    "coarse_size": "coarse_size",
-    "prolongation": "prolongation",
-    "coarse_solver": "coarse_solver",
-    "coarse_sweeps": "coarse_sweeps",
-    "max_dense": "max_dense",
-}
-
-DEFAULTS = {
-    "name": None,
-    "method": "cg",
-    "preconditioner": "multigrid",
-    "rtol": 1e-8,
-    "atol": 0.0,
-    "maxiter": 500,
-    "restart": 30,
-    "divergence_factor": 1e6,
-    "raise_on_fail": False,
-    "fallback": "jacobi",
-    "fallback_maxiter": 20000,
-    "cycle": "V",
-    "pre_sweeps": 2,
-    "post_sweeps": 2,
-    "omega": 0.8,
-    "max_levels": 10,
-    "coarse_size": 1000,
-    "prolongation": "bilinear",
-    "coarse_solver": "cholesky",
-    "coarse_sweeps": 50,
-    "max_dense": 5000,
-    "distributed_coarse": 0,
-    "distributed_overlap": 2,
-}
-
-
-def _err(key, value, allowed):
-    return ValueError(f"solver config: {key} = {value!r} is invalid; allowed: {allowed}")
-
-
-def _as_float(key, v, lo=None, hi=None, lo_open=False, hi_open=False, allowed=""):
-    if isinstance(v, bool):
-        raise _err(key, v, allowed or "a number")
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        raise _err(key, v, allowed or "a number") from None
-    if not math.isfinite(f):
-        raise _err(key, v, allowed or "a finite number")
-    if lo is not None and (f < lo or (lo_open and f == lo)):
-        raise _err(key, v, allowed)
-    if hi is not None and (f > hi or (hi_open and f == hi)):
-        raise _err(key, v, allowed)
-    return f
-
-
-def _as_int(key, v, lo, allowed):
-    if isinstance(v, bool):
-        raise _err(key, v, allowed)
-    if isinstance(v, float) and v.is_integer():
-        v = int(v)
-    if isinstance(v, str) and v.strip().lstrip("-").isdigit():
-        v = int(v)
-    if not isinstance(v, int) or v < lo:
-        raise _err(key, v, allowed)
-    return v
-
-
-def _choice(key, v, options):
-    if v not in options:
-        raise _err(key, v, f"one of {list(options)}")
-    return v
-
-
-def validate_config(cfg) -> dict:
-    """Check a solver config mapping; return a complete dict (defaults filled in).
-
-    Raises ValueError naming the key, the value and what is allowed.
-    """
-    if cfg is None:
-        cfg = {}
-    if hasattr(cfg, "items") and not isinstance(cfg, dict):
-        try:  # OmegaConf DictConfig
-            from omegaconf import OmegaConf
-
-            cfg = OmegaConf.to_container(cfg, resolve=True)
-        except Exception:  # pragma: no cover
-            cfg = dict(cfg.items())
-    if not isinstance(cfg, dict):
-        raise ValueError(f"solver config must be a mapping, got {type(cfg).__name__}")
-    unknown = sorted(set(cfg) - set(DEFAULTS))
-    if unknown:
-        raise ValueError(
-            f"solver config: unknown key(s) {unknown}; allowed keys: {sorted(DEFAULTS)}"
-        )
-    c = {**DEFAULTS, **cfg}
-    c["method"] = _choice("method", c["method"], tuple(METHODS))
-    c["preconditioner"] = _choice("preconditioner", c["preconditioner"], PRECONDITIONERS)
-    c["rtol"] = _as_float("rtol", c["rtol"], lo=0.0, hi=1.0, allowed="a number in [0, 1]")
-    c["atol"] = _as_float("atol", c["atol"], lo=0.0, allowed="a number >= 0")
-    if c["rtol"] == 0 and c["atol"] == 0:
-        raise _err("rtol", c["rtol"], "rtol > 0 or atol > 0 (both are 0)")
-    c["maxiter"] = _as_int("maxiter", c["maxiter"], 1, "an integer >= 1")
-    c["fallback_maxiter"] = _as_int("fallback_maxiter", c["fallback_maxiter"], 1, "an integer >= 1")
-    c["restart"] = _as_int("restart", c["restart"], 1, "an integer >= 1")
-    c["divergence_factor"] = _as_float(
-        "divergence_factor", c["divergence_factor"], lo=1.0, lo_open=True, allowed="a number > 1"
-    )
-    if not isinstance(c["raise_on_fail"], bool):
-        raise _err("raise_on_fail", c["raise_on_fail"], "true or false")
-    c["fallback"] = _choice("fallback", c["fallback"], FALLBACKS)
-    c["cycle"] = _choice("cycle", c["cycle"], CYCLES)
-    c["pre_sweeps"] = _as_int("pre_sweeps", c["pre_sweeps"], 0, "an integer >= 0")
-    c["post_sweeps"] = _as_int("post_sweeps", c["post_sweeps"], 0, "an integer >= 0")
-    if c["pre_sweeps"] + c["post_sweeps"] == 0:
-        raise _err("pre_sweeps", c["pre_sweeps"], "pre_sweeps + post_sweeps >= 1")
-    c["omega"] = _as_float("omega", c["omega"], lo=0.0, hi=1.0, lo_open=True, allowed="(0, 1]")
-    c["max_levels"] = _as_int("max_levels", c["max_levels"], 2, "an integer >= 2")
-    c["coarse_size"] = _as_int("coarse_size", c["coarse_size"], 1, "an integer >= 1")
-    c["prolongation"] = _choice("prolongation", c["prolongation"], PROLONGATIONS)
-    c["coarse_solver"] = _choice("coarse_solver", c["coarse_solver"], COARSE_SOLVERS)
-    c["coarse_sweeps"] = _as_int("coarse_sweeps", c["coarse_sweeps"], 1, "an integer >= 1")
-    c["max_dense"] = _as_int("max_dense", c["max_dense"], 1, "an integer >= 1")
-    c["distributed_coarse"] = _as_int(
-        "distributed_coarse", c["distributed_coarse"], 0, "an integer >= 0 (0: off)"
-    )
-    c["distributed_overlap"] = _as_int(
-        "distributed_overlap", c["distributed_overlap"], 0, "an integer in [0, 2]"
-    )
-    if c["distributed_overlap"] > 2:
-        raise _err("distributed_overlap", c["distributed_overlap"], "an integer in [0, 2]")
-    if (
-        c["method"] == "cg"
-        and c["preconditioner"] == "multigrid"
-        and c["pre_sweeps"] != c["post_sweeps"]
-    ):
-        raise _err(
-            "post_sweeps",
-            c["post_sweeps"],
-            f"= pre_sweeps ({c['pre_sweeps']}) with method cg (CG needs a symmetric "
-            "preconditioner; use gmres for unequal sweeps)",
-        )
-    return c
-
-
+# ---------------------------------------------------------------------------- solver
 class PoissonSolver:
     """A Krylov method + preconditioner for :class:`ParticleLaplacian` systems.
 
-    Build with :func:`make_solver` from a ``conf/solver/*.yaml`` mapping. ``solve`` builds
-    the preconditioner (the multigrid needs the cell grid and the positions), runs the
-    method, and on failure of a multigrid solve retries with Jacobi-PCG when
-    ``fallback: jacobi`` (the robust choice in fragmented flows, NUMERICS §6); the result's
-    ``info`` then says so.
+    Build with :func:`make_solver` from a ``conf/solver/*.yaml`` mapping (checked into the
+    frozen :class:`~torchsph.linalg.spec.SolveSpec` ``spec``; ``cfg`` is the same as a complete
+    mapping). ``solve`` builds the preconditioner (the multigrid needs the cell grid and the
+    positions), runs the method, and on failure of a multigrid solve retries with Jacobi-PCG
+    when ``fallback: jacobi`` (the robust choice in fragmented flows, NUMERICS §6); the
+    result's ``info`` then says so. :meth:`solve_or_rescue` adds the Jacobi-PCG rescue of a
+    solve that broke down without a result (e.g. a non-finite right-hand side): the solver
+    is the one owner of both fallbacks.
     """
 
     def __init__(self, cfg: dict | None = None, reducer: Reducer | None = None):
-        self.cfg = validate_config(cfg)
+        self.spec = SolveSpec.from_config(cfg)
+        self.cfg = self.spec.as_dict()
         self.reducer = reducer
 
     def multigrid_options(self) -> dict:
-        return {k: self.cfg[k] for k in MULTIGRID_KEYS}
+        return self.spec.multigrid_options()
 
     def preconditioner(self, op: ParticleLaplacian, *, grid=None, x=None) -> Preconditioner:
         """The configured preconditioner for ``op`` (grid and x needed for multigrid)."""
-        kind = self.cfg["preconditioner"]
+        kind = self.spec.preconditioner
         if kind == "none":
             return IdentityPreconditioner()
         if kind == "jacobi":
@@ -587,22 +445,15 @@ class PoissonSolver:
         grid=None,
         x=None,
         M: Preconditioner | None = None,
+        reducer: Reducer | None = None,
     ) -> SolveResult:
-        """Solve A p = b over the unknowns; ``M`` reuses a preconditioner built earlier."""
-        c = self.cfg
+        """Solve A p = b over the unknowns; ``M`` reuses a preconditioner built earlier;
+        ``reducer`` replaces the solver's own for this solve (owned-row dot products)."""
+        c = self.spec
         if M is None:
             M = self.preconditioner(op, grid=grid, x=x)
-        kw = dict(
-            rtol=c["rtol"],
-            atol=c["atol"],
-            maxiter=c["maxiter"],
-            reducer=self.reducer,
-            divergence_factor=c["divergence_factor"],
-            raise_on_fail=False,
-        )
-        if c["method"] == "gmres":
-            kw["restart"] = c["restart"]
-        method = METHODS[c["method"]]
+        kw = c.krylov_options(self.reducer if reducer is None else reducer)
+        method = METHODS[c.method]
         error = None
         try:
             res = method(op, b, x0=x0, M=M, **kw)
@@ -611,38 +462,88 @@ class PoissonSolver:
             if res is None:  # no result to report (e.g. a non-finite right-hand side)
                 raise
         res.info["setup_seconds"] = getattr(M, "setup_seconds", 0.0)
-        res.info["preconditioner"] = c["preconditioner"]
+        res.info["preconditioner"] = c.preconditioner
         if (
             (res is None or not res.converged)
-            and c["fallback"] == "jacobi"
-            and (c["preconditioner"] == "multigrid")
+            and c.fallback == "jacobi"
+            and (c.preconditioner == "multigrid")
         ):
-            kw["maxiter"] = c["fallback_maxiter"]
+            kw["maxiter"] = c.fallback_maxiter
             first = res
             res = METHODS["cg"](op, b, x0=None, M=JacobiPreconditioner(op.diagonal()), **kw)
             res.info["fallback"] = True
             res.info["first_attempt"] = None if first is None else first.summary()
             error = None
-        if c["raise_on_fail"]:
+        if c.raise_on_fail:
             if error is not None:
                 raise error
             if not res.converged:
-                from .krylov import SolverNotConverged
-
                 raise SolverNotConverged(f"poisson solve not converged: {res.reason}", res)
         elif error is not None and res is None:
             raise error
+        return res
+
+    def solve_or_rescue(
+        self,
+        op,
+        b: torch.Tensor,
+        *,
+        matrix: ParticleLaplacian,
+        b_norm: float | None = None,
+        x0: torch.Tensor | None = None,
+        grid=None,
+        x=None,
+        M: Preconditioner | None = None,
+        reducer: Reducer | None = None,
+    ) -> SolveResult:
+        """:meth:`solve`, and when it breaks down without a result the rescue: Jacobi-PCG on
+        ``matrix``'s diagonal, rtol, atol = 1e-10 ||b|| (``b_norm``: ||b|| over all ranks;
+        None: the local norm), at most ``fallback_maxiter`` (info: fallback, jacobi)."""
+        try:
+            return self.solve(op, b, x0=x0, grid=grid, x=x, M=M, reducer=reducer)
+        except SolverError as exc:
+            if exc.result is not None:
+                raise
+        bn = float(torch.linalg.vector_norm(b)) if b_norm is None else b_norm
+        kw = {} if reducer is None else {"reducer": reducer}
+        res = cg(
+            op,
+            b,
+            M=JacobiPreconditioner(matrix.diagonal()),
+            rtol=self.spec.rtol,
+            atol=1e-10 * bn,
+            maxiter=self.spec.fallback_maxiter,
+            **kw,
+        )
+        res.info["fallback"] = True
+        res.info["preconditioner"] = "jacobi"
+        return res
+
+    def zero_result(self, b: torch.Tensor) -> SolveResult:
+        """The solution of a right-hand side at round-off level: p = 0, no iteration."""
+        res = SolveResult(
+            x=torch.zeros_like(b),
+            iterations=0,
+            residual_history=[0.0],
+            converged=True,
+            seconds=0.0,
+            reason="zero right-hand side",
+            method="none",
+        )
+        res.info["preconditioner"] = self.spec.preconditioner
         return res
 
 
 def make_solver(cfg: dict | None = None, reducer: Reducer | None = None) -> PoissonSolver:
     """A :class:`PoissonSolver` from a config mapping (e.g. ``conf/solver/mgcg.yaml``).
 
-    Keys (all optional; defaults in ``DEFAULTS``): method (cg | bicgstab | gmres),
+    Keys (all optional; defaults in ``DEFAULTS``, checks in
+    :data:`torchsph.linalg.spec.SOLVER_KEYS`): method (cg | bicgstab | gmres),
     preconditioner (none | jacobi | multigrid), rtol, atol, maxiter, restart (gmres),
     divergence_factor, raise_on_fail, fallback (none | jacobi), fallback_maxiter, and the
     multigrid options cycle (V | W), pre_sweeps, post_sweeps, omega, max_levels,
     coarse_size, prolongation (bilinear | constant), coarse_solver (cholesky | jacobi),
-    coarse_sweeps, max_dense. Raises ValueError on an unknown key or a bad value.
+    coarse_sweeps, max_dense. Raises ConfigError (a ValueError) on an unknown key or a bad
+    value.
     """
     return PoissonSolver(cfg, reducer)

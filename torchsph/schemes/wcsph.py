@@ -22,10 +22,10 @@ import math
 
 import torch
 
-from ..boundary import adami_values, extrapolate_wall
 from ..config.keys import NONNEG, POS, ConfigError, boolean, has_free_surface, number, string
 from ..consistent import OPERATOR_SETS, Operators
 from ..fused import FusedRates, ell_table
+from ..integrate import kick_drift_kick
 from ..operators import (
     Neighbourhood,
     Pairs,
@@ -37,6 +37,7 @@ from ..operators import (
     gradient_symmetric,
     morris_coefficient,
 )
+from ..physics.walls import adami_values, extrapolate_wall
 from ..state import FLUID, WALL, ParticleState
 from .base import Contract, Scheme
 
@@ -73,7 +74,7 @@ class WCSPH(Scheme):
         rho0 [kg/m^3], c0 [m/s] artificial sound speed, gravity (d,) [m/s^2], nu [m^2/s].
         eos: 'tait' | 'linear'; gamma: Tait exponent.
         delta: delta-SPH coefficient (0 = off); delta_form: 'antuono' | 'molteni'.
-        alpha: Monaghan artificial viscosity (0 = off).
+        artificial_viscosity: Monaghan's coefficient alpha of the artificial viscosity (0 = off).
         cfl: acoustic CFL number; dt: fixed step [s] or None for the adaptive rule.
         no_slip: no-slip (True) or free-slip walls.
         p_clamp_walls: clamp negative wall pressure to 0 (prevents wall sticking).
@@ -116,7 +117,7 @@ class WCSPH(Scheme):
         gamma: float = 7.0,
         delta: float = 0.1,
         delta_form: str = "antuono",
-        alpha: float = 0.0,
+        artificial_viscosity: float = 0.0,
         cfl: float = 0.25,
         dt: float | None = None,
         no_slip: bool = True,
@@ -140,7 +141,8 @@ class WCSPH(Scheme):
         self.eos = EquationOfState(rho0=rho0, c0=c0, kind=eos, gamma=gamma)
         self.rho0, self.c0, self.nu = float(rho0), float(c0), float(nu)
         self.register_buffer("gravity", torch.as_tensor(gravity, dtype=torch.float64))
-        self.delta, self.delta_form, self.alpha = float(delta), delta_form, float(alpha)
+        self.delta, self.delta_form = float(delta), delta_form
+        self.artificial_viscosity = float(artificial_viscosity)
         self.cfl, self.dt_fixed = float(cfl), dt
         self.no_slip, self.p_clamp_walls = bool(no_slip), bool(p_clamp_walls)
         self.p_background = float(p_background)
@@ -185,14 +187,11 @@ class WCSPH(Scheme):
         return dt
 
     # ------------------------------------------------------------------ rates
-    def _wall_pairs(self, state, pairs):
-        return self.neighbours.wall_pairs(state.kind, pairs)
-
     def _walls(self, state: ParticleState, pairs: Pairs, rho: torch.Tensor):
         """Pressure (N,), density (N,), viscous velocity (N, d) with wall rows extrapolated."""
         g = self.gravity.to(state.dtype)
         p = self.eos.pressure(rho)
-        wp = self._wall_pairs(state, pairs)
+        wp = self.neighbours.wall_pairs(state.kind, pairs)
         if wp is None:
             return p, rho, state.v
         wall = state.kind == WALL
@@ -264,9 +263,9 @@ class WCSPH(Scheme):
             dv_dt = self._pressure_viscous(p_mom, rho, m, v_visc, fluid, pairs) + g
         else:
             dv_dt = -gradient_symmetric(p_mom, rho, m, pairs) + g
-        if self.alpha > 0:
+        if self.artificial_viscosity > 0:
             dv_dt = dv_dt + artificial_viscosity(
-                v_visc, m, rho, pairs, alpha=self.alpha, c0=self.c0
+                v_visc, m, rho, pairs, alpha=self.artificial_viscosity, c0=self.c0
             )
         dv_dt = torch.where(fluid[:, None], dv_dt, torch.zeros_like(dv_dt))
         return {"dv_dt": dv_dt, "p": p, "rho": rho}
@@ -342,7 +341,7 @@ class WCSPH(Scheme):
         p_mom = p + self.p_background if self.p_background else p
         dv_dt = f.momentum(
             state.x, v_visc, p_mom, rho, m, fl, J, kernel=kernel, mu=self.nu * self.rho0,
-            no_slip=self.no_slip, alpha=self.alpha, c0=self.c0, period=period,
+            no_slip=self.no_slip, alpha=self.artificial_viscosity, c0=self.c0, period=period,
         )  # fmt: skip
         dv_dt = torch.where(fluid[:, None], dv_dt + g, torch.zeros_like(dv_dt))
         return {"dv_dt": dv_dt, "p": p, "rho": rho}
@@ -403,10 +402,21 @@ class WCSPH(Scheme):
         fused = self._fused is not None
         # geometry at x_n (no rebuild); the fused kernels form their own
         state, pairs = self.neighbours.update(state, geometry=not fused or self.shifting > 0)
-        fluid = state.kind == FLUID
-        v_half = state.v + 0.5 * dt * state.extra["dv_dt"]
-        if "v_wall" in state.extra:
-            v_half = torch.where(fluid[:, None], v_half, state.extra["v_wall"])
+
+        def rates(s, pairs_new):
+            return self.acceleration_fused(s) if fused else self.acceleration(s, pairs_new)
+
+        s, r = kick_drift_kick(
+            state, dt, drift=lambda st, v_half: self._drift(st, pairs, v_half, dt), rates=rates
+        )
+        rho_new = torch.where(s.kind == FLUID, s.rho, r["rho"])
+        return s.replace(rho=rho_new, p=r["p"], t=s.t + dt).with_extra(dv_dt=r["dv_dt"])
+
+    def _drift(self, state: ParticleState, pairs: Pairs, v_half: torch.Tensor, dt: float):
+        """The drift stage: x_{n+1} = x_n + dt v+ (+ shifting), rho_{n+1} = rho_n + dt
+        drho/dt(x_n, v+) (continuity) or the kernel sum at x_{n+1} (summation); returns the
+        state at t_{n+1} (velocity v+) and its pairs."""
+        fused = self._fused is not None
         x_new = state.x + dt * v_half
         if self.shifting > 0:
             x_new = x_new + self.shift(state, pairs, dt)
@@ -416,21 +426,15 @@ class WCSPH(Scheme):
             else:
                 rho_new = state.rho + dt * self.density_rate(state, pairs, v_half)
             s = state.replace(x=x_new, v=v_half, rho=rho_new)
-            s, pairs = self.neighbours.update(s, geometry=not fused)
-        else:
-            s, pairs = self.neighbours.update(state.replace(x=x_new, v=v_half))
-            rho_sum = density_summation(s.m, pairs)
-            s = s.replace(rho=torch.where(s.kind == FLUID, rho_sum, s.rho))
-        r = self.acceleration_fused(s) if fused else self.acceleration(s, pairs)
-        is_fluid = s.kind == FLUID
-        v_new = s.v + 0.5 * dt * r["dv_dt"]
-        if "v_wall" in s.extra:
-            v_new = torch.where(is_fluid[:, None], v_new, s.extra["v_wall"])
-        rho_new = torch.where(is_fluid, s.rho, r["rho"])
-        return s.replace(v=v_new, rho=rho_new, p=r["p"], t=s.t + dt).with_extra(dv_dt=r["dv_dt"])
+            return self.neighbours.update(s, geometry=not fused)
+        s, pairs = self.neighbours.update(state.replace(x=x_new, v=v_half))
+        rho_sum = density_summation(s.m, pairs)
+        return s.replace(rho=torch.where(s.kind == FLUID, rho_sum, s.rho)), pairs
 
 
 # ---------------------------------------------------------------- configuration
+RENAMED_KEYS = {"alpha": "artificial_viscosity"}  # old spelling -> the key it became
+
 CONFIG_KEYS = {
     "name": string({"wcsph"}),
     "c0_factor": number(lambda v: v >= 1, "a number >= 1 (c0 / velocity scale)"),
@@ -438,7 +442,7 @@ CONFIG_KEYS = {
     "gamma": number(lambda v: v >= 1, "a number >= 1"),
     "delta": number(*NONNEG),
     "delta_form": string({"antuono", "molteni"}),
-    "alpha": number(*NONNEG),
+    "artificial_viscosity": number(*NONNEG),
     "cfl": number(lambda v: 0 < v <= 1, "a number in (0, 1]"),
     "dt": number(*POS, nullable=True),
     "no_slip": boolean(),
