@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from torchsph.physics import free_surface
 from torchsph.cli import compose
+from torchsph.physics import free_surface
 from torchsph.simulation import Simulation
 
 
