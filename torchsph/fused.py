@@ -13,7 +13,7 @@ The functions run eagerly as written (the oracle in the tests compares them with
 operator forms); :class:`FusedRates` holds their compiled versions.
 
 Formulas: those of :mod:`torchsph.schemes.wcsph` (continuity + delta-SPH of Antuono et al.
-2010, Morris viscosity, Monaghan artificial viscosity) and :mod:`torchsph.boundary` (Adami
+2010, Morris viscosity, Monaghan artificial viscosity) and :mod:`torchsph.physics.walls` (Adami
 et al. 2012 wall extrapolation).
 """
 

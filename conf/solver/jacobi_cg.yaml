@@ -1,5 +1,6 @@
 # Jacobi (diagonal) preconditioned CG: the robust baseline (iterations grow ~ 1/dx).
-# Read by torchsph.linalg.make_solver(cfg); unknown keys or bad values raise ValueError.
+# Read by torchsph.linalg.make_solver(cfg) into a SolveSpec; every key is checked by its entry
+# in torchsph.linalg.spec.SOLVER_KEYS: unknown keys or bad values raise ConfigError.
 name: jacobi_cg         # label for logs
 method: cg              # Krylov method: cg | bicgstab | gmres
 preconditioner: jacobi  # none | jacobi | multigrid

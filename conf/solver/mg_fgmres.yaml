@@ -1,6 +1,7 @@
 # Flexible GMRES with the multigrid preconditioner: for non-symmetric operators (consistent
 # FM/FI Laplacians, the VMS pressure block) or unequal pre/post sweeps.
-# Read by torchsph.linalg.make_solver(cfg); unknown keys or bad values raise ValueError.
+# Read by torchsph.linalg.make_solver(cfg) into a SolveSpec; every key is checked by its entry
+# in torchsph.linalg.spec.SOLVER_KEYS: unknown keys or bad values raise ConfigError.
 name: mg_fgmres         # label for logs
 method: gmres           # flexible restarted GMRES (a varying preconditioner is allowed)
 preconditioner: multigrid  # none | jacobi | multigrid

@@ -1,6 +1,7 @@
 # Multigrid-preconditioned CG for the SPD pressure Poisson equation (ISPH, VMS beta -> 1).
-# Read by torchsph.linalg.make_solver(cfg); every key is optional (defaults in
-# torchsph.linalg.poisson.DEFAULTS) and checked: unknown keys or bad values raise ValueError.
+# Read by torchsph.linalg.make_solver(cfg) into a SolveSpec; every key is optional and declared
+# once (default and check) in torchsph.linalg.spec.SOLVER_KEYS: unknown keys or bad values
+# raise ConfigError.
 name: mgcg              # label for logs
 method: cg              # Krylov method: cg (SPD) | bicgstab | gmres (flexible, restarted)
 preconditioner: multigrid  # none | jacobi | multigrid (background-cell geometric multigrid)

@@ -22,7 +22,16 @@ import math
 
 import torch
 
-from ..config.keys import NONNEG, POS, ConfigError, boolean, has_free_surface, number, string
+from ..config.keys import (
+    NONNEG,
+    POS,
+    ConfigError,
+    boolean,
+    check_group,
+    has_free_surface,
+    number,
+    string,
+)
 from ..consistent import OPERATOR_SETS, Operators
 from ..fused import FusedRates, ell_table
 from ..integrate import kick_drift_kick
@@ -132,11 +141,9 @@ class WCSPH(Scheme):
     ):
         super().__init__()
         self.dx = None if dx is None else float(dx)
-        if operators not in OPERATOR_SETS:
-            raise ValueError(f"scheme.operators = {operators!r}: allowed {list(OPERATOR_SETS)}")
+        choices = {"operators": operators, "delta_form": delta_form, "density": density}
+        check_group("scheme", choices, {k: CONFIG_KEYS[k] for k in choices})  # one source
         self.operators = operators
-        if delta_form not in ("antuono", "molteni"):
-            raise ValueError(f"scheme.delta_form = {delta_form!r}: allowed 'antuono', 'molteni'")
         self.neighbours = neighbours
         self.eos = EquationOfState(rho0=rho0, c0=c0, kind=eos, gamma=gamma)
         self.rho0, self.c0, self.nu = float(rho0), float(c0), float(nu)
@@ -146,8 +153,6 @@ class WCSPH(Scheme):
         self.cfl, self.dt_fixed = float(cfl), dt
         self.no_slip, self.p_clamp_walls = bool(no_slip), bool(p_clamp_walls)
         self.p_background = float(p_background)
-        if density not in ("continuity", "summation"):
-            raise ValueError(f"scheme.density = {density!r}: allowed 'continuity', 'summation'")
         self.density = density
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         # fused per-pair kernels on the padded neighbour table, compiled by torch.compile
