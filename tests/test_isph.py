@@ -1,6 +1,6 @@
 """ISPH (projection) validation: hydrostatic tank, start-up Poiseuille, Taylor-Green slope,
 dam-break run (slow). Numbers asserted are errors against analytic solutions and solver
-iteration counts; see the module docstring of torchsph.schemes.isph for the scheme."""
+iteration counts; see the module docstring of torchsph.schemes.isph.scheme for the scheme."""
 
 from __future__ import annotations
 

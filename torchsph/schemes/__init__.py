@@ -5,7 +5,8 @@ as :class:`torchsph.config.Key` checks) and ``from_config(cfg, *, neighbours, sc
 returning an ``nn.Module`` with ``step(state, dt)``, ``stable_dt(state)`` and
 ``initialise(state)``. ``cfg`` is the validated scheme group without ``name``; ``solver`` the
 validated ``solver`` group (implicit schemes) or None. A module may also define
-``cross_check(cfg: dict) -> None`` raising ConfigError for combinations it cannot run.
+``cross_check(cfg: dict) -> None`` raising ConfigError for combinations it cannot run, and
+``RENAMED_KEYS`` (old key -> new key) that the validator refuses naming the new key.
 """
 
 from __future__ import annotations
