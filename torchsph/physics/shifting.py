@@ -7,11 +7,9 @@ support at its surface), only the tangential part kept on free-surface particles
 2012), and |dr_i| <= cap dx: a truncated support (a surface corner next to a wall) can give
 |grad C| >> 1/h and would otherwise shift a particle through the wall. Next to walls the
 part of dr_i that points into the wall (along n_w = sum_walls V_w gradW_iw / |...|) is removed:
-shifting only moves particles along or away from a wall (given ``wall_pairs``). Measured both
-ways: the VMS dam break needs it (without it a dx = 0.02 m run leaks a particle through the
-bottom at t = 0.4 s and 87 block solves fail); with it fronts run ahead along a wall (ISPH dx =
-0.01 m dam break fails at t = 0.4 s; the VMS Huppert current runs 6.3% ahead of the law, 5%
-allowed). So: ISPH never, VMS in disordering scenes (``scheme.shifting_walls``).
+shifting only moves particles along or away from a wall (given ``wall_pairs``; VMS uses it
+in disordering scenes, ``scheme.shifting_walls``; ISPH never: the measured runs behind that
+choice are in docs/history/isph.md).
 """
 
 from __future__ import annotations

@@ -135,6 +135,11 @@ def settings(given: dict) -> tuple[Projection, Surface, Walls, Motion]:
         raise TypeError(f"ISPH: unknown settings {unknown}; allowed {sorted(DEFAULTS)}")
     c = {**DEFAULTS, **given}
     c = check_group("scheme", c, {k: CONFIG_KEYS[k] for k in c})
+    if c["walls"] is None:
+        raise ValueError(
+            "scheme.walls = None: ISPH needs 'active' or 'mirror' (from_config "
+            "resolves null by the operator set)"
+        )
     if c["operators"] != "standard" and c["walls"] == "mirror":
         raise ValueError(
             f"scheme.operators = {c['operators']!r} needs scheme.walls = 'active' (the "
