@@ -222,11 +222,11 @@ def _free_surface_problem(name, x, wall, dx, *, lo, hi, generator, dirichlet, **
 def snapshot(path: str, frame: int = -1, *, seed: int = 0, dtype=None):
     """A real free-surface snapshot: one frame of a torchsph run file (e.g. a WCSPH dam break
     after the wall impact). Free surface by the kernel number density
-    (:func:`torchsph.free_surface.detect`), walls as inactive Neumann dummies; the same
+    (:func:`torchsph.physics.free_surface.detect`), walls as inactive Neumann dummies; the same
     stand-in source as ``fragmented``."""
     import h5py
 
-    from torchsph import free_surface
+    from torchsph.physics import free_surface
 
     dtype = dtype or torch.float64
     with h5py.File(path, "r") as fh:

@@ -384,7 +384,7 @@ def test_failure_checkpoint_is_the_last_checked_state(tmp_path):
 def test_report_experiment_composes():
     """experiment=lobovsky_report composes with every scheme into the report's case."""
     from torchsph.cli import compose
-    from torchsph.config import validate
+    from torchsph.config.validate import validate
 
     for scheme in ("isph", "vms", "wcsph"):
         extra = [] if scheme == "wcsph" else ["scheme.dt=1e-4"]

@@ -5,7 +5,8 @@ level and function level imports alike: an import inside a function hides a circ
 remove it), every import of a private name (``_x``) from another module, and the counts; exit
 status 1 when there is either. ``tests/test_imports.py`` asserts both are empty.
 
-A package's ``__init__`` counts as a module; ``from . import x`` is an edge to ``pkg.x``.
+A package's ``__init__`` counts as a module; ``from . import x`` is an edge to ``pkg.x``;
+importing ``a.b.c`` is also an edge to the package ``a.b`` (Python runs its ``__init__``).
 """
 
 from __future__ import annotations
@@ -62,6 +63,14 @@ def edges(root: Path = ROOT):
                 rest = [n for n in names if n not in subs]
                 if rest or not subs:
                     out.append((mod, target, rest, node.lineno))
+    # importing a.b.c runs the __init__ of a and a.b first: an edge to each parent package
+    # (outside the importer's own package chain)
+    for a, b, _, line in list(out):
+        parts = b.split(".")
+        for k in range(2, len(parts)):
+            parent = ".".join(parts[:k])
+            if not a.startswith(parent + ".") and a != parent:
+                out.append((a, parent, [], line))
     return [e for e in out if e[1] in mods and e[1] != e[0]]
 
 

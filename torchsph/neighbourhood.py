@@ -7,10 +7,9 @@ import time
 
 import torch
 
-from .boundary import WallPairs
 from .kernels import Kernel
 from .neighbours import NeighbourList, NeighbourSearch
-from .pairs import Pairs, pair_geometry
+from .pairs import Pairs, WallPairs, pair_geometry
 from .state import FLUID, WALL
 
 
@@ -71,7 +70,7 @@ class Neighbourhood:
         return state, pairs
 
     def wall_pairs(self, kind: torch.Tensor, pairs: Pairs):
-        """The fluid-wall pairs (:class:`torchsph.boundary.WallPairs`, None without walls) of
+        """The fluid-wall pairs (:class:`torchsph.pairs.WallPairs`, None without walls) of
         the current list, built once per rebuild and shared by every scheme."""
         if self._walls is not None and self._walls[0] == self.version:
             return self._walls[1]

@@ -146,3 +146,20 @@ def pair_geometry(
 
 
 # ---------------------------------------------------------------------- density
+
+
+@dataclass
+class WallPairs:
+    """Pairs (wall i, fluid j) of a pair list, extracted once per neighbour rebuild.
+
+    Attributes: index (Q,) positions into the full pair arrays; i, j (Q,) wall / fluid ids.
+    """
+
+    index: torch.Tensor
+    i: torch.Tensor
+    j: torch.Tensor
+
+    @staticmethod
+    def from_pairs(pairs: Pairs, wall: torch.Tensor, fluid: torch.Tensor) -> WallPairs:
+        sel = torch.nonzero(wall[pairs.i] & fluid[pairs.j]).flatten()
+        return WallPairs(index=sel, i=pairs.i[sel], j=pairs.j[sel])

@@ -6,7 +6,8 @@ from __future__ import annotations
 import pytest
 
 from torchsph.cli import compose
-from torchsph.config import ConfigError, validate
+from torchsph.config import ConfigError
+from torchsph.config.validate import validate
 from torchsph.config.keys import check_group, integer, number, string
 from torchsph.schemes import registry
 

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from ..errors import ConfigError
+from ..linalg.spec import validate_config
 from ..scenes import SCENES
 from ..schemes.registry import scheme_module
 from .keys import NONNEG, POS, Key, boolean, check_group, integer, number, string
@@ -141,17 +142,13 @@ TOP_KEYS = {
 
 
 def _check_solver(cfg) -> dict | None:
-    """The linear-solver group (used by implicit schemes), checked by torchsph.linalg."""
+    """The linear-solver group (used by implicit schemes), checked against its key table
+    (:data:`torchsph.linalg.spec.SOLVER_KEYS`)."""
     if cfg is None:
         return None
     if not isinstance(cfg, Mapping):
         raise ConfigError(f"solver = {cfg!r}: expected a config group (e.g. solver=mgcg)")
-    from ..linalg import make_solver
-
-    try:
-        make_solver(dict(cfg))
-    except ValueError as exc:
-        raise ConfigError(str(exc).replace("solver config: ", "solver.")) from None
+    validate_config(dict(cfg))
     return dict(cfg)
 
 

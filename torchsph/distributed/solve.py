@@ -23,6 +23,7 @@ from __future__ import annotations
 import torch
 
 from ..linalg.krylov import Preconditioner
+from ..linalg.poisson import connected_components
 
 
 def owned_sum(domain, t: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
@@ -135,7 +136,6 @@ def unanchored_roots(
 
     Args: i, j (P,) pairs (both directions); unknown, dirichlet (N,) bool; ids (N,) global ids.
     """
-    from ..linalg.poisson import connected_components
 
     N = unknown.numel()
     keep = torch.ones_like(i, dtype=torch.bool) if anchor is None else anchor.bool()

@@ -29,10 +29,9 @@ from .poisson import (
     PoissonSolver,
     connected_components,
     make_solver,
-    validate_config,
 )
 from .reduce import LOCAL, Reducer
-from .spec import SOLVER_KEYS, SolveInfo, SolveSpec
+from .spec import SOLVER_KEYS, SolveInfo, SolveSpec, validate_config
 
 __all__ = [
     "BackgroundCellMultigrid",

@@ -66,14 +66,7 @@ from .multigrid import (
     spmv,
 )
 from .reduce import Reducer
-from .spec import (  # noqa: F401  (the config names VMS and the tests import from here)
-    DEFAULTS,
-    FALLBACKS,
-    MULTIGRID_KEYS,
-    PRECONDITIONERS,
-    SolveSpec,
-    validate_config,
-)
+from .spec import SolveSpec
 
 
 # ---------------------------------------------------------------------------- components

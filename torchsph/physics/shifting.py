@@ -16,9 +16,8 @@ from __future__ import annotations
 
 import torch
 
-from ..pairs import Pairs, dot, scatter_sum
+from ..pairs import Pairs, WallPairs, dot, scatter_sum
 from ..state import FLUID
-from .walls import WallPairs
 
 
 def fluid_speed_max(state, domain=None) -> torch.Tensor:

@@ -19,29 +19,10 @@ sum. The wall density follows from the equation of state, rho_w = EOS^-1(p_w).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 
-from ..pairs import Pairs, dot, scatter_sum
+from ..pairs import Pairs, WallPairs, dot, scatter_sum
 from ..state import FLUID, WALL
-
-
-@dataclass
-class WallPairs:
-    """Pairs (wall i, fluid j) of a pair list, extracted once per neighbour rebuild.
-
-    Attributes: index (Q,) positions into the full pair arrays; i, j (Q,) wall / fluid ids.
-    """
-
-    index: torch.Tensor
-    i: torch.Tensor
-    j: torch.Tensor
-
-    @staticmethod
-    def from_pairs(pairs: Pairs, wall: torch.Tensor, fluid: torch.Tensor) -> WallPairs:
-        sel = torch.nonzero(wall[pairs.i] & fluid[pairs.j]).flatten()
-        return WallPairs(index=sel, i=pairs.i[sel], j=pairs.j[sel])
 
 
 def extrapolate_wall(

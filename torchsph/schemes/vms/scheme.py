@@ -23,14 +23,16 @@ from ...distributed.solve import (
     owned_sum,
     unanchored_roots,
 )
-from ...free_surface import detect, outward_normal
+from ...integrate import half_drift
 from ...linalg.adjoint import solve_with_adjoint
 from ...linalg.krylov import SolverError, bicgstab, gmres
 from ...neighbourhood import Neighbourhood
 from ...operators import divergence
-from ...pairs import Pairs, dot, scatter_sum
-from ...shifting import fluid_speed_max, shift_displacement
-from ...state import FLUID, WALL, ParticleState
+from ...pairs import Pairs
+from ...physics.free_surface import detect, outward_normal, surface_pressure
+from ...physics.shifting import fluid_speed_max, shift_displacement
+from ...physics.walls import no_penetration_guard
+from ...state import FLUID, ParticleState
 from ..base import Contract, Scheme, SolveRecord
 from .preconditioner import BlockPreconditioner
 from .settings import (
@@ -206,9 +208,6 @@ class VMS(Scheme):
         return dt
 
     # ------------------------------------------------------------------ boundary data
-    def _wall_pairs(self, state, pairs):
-        return self.neighbours.wall_pairs(state.kind, pairs)
-
     def dirichlet_mask(self, state: ParticleState, pairs: Pairs) -> torch.Tensor:
         """Free-surface particles (p = p_s), or the gauge particle without a free surface."""
         V = state.m / state.rho
@@ -265,10 +264,7 @@ class VMS(Scheme):
         offset = self.surface.surface_offset
         if offset == 0 or not self.free_surface:
             return torch.zeros_like(V)
-        gmag = torch.linalg.vector_norm(gp, dim=-1)
-        cos = -dot(n, gp) / gmag.clamp(min=1e-300)
-        dxs = V ** (1.0 / state.dim)
-        return (offset * dxs * gmag * (2.0 * cos).clamp(0.0, 1.0)).clamp(min=0.0)
+        return surface_pressure(gp, n, offset * V ** (1.0 / state.dim), eps=1e-300)
 
     def conditions(self, state: ParticleState, pairs: Pairs) -> Conditions:
         """The step's boundary data: Dirichlet rows and values, droplet pins, normals."""
@@ -309,7 +305,7 @@ class VMS(Scheme):
             gauge=not self.free_surface,
             v_wall=state.extra.get("v_wall"),
             a_wall=state.extra.get("a_wall"),
-            wall_pairs=self._wall_pairs(state, pairs),
+            wall_pairs=self.neighbours.wall_pairs(state.kind, pairs),
         )
 
     # ------------------------------------------------------------------ solve
@@ -465,8 +461,7 @@ class VMS(Scheme):
         dt/2 u^{n+1} (Lind et al. 2012, the ISPH default)."""
         half = self.time_step.time_integration == "midpoint"
         if half:
-            fl0 = (state.kind == FLUID)[:, None]
-            state = state.replace(x=state.x + 0.5 * dt * torch.where(fl0, state.v, 0.0 * state.v))
+            state = half_drift(state, dt)
         state, pairs = self.neighbours.update(state)
         sysm, X = self.solve(state, pairs, dt)
         d = state.dim
@@ -495,7 +490,7 @@ class VMS(Scheme):
         return out
 
     def shift(self, state: ParticleState, pairs: Pairs, sysm: BlockSystem, dt: float):
-        """Particle shifting (torchsph.shifting), (N, d) [m], tangential only on free-surface
+        """Particle shifting (torchsph.physics.shifting), (N, d) [m], tangential only on free-surface
         particles; its mean speed |dr| / dt is the convective velocity |a| in tau for the
         next step."""
         V = state.m / state.rho
@@ -523,25 +518,7 @@ class VMS(Scheme):
         wall) that points into the wall, u <- u - min(0, (u - u_w) . n) n, n = -sum_w V_w
         gradW_iw / |.|. Free-surface (Dirichlet) particles have no continuity row, so the
         sliding surge front is otherwise held off the floor only by the wall pressure."""
-        n = state.n
         V = state.m / state.rho
-        fw = (state.kind == WALL)[pairs.j] & (state.kind == FLUID)[pairs.i]
-        sel = torch.nonzero(fw).flatten()
-        i, j = pairs.i[sel], pairs.j[sel]
-        gw = scatter_sum(V[j][:, None] * pairs.gradW_ij[sel], i, n)
-        nrm = -gw / torch.linalg.vector_norm(gw, dim=-1, keepdim=True).clamp(min=1e-300)
-        big = torch.full((n,), float("inf"), dtype=v.dtype, device=v.device)
-        dmin = big.scatter_reduce(0, i, pairs.r_ij[sel], reduce="amin")
+        d_min = self.wall_model.wall_guard * V ** (1.0 / state.dim)
         vw = state.extra.get("v_wall")
-        if vw is not None:
-            w = pairs.w_ij[sel]
-            uw = (
-                scatter_sum(vw[j] * w[:, None], i, n)
-                / scatter_sum(w, i, n).clamp(min=1e-300)[:, None]
-            )
-        else:
-            uw = torch.zeros_like(v)
-        un = dot(v - uw, nrm)
-        dx = V ** (1.0 / state.dim)
-        close = (dmin < self.wall_model.wall_guard * dx) & (state.kind == FLUID) & (un < 0)
-        return torch.where(close[:, None], v - un[:, None] * nrm, v)
+        return no_penetration_guard(v, state.kind, pairs, V, d_min, v_wall=vw, eps=1e-300)

@@ -10,7 +10,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 
 from ...consistent import OPERATOR_SETS
-from ...linalg.poisson import DEFAULTS, MULTIGRID_KEYS, validate_config
+from ...linalg.spec import DEFAULTS, MULTIGRID_KEYS, validate_config
 
 __all__ = [
     "Discretisation",
@@ -128,7 +128,7 @@ class WallModel:
 
 @dataclass(frozen=True)
 class FreeSurfaceSettings:
-    """Detection (torchsph.free_surface.detect: method, threshold or None), the surface offset
+    """Detection (torchsph.physics.free_surface.detect: method, threshold or None), the surface offset
     [fraction of dx] of the Dirichlet value, air ghosts in L_p, grad p* ('gravity' | 'lagged')
     and the anchor radius [fraction of the support] of droplet pinning."""
 

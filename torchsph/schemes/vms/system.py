@@ -18,11 +18,12 @@ from dataclasses import dataclass
 
 import torch
 
-from ...boundary import WallPairs
 from ...consistent import Operators
 from ...distributed.solve import owned_sum
 from ...operators import correction_matrix, gradient_sum, morris_weights
-from ...pairs import Pairs, dot, scatter_sum
+from ...pairs import Pairs, WallPairs, dot, scatter_sum
+from ...physics.free_surface import air_ghost_flux, kernel_sum_gradient
+from ...physics.walls import mirrored_pressure_difference, wall_sum
 from ...state import FLUID, WALL
 from .settings import Discretisation, WallModel
 
@@ -233,7 +234,7 @@ class BlockSystem:
         if self.walls == "mirror":
             N, d = self.N, self.d
             f_w = self.g.expand(N, d) if a_wall is None else self.g - a_wall
-            dpw = self.rho * dot(f_w[self.j], -pairs.x_ij[self._sel])
+            dpw = mirrored_pressure_difference(f_w, pairs, self.rho)[self._sel]
             self.dp_wall = torch.where(self.wj, dpw, torch.zeros_like(dpw))
 
     def _wall_closures(self, pairs: Pairs, wall_pairs, p_prev, dry_walls: bool) -> None:
@@ -275,17 +276,15 @@ class BlockSystem:
         # so sum_missing a_ig (p_i - p_g) = -2 grad p* . sum_j V_j gradW_ij (a constant)
         self.air = None
         if grad_p_air is not None:
-            gC = pairs.sum_i(self.V[pairs.j][:, None] * pairs.gradW_ij)
-            self.air = -2.0 * dot(grad_p_air, gC)[self.fidx]
+            moment = -2.0 * kernel_sum_gradient(self.V, pairs)  # Morris weights: m ~ -2 grad C
+            self.air = air_ghost_flux(grad_p_air, moment)[self.fidx]
         self.diag_Lv = scatter_sum(-self.a_v, self.row, self.nf)
 
     # ------------------------------------------------------------------ closures
     def extrapolate(self, f: torch.Tensor) -> torch.Tensor:
         """Shepard extrapolation onto wall rows: sum_f f_f W_wf / sum_f W_wf, (N, ...)
         (pressure: dry walls get 0; velocity (N, d): all walls)."""
-        wp = self.wp
-        w = self._ww if f.dim() == 1 else self._ww[:, None]
-        s = scatter_sum(f[wp.j] * w, wp.i, self.N)
+        s = wall_sum(f, self._ww, self.wp, self.N)
         return s * (self._wS if f.dim() == 1 else self._wSv[:, None])
 
     def _full(self, U: torch.Tensor, P: torch.Tensor, const: bool):
