@@ -12,8 +12,10 @@ __all__ = ["FLUID", "WALL", "ParticleState", "__version__"]
 
 
 def __getattr__(name):
-    if name == "Simulation":
-        from .simulation import Simulation
+    """``torchsph.Simulation`` and ``torchsph.RunPolicy``, imported on first use (a plain
+    ``import torchsph`` stays light: no scheme, config or I/O module)."""
+    if name in ("Simulation", "RunPolicy"):
+        from . import run
 
-        return Simulation
+        return getattr(run, name)
     raise AttributeError(name)

@@ -16,56 +16,42 @@ VIZ_COMMANDS = ("plot", "animate", "report")
 AUTO_ONE_THREAD_BELOW = 20_000  # particles; runtime.threads = 0 (auto) uses one thread below
 
 
+STATE_FIELDS = ("x", "v", "p", "rho", "kind", "id", "m")  # output.fields held by the state
+
+
 def _setup_runtime(rt: dict) -> None:
+    """Threads, seed and, one GPU per rank, the rank's device (``rt`` is updated in place:
+    the config every later step reads)."""
     import torch
+
+    from .distributed import comm
 
     if rt["threads"] > 0:
         torch.set_num_threads(rt["threads"])
     torch.manual_seed(rt["seed"])
+    if rt["device"] == "cuda" and comm.world_size() > 1:  # one GPU per rank
+        rt["device"] = f"cuda:{comm.local_rank() % torch.cuda.device_count()}"
 
 
-def run_from_config(cfg, run_dir: Path) -> Path:
-    """Run the composed config, writing into ``run_dir``; returns the HDF5 path."""
+def _start(sim, c: dict):
+    """(state, step0, schedule): the checkpoint's with ``restart``, else the scene's."""
     import torch
-    from omegaconf import OmegaConf
 
-    from .config.validate import ConfigError, validate
     from .io.checkpoint import load_checkpoint
-    from .io.writer import RunWriter
-    from .simulation import DTYPES, Simulation
+    from .simulation import DTYPES
 
-    c = validate(cfg)
-    _setup_runtime(c["runtime"])
-    rank0 = _rank() == 0  # distributed: rank 0 writes, every rank computes
-    if c["runtime"]["device"] == "cuda" and _world() > 1:  # one GPU per rank
-        from .distributed.comm import local_rank
+    if not c["restart"]:
+        return sim.initial_state(), 0, None
+    return sim.restore(
+        load_checkpoint(c["restart"]),
+        device=torch.device(c["runtime"]["device"]),
+        dtype=DTYPES[c["runtime"]["dtype"]],
+    )
 
-        c["runtime"]["device"] = f"cuda:{local_rank() % torch.cuda.device_count()}"
-    run_dir.mkdir(parents=True, exist_ok=True)
-    resolved = OmegaConf.to_yaml(OmegaConf.create(c))
-    if rank0:
-        (run_dir / "config_resolved.yaml").write_text(resolved)
-    sim = Simulation.from_config(c)
-    if c["runtime"]["threads"] == 0 and sim.scene.state.n < AUTO_ONE_THREAD_BELOW:
-        # small runs: one thread (OpenMP barriers cost more than two threads gain, and far
-        # more on a busy machine: measured 20x slower with 2 threads under load)
-        torch.set_num_threads(1)
-    out = c["output"]
-    stem = out["name"] or c["scene"]["name"]
-    h5 = run_dir / f"{stem}.h5"
-    ckpt = run_dir / "checkpoint.pt"
-    step0, schedule = 0, None
-    if c["restart"]:
-        payload = load_checkpoint(c["restart"])
-        state, step0, schedule = sim.restore(
-            payload,
-            device=torch.device(c["runtime"]["device"]),
-            dtype=DTYPES[c["runtime"]["dtype"]],
-        )
-    else:
-        state = sim.initial_state()
-    state_fields = tuple(f for f in out["fields"] if f in ("x", "v", "p", "rho", "kind", "id", "m"))
-    meta = {
+
+def _metadata(sim, c: dict, state) -> dict:
+    """The run file's ``/`` attributes beyond the config."""
+    return {
         "scene": c["scene"]["name"],
         "scheme": c["scheme"]["name"],
         "dim": state.dim,
@@ -77,6 +63,24 @@ def run_from_config(cfg, run_dir: Path) -> Path:
         "kernel": c["kernel"]["name"],
         "h": sim.neighbours.kernel.h,
     }
+
+
+def _writer(sim, c: dict, state, run_dir: Path, resolved: str, meta: dict):
+    """The run's writer: rank 0's RunWriter (a new file, or the existing one resumed at a
+    restart), per-rank files (``output.per_rank``), gathered to rank 0 when distributed."""
+    from .distributed import comm
+    from .distributed.output import GatheringWriter, RankFilesWriter
+    from .errors import ConfigError
+    from .io.writer import RunWriter
+
+    out = c["output"]
+    stem = out["name"] or c["scene"]["name"]
+    h5 = run_dir / f"{stem}.h5"
+    kw = {
+        "config_yaml": resolved,
+        "fields": tuple(f for f in out["fields"] if f in STATE_FIELDS),
+        "derived_fields": tuple(f for f in out["fields"] if f not in STATE_FIELDS),
+    }
     per_rank = out["per_rank"] and sim.domain is not None
     if per_rank and c["restart"]:
         raise ConfigError(
@@ -84,25 +88,45 @@ def run_from_config(cfg, run_dir: Path) -> Path:
             "change at a restart); restart with output.per_rank=false"
         )
     if per_rank:  # every rank its own file, rank 0 the assembling XDMF
-        from .distributed.output import RankFilesWriter
-
-        meta["rank"] = sim.domain.rank
         mine = run_dir / f"{stem}.rank{sim.domain.rank}.h5"
-        writer = RunWriter(mine, config_yaml=resolved, metadata=meta, fields=state_fields)
-        writer = RankFilesWriter(sim.domain, writer, run_dir / f"{stem}.xdmf")
-    elif not rank0:
+        writer = RunWriter(mine, metadata={**meta, "rank": sim.domain.rank}, **kw)
+        return RankFilesWriter(sim.domain, writer, run_dir / f"{stem}.xdmf")
+    if comm.rank() != 0:
         writer = None
     elif c["restart"] and h5.exists():
-        writer = RunWriter.open_existing(
-            h5, t_restart=state.t, config_yaml=resolved, metadata=meta, fields=state_fields
-        )
+        writer = RunWriter.open_existing(h5, t_restart=state.t, metadata=meta, **kw)
     else:
-        writer = RunWriter(h5, config_yaml=resolved, metadata=meta, fields=state_fields)
-    if sim.domain is not None and not per_rank:
-        from .distributed.output import GatheringWriter
+        writer = RunWriter(h5, metadata=meta, **kw)
+    if sim.domain is None:
+        return writer
+    return GatheringWriter(sim.domain, writer, derived_fields=kw["derived_fields"])
 
-        writer = GatheringWriter(sim.domain, writer)
-    writer.requested_extra = tuple(f for f in out["fields"] if f not in state_fields)
+
+def run_from_config(cfg, run_dir: Path) -> Path:
+    """Run the composed config, writing into ``run_dir``; returns the HDF5 path."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from .config.validate import validate
+    from .distributed import comm
+    from .simulation import Simulation
+
+    c = validate(cfg)
+    _setup_runtime(c["runtime"])
+    rank0 = comm.rank() == 0  # distributed: rank 0 writes, every rank computes
+    run_dir.mkdir(parents=True, exist_ok=True)
+    resolved = OmegaConf.to_yaml(OmegaConf.create(c))
+    if rank0:
+        (run_dir / "config_resolved.yaml").write_text(resolved)
+    sim = Simulation.from_config(c)
+    if c["runtime"]["threads"] == 0 and sim.scene.state.n < AUTO_ONE_THREAD_BELOW:
+        # small runs: one thread (OpenMP barriers cost more than two threads gain, and far
+        # more on a busy machine: measured 20x slower with 2 threads under load)
+        torch.set_num_threads(1)
+    state, step0, schedule = _start(sim, c)
+    meta = _metadata(sim, c, state)
+    writer = _writer(sim, c, state, run_dir, resolved, meta)
+    out, ckpt = c["output"], run_dir / "checkpoint.pt"
     try:
         state, info = sim.run(
             state,
@@ -122,27 +146,19 @@ def run_from_config(cfg, run_dir: Path) -> Path:
     path = writer.close(consolidate=True)
     n_total = meta["n_particles"] if sim.domain is None else _global_count(sim, state.n)
     if rank0:
-        print(
-            f"{c['scene']['name']}/{c['scheme']['name']}: {n_total} particles, {info.steps} steps "
-            f"to t = {state.t:.6g} s in {info.seconds:.1f} s "
-            f"({info.seconds / max(info.steps, 1) / max(n_total, 1) * 1e6:.2f} us/particle-step), "
-            f"{info.neighbour_builds} neighbour builds; checkpoint: {ckpt}"
-            + (f"; {sim.domain.world} ranks" if sim.domain is not None else "")
-        )
+        print(_summary(sim, c, state, info, n_total, ckpt))
     return path
 
 
-def _rank() -> int:
-    """This process's rank (0 without torch.distributed)."""
-    import torch.distributed as dist
-
-    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
-
-
-def _world() -> int:
-    import torch.distributed as dist
-
-    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+def _summary(sim, c: dict, state, info, n_total: int, ckpt: Path) -> str:
+    """The run's summary line (before ``output: <path>``)."""
+    per = info.seconds / max(info.steps, 1) / max(n_total, 1) * 1e6
+    return (
+        f"{c['scene']['name']}/{c['scheme']['name']}: {n_total} particles, {info.steps} steps "
+        f"to t = {state.t:.6g} s in {info.seconds:.1f} s ({per:.2f} us/particle-step), "
+        f"{info.neighbour_builds} neighbour builds; checkpoint: {ckpt}"
+        + (f"; {sim.domain.world} ranks" if sim.domain is not None else "")
+    )
 
 
 def _global_count(sim, n: int) -> int:
@@ -198,9 +214,9 @@ def _hydra_main(argv: list[str]) -> int:
     import hydra
     from hydra.core.hydra_config import HydraConfig
 
-    from .errors import ConfigError
+    from .distributed import comm
+    from .errors import ConfigError, RunInterrupted, SimulationError
     from .io.checkpoint import CheckpointError
-    from .simulation import RunInterrupted, SimulationError
 
     result = {"rc": 0}
 
@@ -223,7 +239,7 @@ def _hydra_main(argv: list[str]) -> int:
             print(f"torchsph: simulation failed: {exc}", file=sys.stderr)
             result["rc"] = 3
             raise SystemExit(3) from None
-        if _rank() == 0:
+        if comm.rank() == 0:
             print(f"output: {path}", flush=True)
 
     saved = sys.argv

@@ -1,9 +1,17 @@
 """The neighbour-list life cycle of a run: rebuild when the skin is exceeded, reorder the state
-on rebuild, the pair geometry at the current positions, the fluid-wall pairs per rebuild."""
+on rebuild, the pair geometry at the current positions, the fluid-wall pairs per rebuild.
+
+Subscribers (:meth:`Neighbourhood.subscribe`, e.g. a distributed
+:class:`~torchsph.distributed.domain.Domain`) follow the life cycle through explicit hooks
+(:class:`NeighbourhoodHook`): ``before_update`` may replace the state a scheme asks pairs for
+(the domain refreshes its ghost rows there), ``after_update`` sees the state returned, and
+``on_rebuild`` gets the permutation a rebuild applied to the rows.
+"""
 
 from __future__ import annotations
 
 import time
+from typing import Protocol
 
 import torch
 
@@ -12,6 +20,20 @@ from .kernels import Kernel
 from .neighbours import NeighbourList, NeighbourSearch
 from .pairs import Pairs, pair_geometry
 from .state import FLUID, WALL
+
+
+class NeighbourhoodHook(Protocol):
+    """What a :class:`Neighbourhood` subscriber implements (all three are called)."""
+
+    def before_update(self, state):
+        """The state :meth:`Neighbourhood.update` continues with (first, before any cache)."""
+
+    def after_update(self, state) -> None:
+        """Called with the state :meth:`Neighbourhood.update` returns (every return path)."""
+
+    def on_rebuild(self, n: int, order: torch.Tensor | None) -> None:
+        """Called at the end of every :meth:`Neighbourhood.rebuild` of an n-row state;
+        ``order`` (n,): new row -> old row, None when the rebuild does not reorder."""
 
 
 class Neighbourhood:
@@ -23,9 +45,12 @@ class Neighbourhood:
     Args:
         search: a :class:`NeighbourSearch`. kernel: the smoothing kernel.
         sort: reorder particles by cell on every rebuild (locality).
+        hooks: :class:`NeighbourhoodHook` subscribers (more with :meth:`subscribe`).
     """
 
-    def __init__(self, search: NeighbourSearch, kernel: Kernel, *, sort: bool = True):
+    def __init__(
+        self, search: NeighbourSearch, kernel: Kernel, *, sort: bool = True, hooks: tuple = ()
+    ):
         self.search = search
         self.kernel = kernel
         self.sort = sort
@@ -35,6 +60,17 @@ class Neighbourhood:
         self.version = 0  # bumped on every rebuild (caches keyed on it)
         self._last = None  # (x, version, pairs) of the last update
         self._walls = None  # (version, WallPairs | None)
+        self._hooks: list[NeighbourhoodHook] = list(hooks)
+
+    def subscribe(self, hook: NeighbourhoodHook) -> None:
+        """Call ``hook`` on every update and rebuild from now on (:class:`NeighbourhoodHook`)."""
+        if not any(h is hook for h in self._hooks):
+            self._hooks.append(hook)
+
+    def invalidate(self) -> None:
+        """Drop the current list: the next :meth:`update` rebuilds it (the particle set
+        changed: removals, a failed step, a domain rebuild)."""
+        self.nl = None
 
     def rebuild(self, state):
         """Build a new list from ``state.x``; returns the state in the list's order."""
@@ -45,8 +81,11 @@ class Neighbourhood:
         self.build_seconds += time.perf_counter() - t0
         self.n_builds += 1
         self.version += 1
+        n = state.n
         state = state.permute(self.nl.order) if self.sort else state
         x = self.search.wrap(state.x)
+        for hook in self._hooks:
+            hook.on_rebuild(n, self.nl.order if self.sort else None)
         return state.replace(x=x)
 
     def update(self, state, *, force: bool = False, geometry: bool = True):
@@ -56,7 +95,16 @@ class Neighbourhood:
         was computed from (a scheme asking again at unchanged positions costs nothing).
         ``geometry=False`` only keeps the list valid and returns (state, None) (for fused
         kernels that form the geometry themselves, ``torchsph.fused``).
+        Subscribed hooks see the state first and the result last (:class:`NeighbourhoodHook`).
         """
+        for hook in self._hooks:
+            state = hook.before_update(state)
+        state, pairs = self._update(state, force=force, geometry=geometry)
+        for hook in self._hooks:
+            hook.after_update(state)
+        return state, pairs
+
+    def _update(self, state, *, force: bool, geometry: bool):
         last = self._last
         if not force and last is not None and last[0] is state.x and last[1] == self.version:
             return state, last[2]

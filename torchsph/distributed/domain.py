@@ -7,7 +7,7 @@ grid, so cuts lie on cell boundaries). ``method="rcb"`` bisects recursively alon
 histograms reduced with one ``all_reduce`` per bisection level (no particle is moved to build
 them) and are recomputed when the load imbalance max/mean exceeds ``rebalance``.
 
-Life cycle (driven by :class:`~torchsph.simulation.Simulation`, schemes stay unaware):
+Life cycle (driven by :class:`~torchsph.run.simulation.Simulation`, schemes stay unaware):
 
     local = domain.exchange(owned)   # owned + ghosts, in the neighbour list's current order
     local = scheme.step(local, dt)   # runs on owned and ghost particles alike
@@ -156,7 +156,7 @@ class Domain:
         self.periodic = tuple(search.periodic)
         self.boxes: list[tuple[list[int], list[int]]] | None = None
         self.neighbours = None
-        # refresh ghost fields whenever the scheme asks the attached Neighbourhood for pairs
+        # refresh ghost fields whenever the scheme asks the subscribed Neighbourhood for pairs
         # at new positions (mid-step synchronisation: explicit steps then need a shallower halo)
         self.sync_updates = bool(sync_updates)
         self._fresh_x = None
@@ -348,36 +348,36 @@ class Domain:
 
     # ------------------------------------------------------------------ set-up
     def attach(self, neighbours) -> None:
-        """Follow the reorderings a :class:`~torchsph.operators.Neighbourhood` applies to the
-        local particles at its rebuilds, so that :meth:`strip` and :meth:`halo_update` know
-        where owned and ghost rows are."""
-        if self.single or getattr(neighbours, "_domain", None) is self:
+        """Subscribe to a :class:`~torchsph.neighbourhood.Neighbourhood` (its hooks
+        :meth:`before_update`, :meth:`after_update`, :meth:`on_rebuild`): follow the
+        reorderings it applies to the local particles at its rebuilds, so that :meth:`strip`
+        and :meth:`halo_update` know where owned and ghost rows are, and refresh the ghosts
+        when a step asks for pairs at new positions (``sync_updates``)."""
+        if self.single or self.neighbours is neighbours:
             return
         self.neighbours = neighbours
-        neighbours._domain = self
-        rebuild = neighbours.rebuild
+        neighbours.subscribe(self)
 
-        def tracked_rebuild(state):
-            out = rebuild(state)
-            if neighbours.sort and self._plan is not None and state.n == self.n_local:
-                order = neighbours.nl.order
-                self.canon = order if self.canon is None else self.canon[order]
-                self._inv = None
-            return out
+    def _syncing(self, state: ParticleState) -> bool:
+        return self.sync_updates and self._fresh_x is not None and state.n == self.n_local
 
-        neighbours.rebuild = tracked_rebuild
-        update = neighbours.update
+    def before_update(self, state: ParticleState) -> ParticleState:
+        """Neighbourhood hook: a local state at positions the ghosts have not seen yet gets
+        the owners' current fields (mid-step synchronisation)."""
+        if self._syncing(state) and state.x is not self._fresh_x:
+            return self.refresh(state)
+        return state
 
-        def synced_update(state, *, force: bool = False, geometry: bool = True):
-            fresh = self.sync_updates and self._fresh_x is not None and state.n == self.n_local
-            if fresh and state.x is not self._fresh_x:
-                state = self.refresh(state)
-            state, pairs = update(state, force=force, geometry=geometry)
-            if fresh:
-                self._fresh_x = state.x
-            return state, pairs
+    def after_update(self, state: ParticleState) -> None:
+        """Neighbourhood hook: the positions the ghosts now match."""
+        if self._syncing(state):
+            self._fresh_x = state.x
 
-        neighbours.update = synced_update
+    def on_rebuild(self, n: int, order: torch.Tensor | None) -> None:
+        """Neighbourhood hook: a rebuild reordered the n local rows by ``order``."""
+        if order is not None and self._plan is not None and n == self.n_local:
+            self.canon = order if self.canon is None else self.canon[order]
+            self._inv = None
 
     def refresh(self, state: ParticleState) -> ParticleState:
         """A local state whose ghost rows carry the owners' current float fields (positions,
@@ -486,7 +486,7 @@ class Domain:
             self._packer = pk
             self.stats["rebuilds"] += 1
             if self.neighbours is not None:
-                self.neighbours.nl = None  # the local particle set changed: rebuild the list
+                self.neighbours.invalidate()  # the local particle set changed: rebuild it
         idx, sc, rc = self._plan
         F = self._all_to_all(pk.pack_f(own, idx), sc, rc)
         if rebuilt or self._ghost_i is None or pk.key != self._packer.key or pk.i[2:]:

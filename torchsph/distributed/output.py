@@ -8,18 +8,22 @@ reduced diagnostics and are written by rank 0 only.
 
 from __future__ import annotations
 
+import torch.distributed as dist
+
+from ..io.xdmf import write_xdmf_ranks
 from .comm import broadcast_object
 
 
 class GatheringWriter:
     """Args: domain: the run's :class:`~torchsph.distributed.domain.Domain`; writer: the real
-    writer on rank 0 (``None`` on the other ranks)."""
+    writer on rank 0 (``None`` on the other ranks); derived_fields: as
+    :class:`~torchsph.io.writer.RunWriter`'s (the same on every rank)."""
 
-    def __init__(self, domain, writer=None):
+    def __init__(self, domain, writer=None, *, derived_fields: tuple[str, ...] = ()):
         self.domain = domain
         self.writer = writer
         self._times = list(broadcast_object(list(writer.times) if writer is not None else None))
-        self.requested_extra = ()
+        self.derived_fields = tuple(derived_fields)
 
     @property
     def n_frames(self) -> int:
@@ -79,12 +83,15 @@ class RankFilesWriter:
     (ParaView, VisIt). Sorting by the global id ``id`` recovers the serial layout.
 
     Args: domain: the run's Domain; writer: this rank's RunWriter; xdmf: the assembling
-    XDMF path (rank 0 writes it).
+    XDMF path (rank 0 writes it). The derived fields are the rank writer's.
     """
 
     def __init__(self, domain, writer, xdmf):
         self.domain, self.writer, self.xdmf = domain, writer, xdmf
-        self.requested_extra = ()
+
+    @property
+    def derived_fields(self) -> tuple[str, ...]:
+        return self.writer.derived_fields
 
     @property
     def n_frames(self) -> int:
@@ -105,10 +112,6 @@ class RankFilesWriter:
         self.writer.flush()
 
     def close(self, consolidate: bool = True, **kw):
-        import torch.distributed as dist
-
-        from ..io.xdmf import write_xdmf_ranks
-
         mine = self.writer.close(consolidate, xdmf=False)
         paths = [None] * self.domain.world
         dist.all_gather_object(paths, str(mine), group=self.domain.group)

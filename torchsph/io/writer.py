@@ -168,6 +168,9 @@ class RunWriter:
             override the values inferred from the first frame). Non-scalar objects become JSON.
         fields: state fields written per frame: names of ``ParticleState`` tensors (``x``, ``v``,
             ``p``, ``rho``, ``m``, ``kind``, ``id``) or ``extra.<name>`` for ``state.extra``.
+        derived_fields: fields the run loop derives from the state and passes to
+            :meth:`write_frame` as ``extra_fields`` (``speed`` = |v| [m/s], ``m`` [kg]); the
+            writer only declares them (``output.fields`` beyond the state fields).
         resume: append to an existing run file (linked or consolidated; a missing file starts a
             new run). Frames and series rows with ``t > t_restart`` are dropped; the first frame
             written then replaces resumed frames with ``t >= state.t``.
@@ -186,6 +189,7 @@ class RunWriter:
         config_yaml: str | None,
         metadata: dict | None = None,
         fields: tuple[str, ...] = DEFAULT_FIELDS,
+        derived_fields: tuple[str, ...] = (),
         resume: bool = False,
         t_restart: float | None = None,
         compression: str | None = None,
@@ -202,6 +206,7 @@ class RunWriter:
         for name in self.fields:
             if name not in _STATE_FIELDS and not name.startswith("extra."):
                 raise ValueError(f"unknown frame field '{name}' (use {_STATE_FIELDS} or extra.*)")
+        self.derived_fields = tuple(derived_fields)
         self._compression = compression
         self._fsync = fsync
         self._frames: list[_Frame] = []

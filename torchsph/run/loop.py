@@ -1,0 +1,407 @@
+"""The run loop: advance a state to an end time under an output schedule and a failure policy.
+
+One iteration: remove spray -> stable dt (clipped to ``t_end``) -> the step (retried with a
+smaller dt under ``on_failure = retry``, :func:`step_with_retry`) -> probes -> the solve record
+(``/solver``) -> removal of lost particles and the state check (every ``check_every`` steps
+and before a frame) -> frame and diagnostics -> checkpoint. Of the scheme the loop reads
+its contract only (``scheme.last_solve``); the step itself goes through the simulation.
+
+Failures: SIGTERM (and an inherited-ignored SIGINT) stop the run like Ctrl-C, saving the last
+completed step to ``<checkpoint>.interrupted.pt``; any other error saves the last *checked*
+state with its own step count, schedule and counters to ``<checkpoint>.failed.pt`` (one per
+rank when distributed: no collectives on the failure path), so a restart continues exactly.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from ..errors import RunInterrupted, SimulationError
+from ..io.checkpoint import save_checkpoint
+from .policy import RunPolicy
+
+
+@dataclass
+class RunInfo:
+    """What a run did: steps of this call, wall time [s], neighbour builds, final time [s],
+    output paths and the step count of the run in all (``total_steps``, restarts included)."""
+
+    steps: int
+    seconds: float
+    neighbour_builds: int
+    t: float
+    output: Path | None = None
+    checkpoint: Path | None = None
+    total_steps: int = 0
+
+
+@dataclass
+class Schedule:
+    """The next output times [s]: frame, checkpoint, probe sample (saved in checkpoints)."""
+
+    next_frame: float
+    next_checkpoint: float
+    next_probe: float
+
+    @classmethod
+    def start(cls, t: float, saved: dict | None, *, every: float, checkpoint_every: float):
+        """The schedule at time t: ``saved`` (a checkpoint's) where given, else the first
+        frame and checkpoint one interval after t (never for an interval of 0) and a probe
+        sample at t."""
+        s = dict(saved or {})
+        return cls(
+            next_frame=s.get("next_frame", t + every if every > 0 else math.inf),
+            next_checkpoint=s.get(
+                "next_checkpoint", t + checkpoint_every if checkpoint_every > 0 else math.inf
+            ),
+            next_probe=s.get("next_probe", t),
+        )
+
+    def as_dict(self) -> dict:
+        return {
+            "next_frame": self.next_frame,
+            "next_checkpoint": self.next_checkpoint,
+            "next_probe": self.next_probe,
+        }
+
+
+def past(t_next: float, t: float, interval: float, eps: float) -> float:
+    """The first time t_next + k interval (k >= 0) later than t + eps."""
+    while t_next <= t + eps:
+        t_next += interval
+    return t_next
+
+
+def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, on_retry):
+    """``forward(state, dt)``; under ``policy.on_failure = retry`` a step that raises (solver
+    divergence, non-convergence with raise_on_fail, overflow) or returns non-finite x, v or p
+    is repeated from the same state with dt x ``retry_factor``, up to ``max_retries`` times;
+    ``on_retry()`` is called before each repeat (count it, drop the neighbour list the failed
+    step may have rebuilt or reordered)."""
+    if not policy.retry:
+        return forward(state, dt)
+    for attempt in range(policy.max_retries + 1):
+        try:
+            new = forward(state, dt)
+            ok = bool(
+                torch.isfinite(new.x).all()
+                & torch.isfinite(new.v).all()
+                & torch.isfinite(new.p).all()
+            )
+            if ok:
+                return new
+            why = "non-finite fields"
+        except (RuntimeError, FloatingPointError, ValueError) as exc:
+            if attempt == policy.max_retries:
+                raise
+            why = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
+        if attempt == policy.max_retries:
+            break
+        on_retry()
+        warnings.warn(
+            f"step {step + 1}, t = {state.t:.6g} s: {why}; retrying with dt = "
+            f"{dt * policy.retry_factor:.3g} s (attempt {attempt + 1}/{policy.max_retries})",
+            stacklevel=3,
+        )
+        dt *= policy.retry_factor
+    raise SimulationError(
+        f"step {step + 1}, t = {state.t:.6g} s: still failing after {policy.max_retries} "
+        f"retries with dt down to {dt:.3g} s ({why})"
+    )
+
+
+def frame_extras(state, writer) -> dict | None:
+    """The derived per-frame fields the writer declares (``speed`` |v| [m/s], ``m`` [kg]);
+    a writer-like sink without ``derived_fields`` gets none."""
+    fields = getattr(writer, "derived_fields", ()) or ()
+    out = {}
+    if "speed" in fields:
+        out["speed"] = torch.linalg.vector_norm(state.v, dim=-1)
+    if "m" in fields:
+        out["m"] = state.m
+    return out or None
+
+
+def install_stop_handlers() -> dict:
+    """SIGTERM (schedulers, kill) and an inherited-ignored SIGINT (a run started in the
+    background) raise KeyboardInterrupt, like Ctrl-C; returns the previous handlers (main
+    thread only, else none)."""
+    handlers = {}
+    if threading.current_thread() is not threading.main_thread():
+        return handlers
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    sigs = [signal.SIGTERM]
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        sigs.append(signal.SIGINT)
+    for sig in sigs:
+        handlers[sig] = signal.signal(sig, stop)
+    return handlers
+
+
+def restore_handlers(handlers: dict) -> None:
+    for sig, h in handlers.items():
+        signal.signal(sig, h)
+
+
+class Progress:
+    """A tqdm bar over simulated time [s] with step, dt, steps/s and solver iterations."""
+
+    def __init__(self, t: float, t_end: float, step0: int):
+        self.step0 = step0
+        self.bar = tqdm(
+            total=t_end if math.isfinite(t_end) else None,
+            initial=t,
+            unit="s(sim)",
+            dynamic_ncols=True,
+            bar_format="{l_bar}{bar}| {n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]",
+        )
+
+    def show(self, t: float, step: int, dt: float, stats: dict | None, seconds: float) -> None:
+        self.bar.n = t
+        post = f"step {step}, dt {dt:.3g} s, {(step - self.step0) / max(seconds, 1e-9):.1f} steps/s"
+        if stats and "iterations" in stats:
+            post += f", {stats['iterations']} its"
+        self.bar.set_postfix_str(post, refresh=False)
+        self.bar.update(0)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def save(path, payload: dict | None) -> Path:
+    """Save a checkpoint payload; None (distributed, not rank 0) saves nothing."""
+    return Path(path) if payload is None else save_checkpoint(path, payload)
+
+
+class RunLoop:
+    """One call of :meth:`Simulation.run <torchsph.run.simulation.Simulation.run>`: the
+    current state and step count (``state`` is only ever the last completed step), the
+    schedule, the last checked state and what a checkpoint of it needs."""
+
+    def __init__(
+        self,
+        sim,
+        *,
+        writer,
+        t_end: float,
+        n_max: float,
+        every: float,
+        checkpoint_path,
+        checkpoint_every: float,
+        check_every: int,
+        step0: int,
+        schedule: Schedule,
+    ):
+        self.sim, self.writer = sim, writer
+        self.t_end, self.n_max = t_end, n_max
+        self.every, self.checkpoint_every = every, checkpoint_every
+        self.checkpoint_path, self.check_every = checkpoint_path, check_every
+        self.step0 = self.step = step0
+        self.schedule = schedule
+        self.probing = writer is not None and sim.probes is not None
+        self.eps = 1e-12 * max(1.0, abs(t_end) if math.isfinite(t_end) else 1.0)
+        self.state = self.last_good = self.good = self.bar = None
+        self.t_begin = self.t0 = 0.0
+
+    def run(self, state, *, progress: bool):
+        """(final state, RunInfo)."""
+        sim = self.sim
+        self.state = state
+        builds0 = sim.neighbours.n_builds
+        self.bar = Progress(state.t, self.t_end, self.step0) if progress else None
+        self._start()
+        self.last_good, self.t_begin = self.state, self.state.t
+        self.t0 = time.perf_counter()
+        self.good = sim.snapshot(self.step0, self.schedule.as_dict())
+        handlers = install_stop_handlers()
+        try:
+            while self.state.t < self.t_end - self.eps and self.step < self.n_max:
+                self._iterate()
+            sim.check(self.state, self.step)
+        except KeyboardInterrupt as exc:
+            raise self._interrupted(exc) from None
+        except Exception as exc:
+            err = self._failed(exc)
+            if err is None:
+                raise
+            raise err from exc
+        finally:
+            restore_handlers(handlers)
+            if self.bar is not None:
+                self.bar.close()
+            self._segment()
+        return self.state, self._finish(builds0)
+
+    # ---------------------------------------------------------------- one iteration
+    def _start(self) -> None:
+        """The first frame of a new file and the first probe sample."""
+        w, state = self.writer, self.state
+        if w is not None and w.n_frames == 0:
+            w.write_frame(state, extra_fields=frame_extras(state, w))
+        if self.probing and state.t >= self.schedule.next_probe - 1e-15:
+            w.write_series("probes", self.sim.probes.sample(state))
+            self.schedule.next_probe = state.t + self.sim.policy.probe_every
+
+    def _iterate(self) -> None:
+        sim, w, eps, sched = self.sim, self.writer, self.eps, self.schedule
+        if sim.policy.spray_speed > 0:
+            self.state = sim.remove_spray(self.state, self.step)
+        dt = sim.stable_dt(self.state)
+        if math.isfinite(self.t_end):
+            dt = min(dt, self.t_end - self.state.t)
+        self.state = sim.advance(self.state, dt, self.step)
+        self.step += 1
+        if self.probing and self.state.t >= sched.next_probe - eps:
+            self._probe()
+        solve = sim.scheme.last_solve  # implicit schemes' solves
+        stats = solve.stats if solve else None
+        if w is not None and stats:  # numeric columns (not e.g. the method name)
+            w.write_series("solver", {"t": self.state.t, "step": self.step, **solve.columns()})
+        checked = bool(self.check_every) and self.step % self.check_every == 0
+        if checked:
+            self._check()
+        if w is not None and self.state.t >= sched.next_frame - eps:
+            self._check()
+            checked = True
+            self._frame(dt)
+        if self.checkpoint_path is not None and self.state.t >= sched.next_checkpoint - eps:
+            sched.next_checkpoint = past(
+                sched.next_checkpoint, self.state.t, self.checkpoint_every, eps
+            )
+            save(self.checkpoint_path, self._payload())
+        if checked:  # after this step's frame and checkpoint moved the schedule on
+            self.last_good, self.good = self.state, sim.snapshot(self.step, sched.as_dict())
+        if self.bar is not None:
+            el = time.perf_counter() - self.t0
+            self.bar.show(self.state.t, self.step, dt, stats, el)
+
+    def _probe(self) -> None:
+        sched, t = self.schedule, self.state.t
+        self.writer.write_series("probes", self.sim.probes.sample(self.state))
+        every = self.sim.policy.probe_every
+        sched.next_probe = past(sched.next_probe, t, every, self.eps) if every > 0 else t
+
+    def _check(self) -> None:
+        self.state = self.sim.remove_lost(self.state, self.step)
+        self.sim.check(self.state, self.step)
+
+    def _frame(self, dt: float) -> None:
+        w, state = self.writer, self.state
+        w.write_frame(state, extra_fields=frame_extras(state, w))
+        w.write_series("diagnostics", self.sim.diagnostics(state, step=self.step, dt=dt))
+        self.schedule.next_frame = past(self.schedule.next_frame, state.t, self.every, self.eps)
+
+    def _payload(self) -> dict | None:
+        return self.sim.checkpoint_payload(
+            self.state, step=self.step, schedule=self.schedule.as_dict()
+        )
+
+    # ---------------------------------------------------------------- the end
+    def _interrupted(self, exc: KeyboardInterrupt) -> RunInterrupted:
+        why = f" ({exc.args[0]})" if exc.args else ""
+        msg = f"interrupted{why} at step {self.step}, t = {self.state.t:.6g} s"
+        if self.checkpoint_path is not None and self.sim.domain is None:
+            stop = Path(self.checkpoint_path).with_suffix(".interrupted.pt")
+            save_checkpoint(stop, self._payload())
+            msg += f"; state saved to {stop} (restart={stop} continues)"
+        return RunInterrupted(msg)
+
+    def _failed(self, exc: Exception) -> SimulationError | None:
+        """The error to raise (None: re-raise ``exc``), after saving the last checked state
+        with its step count, schedule, list reference, counters and scheme scalars."""
+        sim = self.sim
+        if self.checkpoint_path is not None:
+            fail = Path(self.checkpoint_path).with_suffix(".failed.pt")
+            if sim.domain is not None:  # no collectives on the failure path
+                fail = fail.with_suffix(f".rank{sim.domain.rank}.pt")
+                pl = sim.checkpoint_payload(self.last_good, snapshot=self.good, gather=False)
+            else:
+                pl = sim.checkpoint_payload(self.last_good, snapshot=self.good)
+            save_checkpoint(fail, pl)
+            return SimulationError(f"{exc}\nlast good state saved to {fail}")
+        if isinstance(exc, SimulationError):
+            return None
+        return SimulationError(f"step {self.step}, t = {self.state.t:.6g} s: {exc}")
+
+    def _segment(self) -> None:
+        """This process's share of the run in ``/segments`` (kept across restarts)."""
+        if self.writer is None:
+            return
+        self.writer.write_series(
+            "segments",
+            {
+                "t_start": self.t_begin,
+                "t_stop": self.state.t,
+                "step_start": self.step0,
+                "step_stop": self.step,
+                "seconds": time.perf_counter() - self.t0,
+                "threads": torch.get_num_threads(),
+                "ranks": 1 if self.sim.domain is None else self.sim.domain.world,
+            },
+        )
+
+    def _finish(self, builds0: int) -> RunInfo:
+        """The last frame (unless written at this time) and checkpoint; the RunInfo."""
+        sim, w, state = self.sim, self.writer, self.state
+        if w is not None and (w.n_frames == 0 or w.times[-1] < state.t - self.eps):
+            w.write_frame(state, extra_fields=frame_extras(state, w))
+            w.write_series("diagnostics", sim.diagnostics(state, step=self.step, dt=0.0))
+        ck = None
+        if self.checkpoint_path is not None:
+            ck = save(self.checkpoint_path, self._payload())
+        return RunInfo(
+            steps=self.step - self.step0,
+            seconds=time.perf_counter() - self.t0,
+            neighbour_builds=sim.neighbours.n_builds - builds0,
+            t=state.t,
+            checkpoint=ck,
+            total_steps=self.step,
+        )
+
+
+def run(
+    sim,
+    state,
+    *,
+    t_end: float | None = None,
+    n_steps: int | None = None,
+    writer=None,
+    every: float = 0.0,
+    checkpoint_path: Path | None = None,
+    checkpoint_every: float = 0.0,
+    progress: bool = False,
+    check_every: int = 20,
+    step0: int = 0,
+    schedule: dict | None = None,
+):
+    """Advance ``state`` with ``sim`` to ``t_end`` [s] (or ``n_steps`` steps; neither: the
+    scene's ``t_end``): :meth:`Simulation.run <torchsph.run.simulation.Simulation.run>`."""
+    if t_end is None and n_steps is None:
+        t_end = sim.scene.t_end
+    t_end = math.inf if t_end is None else float(t_end)
+    n_max = math.inf if n_steps is None else int(step0 + n_steps)
+    loop = RunLoop(
+        sim,
+        writer=writer,
+        t_end=t_end,
+        n_max=n_max,
+        every=every,
+        checkpoint_path=checkpoint_path,
+        checkpoint_every=checkpoint_every,
+        check_every=check_every,
+        step0=step0,
+        schedule=Schedule.start(state.t, schedule, every=every, checkpoint_every=checkpoint_every),
+    )
+    return loop.run(state, progress=progress)
