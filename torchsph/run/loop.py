@@ -19,7 +19,7 @@ import signal
 import threading
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -44,9 +44,10 @@ class RunInfo:
     total_steps: int = 0
 
 
-@dataclass
+@dataclass(frozen=True)
 class Schedule:
-    """The next output times [s]: frame, checkpoint, probe sample (saved in checkpoints)."""
+    """The next output times [s]: frame, checkpoint, probe sample (saved in checkpoints).
+    A value: the loop replaces it (``dataclasses.replace``) when an output moved it on."""
 
     next_frame: float
     next_checkpoint: float
@@ -169,12 +170,11 @@ class Progress:
         )
 
     def show(self, t: float, step: int, dt: float, stats: dict | None, seconds: float) -> None:
-        self.bar.n = t
         post = f"step {step}, dt {dt:.3g} s, {(step - self.step0) / max(seconds, 1e-9):.1f} steps/s"
         if stats and "iterations" in stats:
             post += f", {stats['iterations']} its"
         self.bar.set_postfix_str(post, refresh=False)
-        self.bar.update(0)
+        self.bar.update(t - self.bar.n)  # to simulated time t
 
     def close(self) -> None:
         self.bar.close()
@@ -252,10 +252,11 @@ class RunLoop:
             w.write_frame(state, extra_fields=frame_extras(state, w))
         if self.probing and state.t >= self.schedule.next_probe - 1e-15:
             w.write_series("probes", self.sim.probes.sample(state))
-            self.schedule.next_probe = state.t + self.sim.policy.probe_every
+            next_probe = state.t + self.sim.policy.probe_every
+            self.schedule = replace(self.schedule, next_probe=next_probe)
 
     def _iterate(self) -> None:
-        sim, w, eps, sched = self.sim, self.writer, self.eps, self.schedule
+        sim, w, eps = self.sim, self.writer, self.eps
         if sim.policy.spray_speed > 0:
             self.state = sim.remove_spray(self.state, self.step)
         dt = sim.stable_dt(self.state)
@@ -263,7 +264,7 @@ class RunLoop:
             dt = min(dt, self.t_end - self.state.t)
         self.state = sim.advance(self.state, dt, self.step)
         self.step += 1
-        if self.probing and self.state.t >= sched.next_probe - eps:
+        if self.probing and self.state.t >= self.schedule.next_probe - eps:
             self._probe()
         solve = sim.scheme.last_solve  # implicit schemes' solves
         stats = solve.stats if solve else None
@@ -272,26 +273,24 @@ class RunLoop:
         checked = bool(self.check_every) and self.step % self.check_every == 0
         if checked:
             self._check()
-        if w is not None and self.state.t >= sched.next_frame - eps:
+        if w is not None and self.state.t >= self.schedule.next_frame - eps:
             self._check()
             checked = True
             self._frame(dt)
-        if self.checkpoint_path is not None and self.state.t >= sched.next_checkpoint - eps:
-            sched.next_checkpoint = past(
-                sched.next_checkpoint, self.state.t, self.checkpoint_every, eps
-            )
-            save(self.checkpoint_path, self._payload())
+        if self.checkpoint_path is not None and self.state.t >= self.schedule.next_checkpoint - eps:
+            self._checkpoint()
         if checked:  # after this step's frame and checkpoint moved the schedule on
-            self.last_good, self.good = self.state, sim.snapshot(self.step, sched.as_dict())
+            self.last_good = self.state
+            self.good = sim.snapshot(self.step, self.schedule.as_dict())
         if self.bar is not None:
             el = time.perf_counter() - self.t0
             self.bar.show(self.state.t, self.step, dt, stats, el)
 
     def _probe(self) -> None:
-        sched, t = self.schedule, self.state.t
+        t, every = self.state.t, self.sim.policy.probe_every
         self.writer.write_series("probes", self.sim.probes.sample(self.state))
-        every = self.sim.policy.probe_every
-        sched.next_probe = past(sched.next_probe, t, every, self.eps) if every > 0 else t
+        nxt = past(self.schedule.next_probe, t, every, self.eps) if every > 0 else t
+        self.schedule = replace(self.schedule, next_probe=nxt)
 
     def _check(self) -> None:
         self.state = self.sim.remove_lost(self.state, self.step)
@@ -301,7 +300,14 @@ class RunLoop:
         w, state = self.writer, self.state
         w.write_frame(state, extra_fields=frame_extras(state, w))
         w.write_series("diagnostics", self.sim.diagnostics(state, step=self.step, dt=dt))
-        self.schedule.next_frame = past(self.schedule.next_frame, state.t, self.every, self.eps)
+        nxt = past(self.schedule.next_frame, state.t, self.every, self.eps)
+        self.schedule = replace(self.schedule, next_frame=nxt)
+
+    def _checkpoint(self) -> None:
+        """Move the checkpoint time on first: the checkpoint holds the schedule after it."""
+        nxt = past(self.schedule.next_checkpoint, self.state.t, self.checkpoint_every, self.eps)
+        self.schedule = replace(self.schedule, next_checkpoint=nxt)
+        save(self.checkpoint_path, self._payload())
 
     def _payload(self) -> dict | None:
         return self.sim.checkpoint_payload(
