@@ -161,13 +161,14 @@ class Progress:
 
     def __init__(self, t: float, t_end: float, step0: int):
         self.step0 = step0
-        self.bar = tqdm(
-            total=t_end if math.isfinite(t_end) else None,
-            initial=t,
-            unit="s(sim)",
-            dynamic_ncols=True,
-            bar_format="{l_bar}{bar}| {n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]",
-        )
+        if math.isfinite(t_end):
+            total, fmt = (
+                t_end,
+                "{l_bar}{bar}| {n:.4g}/{total:.4g} s [{elapsed}<{remaining}{postfix}]",
+            )
+        else:  # n_steps only: no end time to show
+            total, fmt = None, "{n:.4g} s [{elapsed}{postfix}]"
+        self.bar = tqdm(total=total, initial=t, unit="s(sim)", dynamic_ncols=True, bar_format=fmt)
 
     def show(self, t: float, step: int, dt: float, stats: dict | None, seconds: float) -> None:
         post = f"step {step}, dt {dt:.3g} s, {(step - self.step0) / max(seconds, 1e-9):.1f} steps/s"
