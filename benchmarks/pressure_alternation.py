@@ -68,6 +68,7 @@ class _ProbeSink:
 
     n_frames = 1
     times = [math.inf]
+    derived_fields = ()
 
     def __init__(self) -> None:
         self.rows: list[dict] = []

@@ -7,8 +7,8 @@ import pytest
 
 from torchsph.cli import compose
 from torchsph.config import ConfigError
-from torchsph.config.validate import validate
 from torchsph.config.keys import check_group, integer, number, string
+from torchsph.config.validate import validate
 from torchsph.schemes import registry
 
 

@@ -121,9 +121,9 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
 
 
 def frame_extras(state, writer) -> dict | None:
-    """The derived per-frame fields the writer declares (``speed`` |v| [m/s], ``m`` [kg]);
-    a writer-like sink without ``derived_fields`` gets none."""
-    fields = getattr(writer, "derived_fields", ()) or ()
+    """The derived per-frame fields the writer declares in ``derived_fields`` (``speed`` |v|
+    [m/s], ``m`` [kg]); None when it declares none."""
+    fields = writer.derived_fields
     out = {}
     if "speed" in fields:
         out["speed"] = torch.linalg.vector_norm(state.v, dim=-1)
