@@ -337,16 +337,18 @@ class VMS(Scheme):
         if vel == "auto":
             big = sysm.cv * sysm.diag_Lv.max() if sysm.nf else sysm.V.new_zeros(())
             big = float(self._allreduce(big.reshape(1), "max")[0])
-            vel = "multigrid" if (sol.preconditioner == "multigrid" and big > 1.0) else "jacobi"
+            vel = (
+                "multigrid" if (sol.spec.preconditioner == "multigrid" and big > 1.0) else "jacobi"
+            )
         return BlockPreconditioner(
             sysm,
             pairs,
             self.neighbours.nl.grid,
             state.x,
-            schur=sol.preconditioner,
+            schur=sol.spec.preconditioner,
             velocity=vel,
             cahouet_chabard=sol.cahouet_chabard,
-            mg_options=sol.mg_options,
+            mg_options=sol.spec.multigrid_options(),
         )
 
     def _right_hand_side(self, state: ParticleState, pairs: Pairs, sysm: BlockSystem):
@@ -367,7 +369,7 @@ class VMS(Scheme):
     def _krylov(self, op, b: torch.Tensor, kw: dict):
         sol = self.solver
         if sol.method == "gmres":
-            return gmres(op, b, restart=sol.restart, **kw)
+            return gmres(op, b, restart=sol.spec.restart, **kw)
         return bicgstab(op, b, **kw)
 
     def solve(self, state: ParticleState, pairs: Pairs, dt: float):
@@ -381,17 +383,17 @@ class VMS(Scheme):
             x0=sysm.pack(state.v, state.p),
             M=M,
             # round-off floor of the relative residual (float32: ~6e-6)
-            rtol=max(sol.rtol, 50.0 * torch.finfo(b.dtype).eps),
-            atol=sol.atol,
-            maxiter=sol.maxiter,
-            divergence_factor=sol.divergence_factor,
-            raise_on_fail=sol.raise_on_fail,
+            rtol=max(sol.spec.rtol, 50.0 * torch.finfo(b.dtype).eps),
+            atol=sol.spec.atol,
+            maxiter=sol.spec.maxiter,
+            divergence_factor=sol.spec.divergence_factor,
+            raise_on_fail=sol.spec.raise_on_fail,
         )
         op = sysm
         if self.domain is not None:  # ghost rows refreshed per product; Schwarz over ranks
             op = HaloOperator(sysm, self.domain, sysm.fidx)
             own = sysm.owned_f
-            layers = sol.distributed_overlap
+            layers = sol.spec.distributed_overlap
             S = overlap_mask(self.domain.owned_mask(), sysm.i, sysm.j, layers)[sysm.fidx]
             kw["M"] = RestrictedSchwarz(M, sysm.fidx, S, own, self.domain)
             kw["reducer"] = self.domain.reducer(own)

@@ -7,10 +7,10 @@ Each group checks its own choices on construction (ValueError naming the ``schem
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 
 from ...consistent import OPERATOR_SETS
-from ...linalg.spec import DEFAULTS, MULTIGRID_KEYS, validate_config
+from ...linalg.spec import DEFAULTS, SolveSpec
 
 __all__ = [
     "Discretisation",
@@ -163,19 +163,11 @@ class ShiftingSettings:
 
 @dataclass(frozen=True)
 class SolverSettings:
-    """The validated ``solver`` group read once (method cg runs as gmres), with the scheme's
+    """The block solve: the validated ``solver`` group as a :class:`~torchsph.linalg.spec.
+    SolveSpec` (method cg runs as gmres: the block system is not symmetric), the scheme's
     velocity-block choice ('auto' | 'multigrid' | 'jacobi') and the Cahouet-Chabard term."""
 
-    method: str = "gmres"
-    preconditioner: str = "multigrid"
-    rtol: float = 1e-8
-    atol: float = 0.0
-    maxiter: int = 500
-    restart: int = 30
-    divergence_factor: float = 1e6
-    raise_on_fail: bool = False
-    distributed_overlap: int = 2
-    mg_options: dict = field(default_factory=dict)
+    spec: SolveSpec = SolveSpec(method="gmres")
     velocity_block: str = "auto"
     cahouet_chabard: bool = True
 
@@ -183,18 +175,16 @@ class SolverSettings:
         if self.velocity_block not in ("auto", "multigrid", "jacobi"):
             raise ValueError(f"scheme.velocity_block = {self.velocity_block!r}")
 
+    @property
+    def method(self) -> str:
+        return "bicgstab" if self.spec.method == "bicgstab" else "gmres"
+
     @classmethod
     def from_solver(cls, solver: dict | None, **scheme_keys) -> SolverSettings:
         """From the ``solver`` group (None: the solver defaults) and ``velocity_block``,
         ``cahouet_chabard``."""
-        sol = validate_config(dict(solver or {k: v for k, v in DEFAULTS.items() if k != "name"}))
-        keys = {f.name for f in fields(cls)} - {"method", "mg_options"} - set(scheme_keys)
-        return cls(
-            method="bicgstab" if sol["method"] == "bicgstab" else "gmres",
-            mg_options={k: sol[k] for k in MULTIGRID_KEYS},
-            **{k: sol[k] for k in keys},
-            **scheme_keys,
-        )
+        cfg = dict(solver or {k: v for k, v in DEFAULTS.items() if k != "name"})
+        return cls(spec=SolveSpec.from_config(cfg), **scheme_keys)
 
 
 GROUPS = {  # VMS keyword -> settings group; each group's fields are ``scheme`` config keys
