@@ -22,6 +22,9 @@ from .reader import RunFile, RunFileError
 
 __all__ = ["write_xdmf", "write_xdmf_ranks"]
 
+XINCLUDE = "http://www.w3.org/2001/XInclude"
+IDS_XPOINTER = "xpointer(/Xdmf/Domain/DataItem[@Name='point_ids'])"
+
 
 def _number_type(dtype: np.dtype) -> tuple[str, int]:
     if dtype.kind == "f":
@@ -47,9 +50,40 @@ def _data_item(parent: ET.Element, shape: tuple[int, ...], dtype, ref: str) -> E
     return item
 
 
+def _point_ids(domain: ET.Element, n_max: int) -> None:
+    """``point_ids`` = 0 .. n_max-1 (Format XML), once per file, as the first child of
+    ``domain``: the connectivity every Polyvertex topology takes its first n entries of."""
+    if n_max <= 0:
+        return
+    ids = ET.SubElement(
+        domain,
+        "DataItem",
+        Name="point_ids",
+        Dimensions=str(n_max),
+        NumberType="Int",
+        Precision="8" if n_max > 2**31 - 1 else "4",
+        Format="XML",
+    )
+    ids.text = " ".join(map(str, range(n_max)))
+
+
+def _connectivity(topology: ET.Element, n: int) -> None:
+    """Polyvertex connectivity 0 .. n-1: a HyperSlab (start 0, stride 1, count n) of the
+    domain's ``point_ids``, included by XPointer. Its own HyperSlab in every grid: an XDMF3
+    reader releases an item after the first grid that uses it, so a shared connectivity item
+    gives the later frames 0 cells; an include nested in an included item crashes ParaView's
+    legacy XDMF reader."""
+    slab = ET.SubElement(topology, "DataItem", ItemType="HyperSlab", Dimensions=str(n))
+    start_stride_count = ET.SubElement(slab, "DataItem", Dimensions="3 1", Format="XML")
+    start_stride_count.text = f"0 1 {n}"
+    ET.SubElement(slab, "xi:include", xpointer=IDS_XPOINTER)
+
+
 def _frame_grid(parent: ET.Element, fields: dict, name: str, ref: str, t: float | None = None):
     """One Uniform Polyvertex grid for frame ``name`` (``fields``: dataset name -> (shape,
-    dtype), data under ``ref``), with its time ``t`` [s] where given."""
+    dtype), data under ``ref``), with its time ``t`` [s] where given. Its n points are n cells:
+    the connectivity 0 .. n-1 comes from the domain's ``point_ids`` (without one ParaView's
+    XDMF3 readers, its default, make 0 cells and its Points view shows nothing)."""
     if "x" not in fields:
         raise ValueError(f"{ref}: frame {name} has no dataset 'x'")
     x_shape, x_dtype = fields["x"]
@@ -57,9 +91,11 @@ def _frame_grid(parent: ET.Element, fields: dict, name: str, ref: str, t: float 
     grid = ET.SubElement(parent, "Grid", Name=f"frame_{name}", GridType="Uniform")
     if t is not None:
         ET.SubElement(grid, "Time", Value=repr(float(t)))
-    ET.SubElement(
+    topo = ET.SubElement(
         grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n), NodesPerElement="1"
     )
+    if n > 0:
+        _connectivity(topo, n)
     geom = ET.SubElement(grid, "Geometry", GeometryType="XY" if dim == 2 else "XYZ")
     _data_item(geom, x_shape, x_dtype, f"{ref}/x")
     for field, (shape, dtype) in fields.items():
@@ -91,17 +127,20 @@ def _write(root: ET.Element, out: pathlib.Path, fsync: bool) -> pathlib.Path:
     return out
 
 
+def _series(domain: ET.Element) -> ET.Element:
+    return ET.SubElement(
+        domain, "Grid", Name="frames", GridType="Collection", CollectionType="Temporal"
+    )
+
+
 def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pathlib.Path:
     """One XDMF over the per-rank run files ``paths`` (same folder as ``out``, the same frames
     in each): a temporal collection whose every frame is a spatial collection of the ranks'
     point clouds (ranks with no particle in a frame are left out)."""
     out = pathlib.Path(out)
     paths = [pathlib.Path(p) for p in paths]
-    root = ET.Element("Xdmf", Version="3.0")
+    root = ET.Element("Xdmf", {"xmlns:xi": XINCLUDE, "Version": "3.0"})
     domain = ET.SubElement(root, "Domain")
-    series = ET.SubElement(
-        domain, "Grid", Name="frames", GridType="Collection", CollectionType="Temporal"
-    )
     files = []
     try:
         for p in paths:
@@ -111,24 +150,23 @@ def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pa
         for rf in files[1:]:
             if sorted(rf.frames()) != sorted(names):
                 raise RunFileError(rf.path, f"frames differ from {paths[0]}'s")
-        for name, t in zip(names, times, strict=True):
-            step = ET.SubElement(
-                series,
-                "Grid",
-                Name=f"frame_{name}",
-                GridType="Collection",
-                CollectionType="Spatial",
-            )
-            ET.SubElement(step, "Time", Value=repr(float(t)))
-            for rf, p in zip(files, paths, strict=True):
-                fields = rf.frame_fields(name)
-                if fields["x"][0][0] == 0:
-                    continue
-                grid = _frame_grid(step, fields, name, f"{p.name}:/frames/{name}")
-                grid.set("Name", f"{p.stem}_{name}")
+        parts = [[rf.frame_fields(name) for rf in files] for name in names]
     finally:
         for rf in files:
             rf.close()
+    counts = [fields["x"][0][0] for step in parts for fields in step if "x" in fields]
+    _point_ids(domain, max(counts, default=0))
+    series = _series(domain)
+    for name, t, step_fields in zip(names, times, parts, strict=True):
+        step = ET.SubElement(
+            series, "Grid", Name=f"frame_{name}", GridType="Collection", CollectionType="Spatial"
+        )
+        ET.SubElement(step, "Time", Value=repr(float(t)))
+        for fields, p in zip(step_fields, paths, strict=True):
+            if fields["x"][0][0] == 0:
+                continue
+            grid = _frame_grid(step, fields, name, f"{p.name}:/frames/{name}")
+            grid.set("Name", f"{p.stem}_{name}")
     return _write(root, out, fsync)
 
 
@@ -136,13 +174,13 @@ def write_xdmf(h5_path: os.PathLike | str, *, fsync: bool = True) -> pathlib.Pat
     """Write ``<stem>.xdmf`` for the run file ``h5_path`` atomically; returns its path."""
     h5_path = pathlib.Path(h5_path)
     out = h5_path.with_suffix(".xdmf")
-    root = ET.Element("Xdmf", Version="3.0")
+    root = ET.Element("Xdmf", {"xmlns:xi": XINCLUDE, "Version": "3.0"})
     domain = ET.SubElement(root, "Domain")
-    series = ET.SubElement(
-        domain, "Grid", Name="frames", GridType="Collection", CollectionType="Temporal"
-    )
     with RunFile(h5_path) as rf:
-        for name, t in zip(rf.frames(), rf.times(), strict=True):
-            ref = f"{h5_path.name}:/frames/{name}"
-            _frame_grid(series, rf.frame_fields(name), name, ref, t)
+        frames = [(name, t, rf.frame_fields(name)) for name, t in zip(rf.frames(), rf.times())]
+    counts = [fields["x"][0][0] for _, _, fields in frames if "x" in fields]
+    _point_ids(domain, max(counts, default=0))
+    series = _series(domain)
+    for name, t, fields in frames:
+        _frame_grid(series, fields, name, f"{h5_path.name}:/frames/{name}", t)
     return _write(root, out, fsync)
