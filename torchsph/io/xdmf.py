@@ -67,19 +67,33 @@ def _point_ids(domain: ET.Element, n_max: int) -> None:
     ids.text = " ".join(map(str, range(n_max)))
 
 
-def _connectivity(topology: ET.Element, n: int) -> None:
+def _connectivity(topology: ET.Element, n: int, inline: bool = False) -> None:
     """Polyvertex connectivity 0 .. n-1: a HyperSlab (start 0, stride 1, count n) of the
     domain's ``point_ids``, included by XPointer. Its own HyperSlab in every grid: an XDMF3
     reader releases an item after the first grid that uses it, so a shared connectivity item
     gives the later frames 0 cells; an include nested in an included item crashes ParaView's
-    legacy XDMF reader."""
+    legacy XDMF reader. ``inline``: the n ids as text instead (per-rank sets: the legacy
+    XDMF2 reader corrupts memory on an included HyperSlab inside a spatial collection)."""
+    if inline:
+        ids = ET.SubElement(
+            topology, "DataItem", Dimensions=str(n), NumberType="Int", Precision="4", Format="XML"
+        )
+        ids.text = " ".join(map(str, range(n)))
+        return
     slab = ET.SubElement(topology, "DataItem", ItemType="HyperSlab", Dimensions=str(n))
     start_stride_count = ET.SubElement(slab, "DataItem", Dimensions="3 1", Format="XML")
     start_stride_count.text = f"0 1 {n}"
     ET.SubElement(slab, "xi:include", xpointer=IDS_XPOINTER)
 
 
-def _frame_grid(parent: ET.Element, fields: dict, name: str, ref: str, t: float | None = None):
+def _frame_grid(
+    parent: ET.Element,
+    fields: dict,
+    name: str,
+    ref: str,
+    t: float | None = None,
+    inline_ids: bool = False,
+):
     """One Uniform Polyvertex grid for frame ``name`` (``fields``: dataset name -> (shape,
     dtype), data under ``ref``), with its time ``t`` [s] where given. Its n points are n cells:
     the connectivity 0 .. n-1 comes from the domain's ``point_ids`` (without one ParaView's
@@ -95,7 +109,7 @@ def _frame_grid(parent: ET.Element, fields: dict, name: str, ref: str, t: float 
         grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n), NodesPerElement="1"
     )
     if n > 0:
-        _connectivity(topo, n)
+        _connectivity(topo, n, inline_ids)
     geom = ET.SubElement(grid, "Geometry", GeometryType="XY" if dim == 2 else "XYZ")
     _data_item(geom, x_shape, x_dtype, f"{ref}/x")
     for field, (shape, dtype) in fields.items():
@@ -154,8 +168,6 @@ def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pa
     finally:
         for rf in files:
             rf.close()
-    counts = [fields["x"][0][0] for step in parts for fields in step if "x" in fields]
-    _point_ids(domain, max(counts, default=0))
     series = _series(domain)
     for name, t, step_fields in zip(names, times, parts, strict=True):
         step = ET.SubElement(
@@ -165,7 +177,8 @@ def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pa
         for fields, p in zip(step_fields, paths, strict=True):
             if fields["x"][0][0] == 0:
                 continue
-            grid = _frame_grid(step, fields, name, f"{p.name}:/frames/{name}")
+            ref = f"{p.name}:/frames/{name}"
+            grid = _frame_grid(step, fields, name, ref, inline_ids=True)
             grid.set("Name", f"{p.stem}_{name}")
     return _write(root, out, fsync)
 

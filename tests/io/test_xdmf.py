@@ -1,0 +1,191 @@
+"""The XDMF sidecar opened by real readers: every frame has as many cells as points.
+
+Always with the ``vtk`` wheel's XDMF reader (``vtkXdmfReader``, the XDMF2 library; the wheel has
+no XDMF3 reader); with ParaView's ``pvpython`` when it is on PATH: its default readers
+Xdmf3ReaderS / Xdmf3ReaderT (which make 0 cells from a Polyvertex topology without
+connectivity) and its legacy XDMFReader. Serial (2-D, 3-D; the point count changing between
+frames) and per-rank sets.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+import torch
+
+from torchsph.io import RunWriter
+from torchsph.io.xdmf import write_xdmf_ranks
+from torchsph.state import WALL, make_state
+
+CONFIG = "scene: dam_break\nsolver:\n  dt: 1.0e-4\n"
+TIMES = (0.0, 0.05, 0.1)
+
+
+def _state(n: int, dim: int, t: float, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, dim, generator=g, dtype=torch.float64)
+    kind = (torch.arange(n) % 5 == 0).to(torch.int8) * WALL
+    v = torch.randn(n, dim, generator=g, dtype=torch.float64)
+    return make_state(x, rho0=1000.0, dx=0.01, kind=kind, v=v).replace(t=t)
+
+
+def _serial(folder, dim: int):
+    """A run file of three frames of 20, 21, 22 particles; returns (xdmf, counts)."""
+    counts = [20 + k for k in range(len(TIMES))]
+    with RunWriter(folder / f"serial{dim}.h5", config_yaml=CONFIG, fsync=False) as w:
+        for k, t in enumerate(TIMES):
+            s = _state(counts[k], dim, t, k)
+            w.write_frame(s, extra_fields={"speed": s.v.norm(dim=1)})
+    return folder / f"serial{dim}.xdmf", counts
+
+
+def _per_rank(folder, dim: int):
+    """Two per-rank files (rank 1 owns every third particle) and their assembling XDMF."""
+    writers = [
+        RunWriter(
+            folder / f"case{dim}.rank{r}.h5",
+            config_yaml=CONFIG,
+            metadata={"rank": r, "ranks": 2},
+            fsync=False,
+        )
+        for r in range(2)
+    ]
+    counts = []
+    for k, t in enumerate(TIMES):
+        s = _state(30 + 3 * k, dim, t, k)
+        mine = torch.arange(s.n) % 3 == 0
+        for r, w in enumerate(writers):
+            w.write_frame(s.select(~mine if r == 0 else mine))
+        counts.append(s.n)
+    paths = [w.close(xdmf=False) for w in writers]
+    return write_xdmf_ranks(paths, folder / f"case{dim}.xdmf", fsync=False), counts
+
+
+def _runs(folder):
+    """(xdmf, dim, total points per frame) for serial and per-rank runs in 2-D and 3-D."""
+    out = []
+    for dim in (2, 3):
+        for make in (_serial, _per_rank):
+            xdmf, counts = make(folder, dim)
+            out.append((xdmf, dim, counts))
+    return out
+
+
+def test_topology_has_connectivity_of_its_size(tmp_path):
+    for xdmf, _, _ in _runs(tmp_path):
+        domain = ET.parse(xdmf).getroot().find("Domain")
+        ids = domain.find("DataItem")
+        for topo in domain.iter("Topology"):
+            n = int(topo.get("NumberOfElements"))
+            (item,) = topo.findall("DataItem")
+            assert item.get("Dimensions") == str(n)
+            if xdmf.name.startswith("case"):  # per-rank sets: the ids inline
+                assert ids is None and item.text.split() == [str(i) for i in range(n)]
+                continue
+            assert ids.get("Name") == "point_ids"
+            assert ids.text.split() == [str(i) for i in range(int(ids.get("Dimensions")))]
+            assert item.get("ItemType") == "HyperSlab"
+            assert item.find("DataItem").text.split() == ["0", "1", str(n)]
+            assert n <= int(ids.get("Dimensions"))
+
+
+VTK_PROBE = """
+import json, sys
+from vtkmodules.vtkCommonExecutionModel import vtkStreamingDemandDrivenPipeline as SDDP
+from vtkmodules.vtkIOXdmf2 import vtkXdmfReader
+out = []
+for f in sys.argv[1:]:
+    r = vtkXdmfReader(); r.SetFileName(f); r.UpdateInformation()
+    steps = []
+    for t in r.GetOutputInformation(0).Get(SDDP.TIME_STEPS()):
+        r.UpdateTimeStep(t)
+        d = r.GetOutputDataObject(0)
+        if d.IsA("vtkCompositeDataSet"):
+            it = d.NewIterator(); it.InitTraversal(); blocks = []
+            while not it.IsDoneWithTraversal():
+                blocks.append(it.GetCurrentDataObject()); it.GoToNextItem()
+        else:
+            blocks = [d]
+        steps.append([t, [[b.GetNumberOfPoints(), b.GetNumberOfCells(),
+                           b.GetPointData().GetArray("v").GetNumberOfComponents()]
+                          for b in blocks]])
+    out.append({"file": f, "reader": "vtkXdmfReader", "steps": steps})
+print("PROBE" + json.dumps(out))
+"""
+
+
+def _probe(cmd: list[str]) -> list[dict]:
+    """Run a reader probe in its own process (the vtk wheel's HDF5 and h5py's cannot share
+    one) and return its per-file, per-step [points, cells, components of v] blocks."""
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("PROBE")]
+    assert lines, f"probe failed (rc {r.returncode}): {r.stderr[-2000:]}"
+    return json.loads(lines[0][len("PROBE") :])
+
+
+def _check(results: list[dict], runs: dict, v_components) -> None:
+    assert len(results) % len(runs) == 0 and results
+    for res in results:
+        dim, counts = runs[res["file"]]
+        np.testing.assert_allclose([t for t, _ in res["steps"]], TIMES, rtol=0, atol=1e-12)
+        for (t, blocks), n in zip(res["steps"], counts, strict=True):
+            where = (res["reader"], res["file"], t)
+            assert sum(b[0] for b in blocks) == n, where
+            for points, cells, components in blocks:
+                assert cells == points > 0, where
+                assert components == v_components(res["reader"], dim), where
+
+
+def test_vtk_xdmf_reader_cells_equal_points_every_frame(tmp_path):
+    pytest.importorskip("vtkmodules.vtkIOXdmf2", reason="the vtk wheel (dev extra)")
+    runs = {str(x.resolve()): (dim, counts) for x, dim, counts in _runs(tmp_path)}
+    probe = tmp_path / "vtk_probe.py"
+    probe.write_text(VTK_PROBE)
+    results = _probe([sys.executable, str(probe), *runs])
+    _check(results, runs, lambda reader, dim: 3)  # XDMF2 pads 2-D vectors with z = 0
+
+
+PROBE = """
+import json, sys
+from paraview import simple, servermanager as sm
+out = []
+for f in sys.argv[1:]:
+    for name in ("Xdmf3ReaderS", "Xdmf3ReaderT", "XDMFReader"):
+        if name == "XDMFReader":
+            r = simple.XDMFReader(FileNames=[f])
+        else:
+            r = getattr(simple, name)(FileName=[f])
+        steps = []
+        for t in list(r.TimestepValues):
+            r.UpdatePipeline(t)
+            d = sm.Fetch(r)
+            if d.IsA("vtkCompositeDataSet"):
+                it = d.NewIterator(); it.InitTraversal(); blocks = []
+                while not it.IsDoneWithTraversal():
+                    blocks.append(it.GetCurrentDataObject()); it.GoToNextItem()
+            else:
+                blocks = [d]
+            steps.append([t, [[b.GetNumberOfPoints(), b.GetNumberOfCells(),
+                               b.GetPointData().GetArray("v").GetNumberOfComponents()]
+                              for b in blocks]])
+        out.append({"file": f, "reader": name, "steps": steps})
+        simple.Delete(r)
+print("PROBE" + json.dumps(out))
+"""
+
+
+@pytest.mark.skipif(shutil.which("pvpython") is None, reason="ParaView's pvpython not on PATH")
+def test_paraview_readers_cells_equal_points_every_frame(tmp_path):
+    runs = {str(x.resolve()): (dim, counts) for x, dim, counts in _runs(tmp_path)}
+    probe = tmp_path / "pv_probe.py"
+    probe.write_text(PROBE)
+    results = _probe(["pvpython", "--force-offscreen-rendering", str(probe), *runs])
+    # 2-D v: the XDMF3 readers load the (N, 2) dataset as 2 components (the legacy reader
+    # pads z = 0); tools/paraview_open.py pads it for Glyph
+    _check(results, runs, lambda reader, dim: 3 if reader == "XDMFReader" else dim)
