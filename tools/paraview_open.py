@@ -1,0 +1,90 @@
+"""Open a torchsph run in ParaView with sensible defaults (run with ``pvpython``).
+
+    pvpython tools/paraview_open.py RUN.xdmf                 # interactive window
+    xvfb-run -a pvpython tools/paraview_open.py RUN.xdmf --png out.png [--t T]   # headless
+    pvpython tools/paraview_open.py RUN.xdmf --state out.pvsm  # a state file for the GUI
+
+RUN is a run's ``.xdmf`` (serial, gathered or per-rank). The script opens it with ParaView's
+default XDMF3 reader, adds ``velocity`` = v padded to 3 components (2-D runs store v as (N, 2),
+which Glyph cannot use), colours the fluid (kind = 0) by ``speed`` (|v| [m/s], computed where
+the run file has none), shows the walls (kind = 1) grey, both as points 4 px large (2-D runs in
+a side view of the x-y plane), and either renders a PNG (``--png``; at time ``--t`` [s], the last
+frame by default), saves a state (``--state``) or opens an interactive view.
+"""
+
+import argparse
+import os
+
+from paraview import simple
+
+
+def _args():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("xdmf")
+    ap.add_argument("--png", help="render this PNG and exit")
+    ap.add_argument("--state", help="save a ParaView state file and exit")
+    ap.add_argument("--t", type=float, help="time [s] to show (default: the last frame)")
+    ap.add_argument("--point-size", type=float, default=4.0)
+    return ap.parse_args()
+
+
+def _pipeline(path):
+    """Reader -> merged blocks -> velocity (3 components) and speed -> fluid / wall parts."""
+    reader = simple.Xdmf3ReaderS(FileName=[os.path.abspath(path)])  # absolute: Xdmf3 resolves
+    reader.UpdatePipelineInformation()  # the HDF5 paths against the folder of the name given
+    merged = simple.MergeBlocks(Input=reader)
+    merged.UpdatePipeline(max(reader.TimestepValues or [0.0]))
+    info = merged.PointData
+    dim3 = info["v"].GetNumberOfComponents() == 3
+    velocity = simple.Calculator(Input=merged, ResultArrayName="velocity")
+    velocity.Function = "v" if dim3 else "v_X*iHat + v_Y*jHat"
+    speed = velocity
+    if "speed" not in info.keys():
+        speed = simple.Calculator(Input=velocity, ResultArrayName="speed", Function="mag(velocity)")
+    fluid = simple.Threshold(Input=speed, Scalars=["POINTS", "kind"])
+    fluid.LowerThreshold, fluid.UpperThreshold = 0, 0
+    walls = simple.Threshold(Input=speed, Scalars=["POINTS", "kind"])
+    walls.LowerThreshold, walls.UpperThreshold = 1, 1
+    return reader, fluid, walls, dim3
+
+
+def _show(fluid, walls, view, point_size: float) -> None:
+    wall = simple.Show(walls, view)
+    wall.SetRepresentationType("Points")
+    wall.ColorArrayName = ["POINTS", ""]
+    wall.AmbientColor = wall.DiffuseColor = [0.6, 0.6, 0.6]
+    wall.PointSize = point_size
+    water = simple.Show(fluid, view)
+    water.SetRepresentationType("Points")
+    water.PointSize = point_size
+    simple.ColorBy(water, ("POINTS", "speed"))
+    water.RescaleTransferFunctionToDataRange(True, False)
+    water.SetScalarBarVisibility(view, True)
+    simple.GetScalarBar(simple.GetColorTransferFunction("speed"), view).Title = "|v| [m/s]"
+
+
+def main() -> None:
+    a = _args()
+    reader, fluid, walls, dim3 = _pipeline(a.xdmf)
+    view = simple.GetActiveViewOrCreate("RenderView")
+    view.ViewSize = [1200, 700]
+    times = list(reader.TimestepValues) or [0.0]
+    t = times[-1] if a.t is None else min(times, key=lambda s: abs(s - a.t))
+    view.ViewTime = t
+    simple.GetAnimationScene().AnimationTime = t
+    _show(fluid, walls, view, a.point_size)
+    if not dim3:
+        view.InteractionMode = "2D"
+    simple.ResetCamera(view)
+    if a.png:
+        simple.SaveScreenshot(a.png, view, ImageResolution=[1200, 700])
+        print(f"{a.png}: t = {t:g} s")
+    elif a.state:
+        simple.SaveState(a.state)
+        print(a.state)
+    else:
+        simple.Interact(view)
+
+
+if __name__ == "__main__":
+    main()
