@@ -15,12 +15,13 @@ import subprocess
 import sys
 import xml.etree.ElementTree as ET
 
+import h5py
 import numpy as np
 import pytest
 import torch
 
 from torchsph.io import RunWriter
-from torchsph.io.xdmf import write_xdmf_ranks
+from torchsph.io.xdmf import point_ids_path, write_xdmf_ranks
 from torchsph.state import WALL, make_state
 
 CONFIG = "scene: dam_break\nsolver:\n  dt: 1.0e-4\n"
@@ -36,8 +37,9 @@ def _state(n: int, dim: int, t: float, seed: int):
 
 
 def _serial(folder, dim: int):
-    """A run file of three frames of 20, 21, 22 particles; returns (xdmf, counts)."""
-    counts = [20 + k for k in range(len(TIMES))]
+    """A run file of three frames of 12, 40, 25 particles (a HyperSlab shorter than its base
+    array by more than 2 corrupted the XDMF2 reader's memory); returns (xdmf, counts)."""
+    counts = [12, 40, 25]
     with RunWriter(folder / f"serial{dim}.h5", config_yaml=CONFIG, fsync=False) as w:
         for k, t in enumerate(TIMES):
             s = _state(counts[k], dim, t, k)
@@ -58,7 +60,7 @@ def _per_rank(folder, dim: int):
     ]
     counts = []
     for k, t in enumerate(TIMES):
-        s = _state(30 + 3 * k, dim, t, k)
+        s = _state((30, 60, 45)[k], dim, t, k)
         mine = torch.arange(s.n) % 3 == 0
         for r, w in enumerate(writers):
             w.write_frame(s.select(~mine if r == 0 else mine))
@@ -79,20 +81,21 @@ def _runs(folder):
 
 def test_topology_has_connectivity_of_its_size(tmp_path):
     for xdmf, _, _ in _runs(tmp_path):
-        domain = ET.parse(xdmf).getroot().find("Domain")
-        ids = domain.find("DataItem")
-        for topo in domain.iter("Topology"):
+        ids_file = point_ids_path(xdmf)
+        with h5py.File(ids_file, "r") as f:
+            ids = f["point_ids"][()]
+        np.testing.assert_array_equal(ids, np.arange(len(ids)))
+        assert ids.dtype == np.int32
+        topologies = list(ET.parse(xdmf).getroot().iter("Topology"))
+        assert max(int(t.get("NumberOfElements")) for t in topologies) == len(ids)
+        for topo in topologies:
             n = int(topo.get("NumberOfElements"))
-            (item,) = topo.findall("DataItem")
-            assert item.get("Dimensions") == str(n)
-            if xdmf.name.startswith("case"):  # per-rank sets: the ids inline
-                assert ids is None and item.text.split() == [str(i) for i in range(n)]
-                continue
-            assert ids.get("Name") == "point_ids"
-            assert ids.text.split() == [str(i) for i in range(int(ids.get("Dimensions")))]
-            assert item.get("ItemType") == "HyperSlab"
-            assert item.find("DataItem").text.split() == ["0", "1", str(n)]
-            assert n <= int(ids.get("Dimensions"))
+            (slab,) = topo.findall("DataItem")
+            assert slab.get("ItemType") == "HyperSlab" and slab.get("Dimensions") == str(n)
+            start_stride_count, base = slab.findall("DataItem")
+            assert start_stride_count.text.split() == ["0", "1", str(n)]
+            assert base.text == f"{ids_file.name}:/point_ids"
+            assert base.get("Dimensions") == str(len(ids)) and n <= len(ids)
 
 
 VTK_PROBE = """

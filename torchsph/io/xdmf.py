@@ -3,10 +3,21 @@
 ``write_xdmf(run.h5)`` writes ``run.xdmf`` beside it: a temporal collection with one Uniform grid
 per frame (``Polyvertex`` topology, ``XY``/``XYZ`` geometry from ``x``, ``Time`` = frame ``t``)
 and one node-centred Attribute per other frame dataset of N rows: (N,) -> Scalar, (N, dim) ->
-Vector, other (N, k) -> Matrix. 2-D vectors are declared as Vector with Dimensions "N 2" and no
-padded copy is stored: ParaView's XDMF readers load them as 2-component arrays (the legacy reader
-pads z = 0). Data items reference ``<file name>:/frames/<k>/<field>``, the same path in the linked
-and the consolidated form of the file, relative to the .xdmf file's folder.
+Vector, other (N, k) -> Matrix. Data items reference ``<file name>:/frames/<k>/<field>``, the same
+path in the linked and the consolidated form of the file, relative to the .xdmf file's folder.
+
+Connectivity: each frame's n points are n Polyvertex cells 0 .. n-1, a HyperSlab (start 0,
+stride 1, count n) of ``point_ids`` = 0 .. n_max-1 (int32), stored once in the HDF5 file
+``<stem>.point_ids.hdf5`` beside the .xdmf (not ``.h5``: it is no run file). Without it
+ParaView's default XDMF3 readers (Xdmf3ReaderS/T) make N points and 0 cells, and the default
+view shows nothing. Measured alternatives that fail (ParaView 5.11, vtk 9.7 XDMF2 reader): the
+ids as one shared XML item (XDMF3 releases it after the first grid: later frames 0 cells), a
+HyperSlab of an XML item or an HDF item shorter than its dataset (XDMF2 corrupts memory), the
+ids inline per grid (works; 7 bytes per particle per frame).
+
+2-D vectors are declared as Vector with Dimensions "N 2" and no padded copy is stored: the XDMF3
+readers load them as 2-component arrays (the legacy reader pads z = 0); an XDMF ``Function``
+padding them is dropped by XDMF3 and a syntax error in XDMF2.
 """
 
 from __future__ import annotations
@@ -15,15 +26,13 @@ import os
 import pathlib
 import xml.etree.ElementTree as ET
 
+import h5py
 import numpy as np
 
 from .files import atomic_replace
 from .reader import RunFile, RunFileError
 
-__all__ = ["write_xdmf", "write_xdmf_ranks"]
-
-XINCLUDE = "http://www.w3.org/2001/XInclude"
-IDS_XPOINTER = "xpointer(/Xdmf/Domain/DataItem[@Name='point_ids'])"
+__all__ = ["point_ids_path", "write_xdmf", "write_xdmf_ranks"]
 
 
 def _number_type(dtype: np.dtype) -> tuple[str, int]:
@@ -50,40 +59,34 @@ def _data_item(parent: ET.Element, shape: tuple[int, ...], dtype, ref: str) -> E
     return item
 
 
-def _point_ids(domain: ET.Element, n_max: int) -> None:
-    """``point_ids`` = 0 .. n_max-1 (Format XML), once per file, as the first child of
-    ``domain``: the connectivity every Polyvertex topology takes its first n entries of."""
-    if n_max <= 0:
-        return
-    ids = ET.SubElement(
-        domain,
-        "DataItem",
-        Name="point_ids",
-        Dimensions=str(n_max),
-        NumberType="Int",
-        Precision="8" if n_max > 2**31 - 1 else "4",
-        Format="XML",
-    )
-    ids.text = " ".join(map(str, range(n_max)))
+def point_ids_path(xdmf: os.PathLike | str) -> pathlib.Path:
+    """The connectivity file ``<stem>.point_ids.hdf5`` of the XDMF file ``xdmf``."""
+    xdmf = pathlib.Path(xdmf)
+    return xdmf.with_name(xdmf.stem + ".point_ids.hdf5")
 
 
-def _connectivity(topology: ET.Element, n: int, inline: bool = False) -> None:
-    """Polyvertex connectivity 0 .. n-1: a HyperSlab (start 0, stride 1, count n) of the
-    domain's ``point_ids``, included by XPointer. Its own HyperSlab in every grid: an XDMF3
-    reader releases an item after the first grid that uses it, so a shared connectivity item
-    gives the later frames 0 cells; an include nested in an included item crashes ParaView's
-    legacy XDMF reader. ``inline``: the n ids as text instead (per-rank sets: the legacy
-    XDMF2 reader corrupts memory on an included HyperSlab inside a spatial collection)."""
-    if inline:
-        ids = ET.SubElement(
-            topology, "DataItem", Dimensions=str(n), NumberType="Int", Precision="4", Format="XML"
-        )
-        ids.text = " ".join(map(str, range(n)))
-        return
+def _write_point_ids(xdmf: pathlib.Path, n_max: int, fsync: bool) -> str:
+    """Write ``point_ids`` = 0 .. n_max-1 (int32, or int64 past 2**31 - 1) atomically into
+    ``point_ids_path(xdmf)``; returns its XDMF reference ``<file name>:/point_ids``."""
+    out = point_ids_path(xdmf)
+    tmp = out.with_name(out.name + ".tmp")
+    dtype = np.int64 if n_max > 2**31 - 1 else np.int32
+    with h5py.File(tmp, "w") as f:
+        f.create_dataset("point_ids", data=np.arange(n_max, dtype=dtype))
+    atomic_replace(tmp, out, fsync=fsync)
+    return f"{out.name}:/point_ids"
+
+
+def _connectivity(topology: ET.Element, n: int, ids: tuple[str, int]) -> None:
+    """Polyvertex connectivity 0 .. n-1: a HyperSlab (start 0, stride 1, count n) of the HDF5
+    ``point_ids`` (``ids`` = (reference, length))."""
+    ref, n_max = ids
     slab = ET.SubElement(topology, "DataItem", ItemType="HyperSlab", Dimensions=str(n))
-    start_stride_count = ET.SubElement(slab, "DataItem", Dimensions="3 1", Format="XML")
+    start_stride_count = ET.SubElement(
+        slab, "DataItem", Dimensions="3 1", NumberType="Int", Format="XML"
+    )
     start_stride_count.text = f"0 1 {n}"
-    ET.SubElement(slab, "xi:include", xpointer=IDS_XPOINTER)
+    _data_item(slab, (n_max,), np.dtype(np.int64 if n_max > 2**31 - 1 else np.int32), ref)
 
 
 def _frame_grid(
@@ -92,12 +95,11 @@ def _frame_grid(
     name: str,
     ref: str,
     t: float | None = None,
-    inline_ids: bool = False,
+    ids: tuple[str, int] | None = None,
 ):
     """One Uniform Polyvertex grid for frame ``name`` (``fields``: dataset name -> (shape,
     dtype), data under ``ref``), with its time ``t`` [s] where given. Its n points are n cells:
-    the connectivity 0 .. n-1 comes from the domain's ``point_ids`` (without one ParaView's
-    XDMF3 readers, its default, make 0 cells and its Points view shows nothing)."""
+    the connectivity 0 .. n-1 is a HyperSlab of ``ids`` = (reference, length) of point_ids."""
     if "x" not in fields:
         raise ValueError(f"{ref}: frame {name} has no dataset 'x'")
     x_shape, x_dtype = fields["x"]
@@ -108,8 +110,8 @@ def _frame_grid(
     topo = ET.SubElement(
         grid, "Topology", TopologyType="Polyvertex", NumberOfElements=str(n), NodesPerElement="1"
     )
-    if n > 0:
-        _connectivity(topo, n, inline_ids)
+    if n > 0 and ids is not None:
+        _connectivity(topo, n, ids)
     geom = ET.SubElement(grid, "Geometry", GeometryType="XY" if dim == 2 else "XYZ")
     _data_item(geom, x_shape, x_dtype, f"{ref}/x")
     for field, (shape, dtype) in fields.items():
@@ -141,20 +143,32 @@ def _write(root: ET.Element, out: pathlib.Path, fsync: bool) -> pathlib.Path:
     return out
 
 
-def _series(domain: ET.Element) -> ET.Element:
-    return ET.SubElement(
+def _ids(out: pathlib.Path, counts, fsync: bool) -> tuple[str, int] | None:
+    """Write the point_ids file for ``out`` (length: the largest of ``counts``); returns
+    (reference, length), or None where no frame has a point."""
+    n_max = max((int(n) for n in counts), default=0)
+    if n_max == 0:
+        return None
+    return _write_point_ids(out, n_max, fsync), n_max
+
+
+def _new_root() -> tuple[ET.Element, ET.Element]:
+    """The ``Xdmf`` element and its temporal collection of frames."""
+    root = ET.Element("Xdmf", Version="3.0")
+    domain = ET.SubElement(root, "Domain")
+    series = ET.SubElement(
         domain, "Grid", Name="frames", GridType="Collection", CollectionType="Temporal"
     )
+    return root, series
 
 
 def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pathlib.Path:
     """One XDMF over the per-rank run files ``paths`` (same folder as ``out``, the same frames
     in each): a temporal collection whose every frame is a spatial collection of the ranks'
-    point clouds (ranks with no particle in a frame are left out)."""
+    point clouds (ranks with no particle in a frame are left out); also writes its
+    ``point_ids`` file."""
     out = pathlib.Path(out)
     paths = [pathlib.Path(p) for p in paths]
-    root = ET.Element("Xdmf", {"xmlns:xi": XINCLUDE, "Version": "3.0"})
-    domain = ET.SubElement(root, "Domain")
     files = []
     try:
         for p in paths:
@@ -168,7 +182,8 @@ def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pa
     finally:
         for rf in files:
             rf.close()
-    series = _series(domain)
+    ids = _ids(out, (fields["x"][0][0] for step in parts for fields in step), fsync)
+    root, series = _new_root()
     for name, t, step_fields in zip(names, times, parts, strict=True):
         step = ET.SubElement(
             series, "Grid", Name=f"frame_{name}", GridType="Collection", CollectionType="Spatial"
@@ -177,23 +192,20 @@ def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pa
         for fields, p in zip(step_fields, paths, strict=True):
             if fields["x"][0][0] == 0:
                 continue
-            ref = f"{p.name}:/frames/{name}"
-            grid = _frame_grid(step, fields, name, ref, inline_ids=True)
+            grid = _frame_grid(step, fields, name, f"{p.name}:/frames/{name}", ids=ids)
             grid.set("Name", f"{p.stem}_{name}")
     return _write(root, out, fsync)
 
 
 def write_xdmf(h5_path: os.PathLike | str, *, fsync: bool = True) -> pathlib.Path:
-    """Write ``<stem>.xdmf`` for the run file ``h5_path`` atomically; returns its path."""
+    """Write ``<stem>.xdmf`` (and its ``point_ids`` file) for the run file ``h5_path``
+    atomically; returns the .xdmf path."""
     h5_path = pathlib.Path(h5_path)
     out = h5_path.with_suffix(".xdmf")
-    root = ET.Element("Xdmf", {"xmlns:xi": XINCLUDE, "Version": "3.0"})
-    domain = ET.SubElement(root, "Domain")
     with RunFile(h5_path) as rf:
         frames = [(name, t, rf.frame_fields(name)) for name, t in zip(rf.frames(), rf.times())]
-    counts = [fields["x"][0][0] for _, _, fields in frames if "x" in fields]
-    _point_ids(domain, max(counts, default=0))
-    series = _series(domain)
+    ids = _ids(out, (fields["x"][0][0] for _, _, fields in frames if "x" in fields), fsync)
+    root, series = _new_root()
     for name, t, fields in frames:
-        _frame_grid(series, fields, name, f"{h5_path.name}:/frames/{name}", t)
+        _frame_grid(series, fields, name, f"{h5_path.name}:/frames/{name}", t, ids)
     return _write(root, out, fsync)
