@@ -7,8 +7,8 @@
 RUN is a run's ``.xdmf`` (serial, gathered or per-rank). The script opens it with ParaView's
 default XDMF3 reader, adds ``velocity`` = v padded to 3 components (2-D runs store v as (N, 2),
 which Glyph cannot use), colours the fluid (kind = 0) by ``speed`` (|v| [m/s], computed where
-the run file has none), shows the walls (kind = 1) grey, both as points 4 px large (2-D runs in
-a side view of the x-y plane), and either renders a PNG (``--png``; at time ``--t`` [s], the last
+the run file has none), shows the walls (kind = 1) grey (translucent in 3-D), both as points 4 px large (2-D runs in
+the x-y plane, 3-D ones in an oblique side view, z up), and either renders a PNG (``--png``; at time ``--t`` [s], the last
 frame by default), saves a state (``--state``) or opens an interactive view.
 """
 
@@ -48,12 +48,13 @@ def _pipeline(path):
     return reader, fluid, walls, dim3
 
 
-def _show(fluid, walls, view, point_size: float) -> None:
+def _show(fluid, walls, view, point_size: float, dim3: bool) -> None:
     wall = simple.Show(walls, view)
     wall.SetRepresentationType("Points")
     wall.ColorArrayName = ["POINTS", ""]
     wall.AmbientColor = wall.DiffuseColor = [0.6, 0.6, 0.6]
     wall.PointSize = point_size
+    wall.Opacity = 0.15 if dim3 else 1.0  # 3-D: the fluid shows through the walls
     water = simple.Show(fluid, view)
     water.SetRepresentationType("Points")
     water.PointSize = point_size
@@ -72,8 +73,14 @@ def main() -> None:
     t = times[-1] if a.t is None else min(times, key=lambda s: abs(s - a.t))
     view.ViewTime = t
     simple.GetAnimationScene().AnimationTime = t
-    _show(fluid, walls, view, a.point_size)
-    if not dim3:
+    _show(fluid, walls, view, a.point_size, dim3)
+    if dim3:  # oblique side view, z up
+        x0, x1, y0, y1, z0, z1 = walls.GetDataInformation().GetBounds()
+        c, size = [(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2], max(x1 - x0, y1 - y0, z1 - z0)
+        view.CameraFocalPoint = c
+        view.CameraPosition = [c[0] - 0.6 * size, c[1] - 1.6 * size, c[2] + 0.9 * size]
+        view.CameraViewUp = [0, 0, 1]
+    else:
         view.InteractionMode = "2D"
     simple.ResetCamera(view)
     if a.png:
