@@ -539,7 +539,8 @@ def test_torchrun_per_rank_files_and_assembling_xdmf(tmp_path):
     assert xdmf.suffix == ".xdmf"
     files = sorted(xdmf.parent.glob("*.rank*.h5"))
     assert [f.name.split(".")[-2] for f in files] == ["rank0", "rank1"]
-    refs = {el.text.split(":")[0] for el in ET.parse(xdmf).iter("DataItem")}
+    items = [el.text for el in ET.parse(xdmf).iter("DataItem") if ":/frames/" in (el.text or "")]
+    refs = {text.split(":")[0] for text in items}
     assert refs == {f.name for f in files}
     serial = _cli([sys.executable], tmp_path, "serial")
     with h5py.File(serial) as fs:

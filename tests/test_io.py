@@ -217,6 +217,8 @@ def test_xdmf_valid(tmp_path, dim):
             assert names["v"] == "Vector" and names["p"] == "Scalar" and names["rho"] == "Scalar"
             assert "speed" in names
             for item in grid.iter("DataItem"):
+                if ":/frames/" not in (item.text or ""):  # the connectivity (a HyperSlab)
+                    continue
                 fname, dset = item.text.strip().split(":")
                 assert fname == "x.h5"
                 shape = tuple(int(d) for d in item.get("Dimensions").split())
