@@ -12,7 +12,8 @@ import torch
 torch.set_num_threads(int(os.environ.get("TORCHSPH_TEST_THREADS", "1")))
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = Path(os.environ.get("TORCHSPH_SHARED_DATA", REPO.parent / "shared" / "data"))
+# reference data shipped with the package (torchsph/data, with its sources in its README)
+DATA = REPO / "torchsph" / "data"
 
 
 def tol(dtype: torch.dtype, *, f64: float = 1e-12, f32: float = 1e-5) -> float:
@@ -21,7 +22,6 @@ def tol(dtype: torch.dtype, *, f64: float = 1e-12, f32: float = 1e-5) -> float:
 
 
 @pytest.fixture
-def shared_data() -> Path:
-    if not SHARED_DATA.exists():
-        pytest.skip(f"reference data folder {SHARED_DATA} not found")
-    return SHARED_DATA
+def reference_data() -> Path:
+    """The shipped reference data folder (torchsph/data)."""
+    return DATA

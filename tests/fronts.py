@@ -19,10 +19,12 @@ from torchsph.simulation import Simulation
 SERIES = ("martin_moyce_1952_n2_a2.25in.csv", "martin_moyce_1952_n2_a1.125in.csv")
 
 
-def front_series(shared_data) -> dict[str, np.ndarray]:
+def front_series(reference_data) -> dict[str, np.ndarray]:
     out = {}
     for name in SERIES:
-        rows = [r for r in open(shared_data / "dambreak_front" / name) if not r.startswith("#")]
+        rows = [
+            r for r in open(reference_data / "martin_moyce1952" / name) if not r.startswith("#")
+        ]
         data = list(csv.reader(rows))[1:]
         out[name] = np.array([[float(a), float(b)] for a, b in data])
     return out
@@ -62,10 +64,10 @@ def simulate_front(overrides=(), *, a: float = 0.2, dx: float | None = None):
     return np.array(Ts), np.array(Zs), sim
 
 
-def front_metrics(Ts, Zs, shared_data) -> dict[str, dict]:
+def front_metrics(Ts, Zs, reference_data) -> dict[str, dict]:
     """Per series: fitted delay dT, max relative error, simulated and measured dZ/dT."""
     out = {}
-    for name, d in front_series(shared_data).items():
+    for name, d in front_series(reference_data).items():
         d = d[(d[:, 1] > 1.2) & (d[:, 1] < 4.6) & (d[:, 0] <= Ts[-1])]
         err, dT = front_agreement(Ts, Zs, d)
         late = (d[:, 0] >= 1.5) & (d[:, 0] <= 3.4)

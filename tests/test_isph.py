@@ -154,13 +154,13 @@ def test_dam_break_multigrid_vs_jacobi_iterations():
 
 
 @pytest.mark.slow
-def test_dam_break_surge_front_follows_martin_moyce(shared_data):
+def test_dam_break_surge_front_follows_martin_moyce(reference_data):
     """Martin & Moyce n^2 = 2 column with ISPH (tests/fronts.py): the front within 10% of
     every data point after the fitted gate delay, dZ/dT within 10%, every solve converged."""
     from .fronts import front_metrics, simulate_front
 
     Ts, Zs, sim = simulate_front(["scheme=isph", "neighbours.skin=0.3"])
-    for name, m in front_metrics(Ts, Zs, shared_data).items():
+    for name, m in front_metrics(Ts, Zs, reference_data).items():
         assert m["error"] < 0.10 and m["delay"] < 0.4, (name, m)
         assert abs(m["slope_sim"] / m["slope_exp"] - 1) < 0.10, (name, m)
 

@@ -56,11 +56,11 @@ def test_taylor_green_decay_rate():
     assert abs(rate / exact - 1) < 0.05, (rate, exact)
 
 
-def test_dam_break_surge_front_follows_martin_moyce(shared_data):
+def test_dam_break_surge_front_follows_martin_moyce(reference_data):
     """Martin & Moyce n^2 = 2 column (tests/fronts.py): after the fitted gate delay (<= 0.4
     in T) the front within 10% of every data point up to Z = 4.6 and dZ/dT within 10%."""
     Ts, Zs, _ = simulate_front()
-    for name, m in front_metrics(Ts, Zs, shared_data).items():
+    for name, m in front_metrics(Ts, Zs, reference_data).items():
         assert m["error"] < 0.10 and m["delay"] < 0.4, (name, m)
         assert abs(m["slope_sim"] / m["slope_exp"] - 1) < 0.10, (name, m)
 
