@@ -29,7 +29,7 @@ from torchsph.io import (
 )
 from torchsph.state import WALL, ParticleState, make_state
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 CONFIG = "scene: dam_break\nsolver:\n  dt: 1.0e-4\n"
 
 
@@ -378,8 +378,8 @@ def _crash_scenario(mode: str, path: pathlib.Path, ready_fd: int | None) -> None
 _CHILD = """
 import pathlib, sys
 sys.path.insert(0, sys.argv[1])
-import test_io
-test_io._crash_scenario("loop", pathlib.Path(sys.argv[2]), None)
+import test_writer
+test_writer._crash_scenario("loop", pathlib.Path(sys.argv[2]), None)
 """
 
 

@@ -402,7 +402,7 @@ def test_conf_files_load():
 
     from omegaconf import OmegaConf
 
-    root = pathlib.Path(__file__).resolve().parents[1] / "conf" / "solver"
+    root = pathlib.Path(__file__).resolve().parents[2] / "conf" / "solver"
     files = sorted(root.glob("*.yaml"))
     assert {f.stem for f in files} >= {"mgcg", "jacobi_cg"}
     for f in files:

@@ -5,9 +5,8 @@ import math
 import numpy as np
 import torch
 
+from tests.fronts import front_metrics, simulate_front
 from torchsph.simulation import Simulation
-
-from .fronts import front_metrics, simulate_front
 
 
 def cfg(scene: dict, scheme: dict | None = None, kernel=None):

@@ -157,7 +157,7 @@ def test_dam_break_multigrid_vs_jacobi_iterations():
 def test_dam_break_surge_front_follows_martin_moyce(reference_data):
     """Martin & Moyce n^2 = 2 column with ISPH (tests/fronts.py): the front within 10% of
     every data point after the fitted gate delay, dZ/dT within 10%, every solve converged."""
-    from .fronts import front_metrics, simulate_front
+    from tests.fronts import front_metrics, simulate_front
 
     Ts, Zs, sim = simulate_front(["scheme=isph", "neighbours.skin=0.3"])
     for name, m in front_metrics(Ts, Zs, reference_data).items():

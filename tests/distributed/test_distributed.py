@@ -22,7 +22,7 @@ import torch
 
 pytestmark = pytest.mark.distributed
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 RTOL = 1e-12  # float64 round-off (sums taken in another order)
 
 # (name, overrides, steps)
