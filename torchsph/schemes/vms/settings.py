@@ -9,8 +9,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 
-from ...consistent import OPERATOR_SETS
+from ...config.keys import check_group
 from ...linalg.spec import DEFAULTS, SolveSpec
+from .keys import CONFIG_KEYS
 
 __all__ = [
     "Discretisation",
@@ -26,10 +27,10 @@ __all__ = [
 ]
 
 
-def _choice(key: str, value, allowed) -> None:
-    if value not in allowed:
-        shown = ", ".join(repr(a) for a in allowed)
-        raise ValueError(f"scheme.{key} = {value!r}: allowed {shown}")
+def _choice(key: str, value) -> None:
+    """ConfigError (a ValueError) naming ``scheme.key``, the value and what its entry of
+    :data:`~torchsph.schemes.vms.keys.CONFIG_KEYS` allows."""
+    check_group("scheme", {key: value}, {key: CONFIG_KEYS[key]})
 
 
 def resolve_walls(walls: str | None, pairing: str, operators: str) -> str:
@@ -39,8 +40,7 @@ def resolve_walls(walls: str | None, pairing: str, operators: str) -> str:
     plain = pairing == "consistent" and operators != "second_order"
     if walls is None:
         return "mirror" if plain else "adami"
-    if walls not in ("adami", "mirror"):
-        raise ValueError(f"scheme.walls = {walls!r}: allowed 'adami', 'mirror'")
+    _choice("walls", walls)
     if walls == "mirror" and not plain:
         raise ValueError(
             f"scheme.walls = mirror with scheme.pairing = {pairing}, scheme.operators = "
@@ -77,7 +77,7 @@ class TimeStepSettings:
     time_integration: str = "euler"
 
     def __post_init__(self):
-        _choice("time_integration", self.time_integration, ("euler", "midpoint"))
+        _choice("time_integration", self.time_integration)
 
 
 @dataclass(frozen=True)
@@ -92,11 +92,8 @@ class Discretisation:
     correction_cond_max: float | None = 10.0
 
     def __post_init__(self):
-        _choice("pairing", self.pairing, ("adjoint", "consistent"))
-        if self.operators not in OPERATOR_SETS:
-            raise ValueError(
-                f"scheme.operators = {self.operators!r}: allowed {list(OPERATOR_SETS)}"
-            )
+        _choice("pairing", self.pairing)
+        _choice("operators", self.operators)
 
     @property
     def cond_max(self) -> float | None:
@@ -140,7 +137,7 @@ class FreeSurfaceSettings:
     anchor_radius: float = 0.9
 
     def __post_init__(self):
-        _choice("surface_extrapolation", self.surface_extrapolation, ("gravity", "lagged"))
+        _choice("surface_extrapolation", self.surface_extrapolation)
         if not 0.5 <= self.anchor_radius <= 1.0:
             raise ValueError(
                 f"scheme.anchor_radius = {self.anchor_radius}: allowed [0.5, 1] (fraction of the "
@@ -158,7 +155,7 @@ class ShiftingSettings:
     u_ref: float = 1.0
 
     def __post_init__(self):
-        _choice("shifting_walls", self.shifting_walls, ("tangential", "free"))
+        _choice("shifting_walls", self.shifting_walls)
 
 
 @dataclass(frozen=True)
@@ -172,8 +169,7 @@ class SolverSettings:
     cahouet_chabard: bool = True
 
     def __post_init__(self):
-        if self.velocity_block not in ("auto", "multigrid", "jacobi"):
-            raise ValueError(f"scheme.velocity_block = {self.velocity_block!r}")
+        _choice("velocity_block", self.velocity_block)
 
     @property
     def method(self) -> str:
