@@ -408,3 +408,37 @@ def test_conf_files_load():
     for f in files:
         s = make_solver(OmegaConf.load(f))
         assert s.cfg["rtol"] > 0
+
+
+def test_gmres_with_multigrid_falls_back_to_jacobi_cg():
+    """method gmres + multigrid that does not converge: the Jacobi rescue is CG, which takes
+    no restart length (it was passed gmres's and raised TypeError)."""
+    import torch as th
+
+    n = 50
+    d = th.full((n,), 2.0, dtype=th.float64)
+    A = (
+        th.diag(d)
+        - th.diag(th.ones(n - 1, dtype=th.float64), 1)
+        - th.diag(th.ones(n - 1, dtype=th.float64), -1)
+    )
+
+    class Op:
+        def __call__(self, v):
+            return A @ v
+
+        def diagonal(self):
+            return d
+
+    s = make_solver({"method": "gmres", "preconditioner": "multigrid", "maxiter": 1, "rtol": 1e-10})
+    b = th.ones(n, dtype=th.float64)
+
+    class Poor:
+        setup_seconds = 0.0
+
+        def __call__(self, r):
+            return r
+
+    res = s.solve(Op(), b, M=Poor())
+    assert res.info["fallback"] and res.converged
+    assert th.allclose(A @ res.x, b, atol=1e-8)

@@ -462,6 +462,7 @@ class PoissonSolver:
             and (c.preconditioner == "multigrid")
         ):
             kw["maxiter"] = c.fallback_maxiter
+            kw.pop("restart", None)  # the rescue is CG (gmres's restart length does not apply)
             first = res
             res = METHODS["cg"](op, b, x0=None, M=JacobiPreconditioner(op.diagonal()), **kw)
             res.info["fallback"] = True
