@@ -457,12 +457,7 @@ def gmres(
     shape = b.shape
     bf = b.reshape(-1)
     n = bf.numel()
-
-    def Af(v):
-        return A(v.view(shape)).reshape(-1)
-
-    def Mf(v):
-        return M(v.view(shape)).reshape(-1)
+    Af, Mf = _flattened(A, shape), _flattened(M, shape)
 
     x, r, mv = _start(A, b, x0)
     mon.matvecs += mv
@@ -480,12 +475,7 @@ def gmres(
         V[0] = r / beta
         H, g, k_used = _arnoldi_cycle(Af, Mf, red, mon, V, Z, beta, x.view(shape), callback)
         if k_used > 0:
-            y = torch.linalg.solve_triangular(
-                H[:k_used, :k_used],
-                torch.tensor(g[:k_used], dtype=torch.float64)[:, None],
-                upper=True,
-            )[:, 0]
-            x = x + y.to(device=b.device, dtype=b.dtype) @ Z[:k_used]
+            x = x + _cycle_correction(H, g, k_used, Z)
         r = bf - Af(x)
         mon.matvecs += 1
         new_beta = red.host(red.norm(r))[0]
@@ -506,6 +496,25 @@ def gmres(
                 new_beta,
             )
         beta = new_beta
+
+
+def _flattened(op: Operator, shape) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``op`` acting on flat vectors: v (n,) -> op(v viewed as ``shape``) flattened to (n,)."""
+
+    def flat(v: torch.Tensor) -> torch.Tensor:
+        return op(v.view(shape)).reshape(-1)
+
+    return flat
+
+
+def _cycle_correction(H, g: list, k: int, Z: torch.Tensor) -> torch.Tensor:
+    """The (n,) FGMRES update ``sum_j y_j z_j`` of one cycle: y (k,) solves the rotated upper
+    triangular Hessenberg system ``H[:k, :k] y = g[:k]`` (host, float64); Z (m, n) holds the
+    preconditioned directions z_j = M(v_j)."""
+    y = torch.linalg.solve_triangular(
+        H[:k, :k], torch.tensor(g[:k], dtype=torch.float64)[:, None], upper=True
+    )[:, 0]
+    return y.to(device=Z.device, dtype=Z.dtype) @ Z[:k]
 
 
 def _arnoldi_cycle(Af, Mf, red, mon, V, Z, beta: float, x_view, callback):

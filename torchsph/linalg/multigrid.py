@@ -137,6 +137,38 @@ def spmv(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------- prolongation
+def _hat_corners(coords, offset, shp, st, periodic, dof_of_cell):
+    """Coarse unknowns and unnormalised multilinear hat weights of the 2^d coarse cells around
+    each fine point: ``w = prod_k (|t_k| if the corner steps along k else 1 - |t_k|)``, with
+    ``t = clamp(offset, -0.5, 0.5)`` and the step towards the side of ``t``; periodic axes wrap,
+    corners outside the grid or on dropped cells get unknown -1 and weight 0.
+
+    Args: coords, offset (n, d) as in :func:`hat_prolongation`; shp, st (d,) int64 coarse
+    grid shape and linear strides. Returns col (n, 2^d) int64, w (n, 2^d).
+    """
+    d = coords.shape[1]
+    dev = coords.device
+    t = offset.clamp(-0.5, 0.5)
+    step = torch.where(t >= 0, 1, -1).to(torch.int64)  # neighbour side per axis
+    w_nb = t.abs()
+    w_own = 1.0 - w_nb
+    per = torch.tensor(periodic, device=dev)
+    corners = list(itertools.product((0, 1), repeat=d))
+    cols, wts = [], []
+    for corner in corners:
+        sel = torch.tensor(corner, device=dev, dtype=torch.int64)
+        c = coords + sel * step
+        c = torch.where(per, torch.remainder(c, shp), c)
+        valid = ((c >= 0) & (c < shp)).all(-1)
+        lin = (c.clamp(min=0) * st).sum(-1).clamp(max=dof_of_cell.numel() - 1)
+        dof = torch.where(valid, dof_of_cell[lin], torch.full_like(lin, -1))
+        w = torch.where(sel.bool(), w_nb, w_own).prod(-1)
+        w = torch.where(dof >= 0, w, torch.zeros_like(w))
+        cols.append(dof)
+        wts.append(w)
+    return torch.stack(cols, 1), torch.stack(wts, 1)
+
+
 def hat_prolongation(
     coords: torch.Tensor,
     offset: torch.Tensor,
@@ -159,7 +191,7 @@ def hat_prolongation(
         n_coarse: number of coarse unknowns.
         kind: "bilinear" (multilinear hat weights, 2^d corners) or "constant".
     """
-    n, d = coords.shape
+    n = coords.shape[0]
     dev = coords.device
     dtype = offset.dtype
     shp = torch.tensor(shape, device=dev, dtype=torch.int64)
@@ -178,26 +210,7 @@ def hat_prolongation(
         )
     if kind != "bilinear":
         raise ValueError(f"prolongation must be one of {PROLONGATIONS}, got {kind!r}")
-    t = offset.clamp(-0.5, 0.5)
-    step = torch.where(t >= 0, 1, -1).to(torch.int64)  # neighbour side per axis
-    w_nb = t.abs()
-    w_own = 1.0 - w_nb
-    per = torch.tensor(periodic, device=dev)
-    corners = list(itertools.product((0, 1), repeat=d))
-    cols, wts = [], []
-    for corner in corners:
-        sel = torch.tensor(corner, device=dev, dtype=torch.int64)
-        c = coords + sel * step
-        c = torch.where(per, torch.remainder(c, shp), c)
-        valid = ((c >= 0) & (c < shp)).all(-1)
-        lin = (c.clamp(min=0) * st).sum(-1).clamp(max=dof_of_cell.numel() - 1)
-        dof = torch.where(valid, dof_of_cell[lin], torch.full_like(lin, -1))
-        w = torch.where(sel.bool(), w_nb, w_own).prod(-1)
-        w = torch.where(dof >= 0, w, torch.zeros_like(w))
-        cols.append(dof)
-        wts.append(w)
-    col = torch.stack(cols, 1)  # (n, 2^d)
-    w = torch.stack(wts, 1)
+    col, w = _hat_corners(coords, offset, shp, st, periodic, dof_of_cell)
     s = w.sum(1, keepdim=True)
     if bool((s <= 0).any()):
         raise RuntimeError("bilinear prolongation: a fine point has no kept coarse cell")
