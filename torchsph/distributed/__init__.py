@@ -3,7 +3,9 @@
 - :mod:`.launch`: launcher detection from the environment (torchrun, mpirun/srun).
 - :mod:`.comm`: process-group set-up (torchrun env rendezvous or mpi4py), collective helpers,
   :class:`DistributedReducer` for the Krylov solvers.
-- :mod:`.domain`: :class:`Domain` (decomposition, migration, halos, ``halo_update``, gather).
+- :mod:`.domain`: :class:`Domain` (migration, halos, ``halo_update``, gather).
+- :mod:`.decompose`: rank boxes on the search grid (recursive bisection, slabs), owners.
+- :mod:`.packing`: per-particle tensors packed into message buffers, gather onto one rank.
 - :mod:`.output`: :class:`GatheringWriter` (one HDF5 file written by rank 0).
 
 One process never creates a process group: ``make_domain`` returns ``None`` and the simulation

@@ -1,11 +1,8 @@
 """Domain decomposition, particle migration and halo (ghost) exchange over ``torch.distributed``.
 
-Decomposition: every rank owns an axis-aligned box of background cells (the neighbour-search
-grid, so cuts lie on cell boundaries). ``method="rcb"`` bisects recursively along the longest
-*occupied* axis of each box, splitting its particles in proportion to the ranks on each side;
-``method="slabs"`` makes all cuts along one axis. Both are built from per-cell particle-count
-histograms reduced with one ``all_reduce`` per bisection level (no particle is moved to build
-them) and are recomputed when the load imbalance max/mean exceeds ``rebalance``.
+Decomposition (:mod:`torchsph.distributed.decompose`): every rank owns an axis-aligned box of
+background cells of the neighbour-search grid, by recursive bisection (``method="rcb"``) or
+slabs, recomputed when the load imbalance max/mean exceeds ``rebalance``.
 
 Life cycle (driven by :class:`~torchsph.run.simulation.Simulation`, schemes stay unaware):
 
@@ -34,89 +31,16 @@ One process: :func:`make_domain` returns ``None`` and nothing here runs (strict 
 
 from __future__ import annotations
 
-import math
 import os
 import time
-from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
 
 from ..state import ParticleState
 from .comm import DistributedReducer, is_distributed
-
-_CORE_F = ("x", "v", "p", "rho", "m")
-_CORE_I = ("kind", "id")
-
-
-@dataclass
-class _Field:
-    name: str  # "x", ..., or "extra.<key>"
-    tail: tuple[int, ...]
-    dtype: torch.dtype
-    width: int
-
-
-class _Packer:
-    """Packs the per-particle tensors of a state into one float (n, kf) and one int64 (n, ki)
-    buffer (one message per buffer) and back."""
-
-    def __init__(self, state: ParticleState):
-        self.f: list[_Field] = []
-        self.i: list[_Field] = []
-        for name, t in state.tensors().items():
-            tail = tuple(t.shape[1:])
-            fl = _Field(name, tail, t.dtype, math.prod(tail) if tail else 1)
-            (self.f if t.is_floating_point() else self.i).append(fl)
-        self.kf = sum(f.width for f in self.f)
-        self.ki = sum(f.width for f in self.i)
-        self.key = tuple((f.name, f.tail, f.dtype) for f in self.f + self.i)
-        self.dtype = state.dtype
-
-    @staticmethod
-    def _get(state, name):
-        return state.extra[name[6:]] if name.startswith("extra.") else getattr(state, name)
-
-    def pack_f(self, state, rows=None) -> torch.Tensor:
-        cols = []
-        for f in self.f:
-            t = self._get(state, f.name)
-            if rows is not None:
-                t = t[rows]
-            cols.append(t.reshape(t.shape[0], -1).to(self.dtype))
-        return torch.cat(cols, 1) if cols else state.x.new_zeros(state.n, 0)
-
-    def pack_i(self, state, rows=None) -> torch.Tensor:
-        cols = []
-        for f in self.i:
-            t = self._get(state, f.name)
-            if rows is not None:
-                t = t[rows]
-            cols.append(t.reshape(t.shape[0], -1).to(torch.int64))
-        n = state.n if rows is None else int(rows.numel())
-        return torch.cat(cols, 1) if cols else state.id.new_zeros(n, 0)
-
-    def unpack(self, F: torch.Tensor, I: torch.Tensor, t: float) -> ParticleState:
-        vals = {}
-        o = 0
-        for f in self.f:
-            vals[f.name] = F[:, o : o + f.width].reshape(F.shape[0], *f.tail).to(f.dtype)
-            o += f.width
-        o = 0
-        for f in self.i:
-            vals[f.name] = I[:, o : o + f.width].reshape(I.shape[0], *f.tail).to(f.dtype)
-            o += f.width
-        extra = {k[6:]: v for k, v in vals.items() if k.startswith("extra.")}
-        core = {k: vals[k] for k in (*_CORE_F, *_CORE_I)}
-        return ParticleState(**core, t=t, extra=extra)
-
-
-def _cat_states(a: ParticleState, b: ParticleState) -> ParticleState:
-    return ParticleState(
-        **{k: torch.cat([getattr(a, k), getattr(b, k)]) for k in (*_CORE_F, *_CORE_I)},
-        t=a.t,
-        extra={k: torch.cat([a.extra[k], b.extra[k]]) for k in a.extra},
-    )
+from .decompose import bisect, box_distance2, cell_coords, owners
+from .packing import Packer, cat_states, empty_extra, gather_buffers
 
 
 class Domain:
@@ -225,126 +149,33 @@ class Domain:
         return DistributedReducer(self.owned_mask() if owned is None else owned, self.group)
 
     # ------------------------------------------------------------------ geometry
-    def _grid(self, device, dtype):
-        lo = torch.tensor(self.search.lo, device=device, dtype=dtype)
-        size = torch.tensor(self.search.cell_size, device=device, dtype=dtype)
-        return lo, size
-
     def _cells(self, x: torch.Tensor) -> torch.Tensor:
         """Cell coordinates (n, d) of positions, clamped into the grid."""
-        lo, size = self._grid(x.device, x.dtype)
-        c = torch.floor((self.search.wrap(x) - lo) / size).to(torch.int64)
-        shape = torch.tensor(self.shape, device=x.device, dtype=torch.int64)
-        return torch.minimum(c.clamp(min=0), shape - 1)
+        return cell_coords(self.search, x)
 
     def owner(self, x: torch.Tensor) -> torch.Tensor:
         """(n,) owning rank of each position (by its cell)."""
-        c = self._cells(x)
-        own = torch.full((x.shape[0],), -1, dtype=torch.int64, device=x.device)
-        for r, (blo, bhi) in enumerate(self.boxes):
-            lo = torch.tensor(blo, device=x.device)
-            hi = torch.tensor(bhi, device=x.device)
-            inside = ((c >= lo) & (c < hi)).all(-1)
-            own = torch.where(inside, torch.full_like(own, r), own)
-        return own
+        return owners(self.boxes, self._cells(x))
 
     def box_distance2(self, x: torch.Tensor, r: int) -> torch.Tensor:
         """Squared Euclidean distance (minimum image) from positions x to rank r's box."""
-        glo, size = self._grid(x.device, x.dtype)
-        xw = self.search.wrap(x)
-        blo, bhi = self.boxes[r]
-        d2 = torch.zeros(x.shape[0], device=x.device, dtype=x.dtype)
-        for k in range(self.dim):
-            a = float(glo[k] + blo[k] * size[k])
-            b = float(glo[k] + bhi[k] * size[k])
-            xk = xw[:, k]
-            if self.periodic[k]:
-                if blo[k] == 0 and bhi[k] == self.shape[k]:
-                    continue
-                L = self.search.hi[k] - self.search.lo[k]
-                delta = xk - 0.5 * (a + b)
-                delta = delta - L * torch.round(delta / L)
-                dk = (delta.abs() - 0.5 * (b - a)).clamp(min=0.0)
-            else:
-                dk = torch.zeros_like(xk)
-                if blo[k] > 0:
-                    dk = dk + (a - xk).clamp(min=0.0)
-                if bhi[k] < self.shape[k]:
-                    dk = dk + (xk - b).clamp(min=0.0)
-            d2 = d2 + dk * dk
-        return d2
+        return box_distance2(self.search, self.boxes[r], x)
 
     def decompose(self, x: torch.Tensor, *, reduce: bool = True) -> None:
         """Compute the rank boxes from positions x (this rank's particles; with ``reduce``
-        the histograms are summed over ranks, otherwise x must be all particles)."""
-        c = self._cells(x)
-        d, P = self.dim, self.world
-        size = list(self.search.cell_size)
-        work = [([0] * d, list(self.shape), 0, P)]
-        done: dict[int, tuple[list[int], list[int]]] = {}
-        slab_axis = None
-        while work:
-            level = []
-            for b in work:
-                if b[3] - b[2] == 1:
-                    done[b[2]] = (b[0], b[1])
-                else:
-                    level.append(b)
-            if not level:
-                break
-            hs = []
-            for lo, hi, _, _ in level:
-                lo_t = torch.tensor(lo, device=x.device)
-                hi_t = torch.tensor(hi, device=x.device)
-                cin = c[((c >= lo_t) & (c < hi_t)).all(-1)]
-                for k in range(d):
-                    hs.append(torch.bincount(cin[:, k] - lo[k], minlength=hi[k] - lo[k]))
-            H = torch.cat(hs).to(torch.int64)
-            if reduce and not self.single:
-                H = self.allreduce(H, "sum")
-            H = H.cpu()
-            work = []
-            o = 0
-            for lo, hi, r0, r1 in level:
-                hk = []
-                for k in range(d):
-                    n = hi[k] - lo[k]
-                    hk.append(H[o : o + n])
-                    o += n
-                ext = []
-                for k in range(d):
-                    nz = torch.nonzero(hk[k]).flatten()
-                    span = (int(nz[-1]) - int(nz[0]) + 1) if nz.numel() else hi[k] - lo[k]
-                    ok = hi[k] - lo[k] >= 2
-                    ext.append(span * size[k] if ok else -1.0)
-                if self.method == "slabs":
-                    if slab_axis is None:
-                        slab_axis = max(range(d), key=lambda k: ext[k])
-                    axis = slab_axis
-                else:
-                    axis = max(range(d), key=lambda k: ext[k])
-                h = hk[axis]
-                n = hi[axis] - lo[axis]
-                nl = (r1 - r0) // 2
-                total = int(h.sum())
-                if n < 2:
-                    cut = n  # nothing to split: the left part takes the box
-                elif total == 0:
-                    cut = max(1, min(n - 1, round(n * nl / (r1 - r0))))
-                else:
-                    target = total * nl / (r1 - r0)
-                    cs = torch.cumsum(h, 0).to(torch.float64)
-                    j = int(torch.searchsorted(cs, torch.tensor([target], dtype=torch.float64)))
-                    # boundary after cell j or after cell j-1: whichever is closer to the target
-                    cands = [jj for jj in (j, j + 1) if 1 <= jj <= n - 1] or [max(1, min(n - 1, j))]
-                    cut = min(cands, key=lambda jj: abs(float(cs[jj - 1]) - target))
-                left_hi = list(hi)
-                left_hi[axis] = lo[axis] + cut
-                right_lo = list(lo)
-                right_lo[axis] = lo[axis] + cut
-                work.append((lo, left_hi, r0, r0 + nl))
-                work.append((right_lo, hi, r0 + nl, r1))
-        self.boxes = [done[r] for r in range(P)]
+        the histograms are summed over ranks, otherwise x must be all particles);
+        :func:`~torchsph.distributed.decompose.bisect`."""
+        self.boxes = bisect(
+            self._cells(x),
+            shape=self.shape,
+            cell_size=list(self.search.cell_size),
+            parts=self.world,
+            method=self.method,
+            reduce=self._sum if reduce and not self.single else None,
+        )
+
+    def _sum(self, t: torch.Tensor) -> torch.Tensor:
+        return self.allreduce(t, "sum")
 
     # ------------------------------------------------------------------ set-up
     def attach(self, neighbours) -> None:
@@ -382,7 +213,7 @@ class Domain:
     def refresh(self, state: ParticleState) -> ParticleState:
         """A local state whose ghost rows carry the owners' current float fields (positions,
         velocities, density, pressure, mass, float extras); one all-to-all."""
-        pk = _Packer(state)
+        pk = Packer(state)
         F = self.halo_update(pk.pack_f(state))
         return pk.unpack(F, pk.pack_i(state), state.t)
 
@@ -426,11 +257,7 @@ class Domain:
             return own
         if own.n:
             raise RuntimeError(f"rank {self.rank} has fields {mine}, the others {ref}")
-        dt = {str(t): t for t in (torch.float16, torch.bfloat16, torch.float32, torch.float64)}
-        dt.update({str(t): t for t in (torch.int8, torch.int16, torch.int32, torch.int64)})
-        dt[str(torch.bool)] = torch.bool
-        extra = {k: torch.zeros((0, *tail), dtype=dt[d], device=own.device) for k, tail, d in ref}
-        return own.replace(extra=extra)
+        return own.replace(extra=empty_extra(ref, own.device))
 
     def _migrate(self, own: ParticleState) -> ParticleState:
         counts = torch.zeros(self.world, dtype=torch.float64, device=own.device)
@@ -444,7 +271,7 @@ class Domain:
         order = torch.argsort(dest, stable=True)
         send_counts = torch.bincount(dest, minlength=self.world).tolist()
         recv_counts = self._counts(send_counts, own.device)
-        pk = _Packer(own)
+        pk = Packer(own)
         F = self._all_to_all(pk.pack_f(own, order), send_counts, recv_counts)
         I = self._all_to_all(pk.pack_i(own, order), send_counts, recv_counts)
         self.stats["migrated"] += own.n - send_counts[self.rank]
@@ -476,11 +303,11 @@ class Domain:
             return state
         self.stats["exchanges"] += 1
         own = state
-        pk = _Packer(own)
+        pk = Packer(own)
         rebuilt = self._needs_rebuild(own)
         if rebuilt:
             own = self._agree_layout(own)
-            pk = _Packer(own)
+            pk = Packer(own)
             own = self._migrate(own)
             self._build_plan(own)
             self._packer = pk
@@ -495,7 +322,7 @@ class Domain:
             self.stats["halo_bytes"] += self._ghost_i.numel() * 8
         self.stats["halo_bytes"] += F.numel() * F.element_size()
         self.stats["messages"] += sum(1 for r, c in enumerate(rc) if c and r != self.rank)
-        local = _cat_states(own, pk.unpack(F, self._ghost_i, own.t))
+        local = cat_states(own, pk.unpack(F, self._ghost_i, own.t))
         if self.canon is not None:
             local = local.permute(self.canon)
         self._fresh_x = local.x
@@ -601,26 +428,19 @@ class Domain:
         s = state
         if extra_fields:
             s = state.with_extra(**{f"__frame__{k}": v for k, v in extra_fields.items()})
-        pk = _Packer(s)
-        F, I = pk.pack_f(s), pk.pack_i(s)
-        n = torch.tensor([s.n], dtype=torch.int64, device=s.device)
-        ns = [torch.zeros_like(n) for _ in range(self.world)]
+        pk = Packer(s)
         t0 = time.perf_counter()
-        dist.all_gather(ns, n, group=self.group)
-        ns = [int(v) for v in ns]
-        m = max(ns)
-        out = []
-        for buf in (F, I):
-            pad = buf.new_zeros((m, buf.shape[1]))
-            pad[: buf.shape[0]] = buf
-            lst = [torch.zeros_like(pad) for _ in range(self.world)] if self.rank == dst else None
-            dist.gather(pad, lst, dst=dst, group=self.group)
-            out.append(lst)
+        bufs = gather_buffers(
+            [pk.pack_f(s), pk.pack_i(s)],
+            rank=self.rank,
+            world=self.world,
+            dst=dst,
+            group=self.group,
+        )
         self.stats["comm_seconds"] += time.perf_counter() - t0
-        if self.rank != dst:
+        if bufs is None:
             return None if extra_fields is None else (None, None)
-        F = torch.cat([b[:k] for b, k in zip(out[0], ns)])
-        I = torch.cat([b[:k] for b, k in zip(out[1], ns)])
+        F, I = bufs
         full = pk.unpack(F, I, s.t).sorted_by_id()
         if not extra_fields:
             return full
