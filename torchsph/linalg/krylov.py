@@ -484,18 +484,27 @@ def gmres(
             raise SolverDivergence(
                 "gmres: non-finite true residual", mon.result(x.view(shape), False, "non-finite")
             )
-        if new_beta <= mon.tol:
-            return mon.result(x.view(shape), True, "converged", new_beta)
-        if mon.iterations >= mon.maxiter:
-            return mon.fail(x.view(shape), f"maximum iterations ({mon.maxiter}) reached", new_beta)
         stagnant_cycles = stagnant_cycles + 1 if new_beta >= 0.999999 * beta else 0
-        if stagnant_cycles >= 3:
-            return mon.fail(
-                x.view(shape),
-                f"stagnation: no residual decrease over 3 restart cycles ({new_beta:.3e})",
-                new_beta,
-            )
+        done = _restart_verdict(mon, x.view(shape), new_beta, stagnant_cycles)
+        if done is not None:
+            return done
         beta = new_beta
+
+
+def _restart_verdict(mon, x_view, beta: float, stagnant_cycles: int) -> SolveResult | None:
+    """The result of a GMRES restart with true residual norm ``beta``: converged, out of
+    iterations, or stagnated (3 cycles without a decrease by 1e-6 relative); None: go on."""
+    if beta <= mon.tol:
+        return mon.result(x_view, True, "converged", beta)
+    if mon.iterations >= mon.maxiter:
+        return mon.fail(x_view, f"maximum iterations ({mon.maxiter}) reached", beta)
+    if stagnant_cycles >= 3:
+        return mon.fail(
+            x_view,
+            f"stagnation: no residual decrease over 3 restart cycles ({beta:.3e})",
+            beta,
+        )
+    return None
 
 
 def _flattened(op: Operator, shape) -> Callable[[torch.Tensor], torch.Tensor]:
