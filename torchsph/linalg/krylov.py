@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from functools import partial
 
 import torch
 
@@ -457,7 +458,7 @@ def gmres(
     shape = b.shape
     bf = b.reshape(-1)
     n = bf.numel()
-    Af, Mf = _flattened(A, shape), _flattened(M, shape)
+    Af, Mf = partial(_flat_apply, A, shape), partial(_flat_apply, M, shape)
 
     x, r, mv = _start(A, b, x0)
     mon.matvecs += mv
@@ -499,27 +500,19 @@ def _restart_verdict(mon, x_view, beta: float, stagnant_cycles: int) -> SolveRes
     if mon.iterations >= mon.maxiter:
         return mon.fail(x_view, f"maximum iterations ({mon.maxiter}) reached", beta)
     if stagnant_cycles >= 3:
-        return mon.fail(
-            x_view,
-            f"stagnation: no residual decrease over 3 restart cycles ({beta:.3e})",
-            beta,
-        )
+        msg = f"stagnation: no residual decrease over 3 restart cycles ({beta:.3e})"
+        return mon.fail(x_view, msg, beta)
     return None
 
 
-def _flattened(op: Operator, shape) -> Callable[[torch.Tensor], torch.Tensor]:
-    """``op`` acting on flat vectors: v (n,) -> op(v viewed as ``shape``) flattened to (n,)."""
-
-    def flat(v: torch.Tensor) -> torch.Tensor:
-        return op(v.view(shape)).reshape(-1)
-
-    return flat
+def _flat_apply(op: Operator, shape, v: torch.Tensor) -> torch.Tensor:
+    """``op`` on a flat vector v (n,): op(v viewed as ``shape``) flattened to (n,)."""
+    return op(v.view(shape)).reshape(-1)
 
 
 def _cycle_correction(H, g: list, k: int, Z: torch.Tensor) -> torch.Tensor:
-    """The (n,) FGMRES update ``sum_j y_j z_j`` of one cycle: y (k,) solves the rotated upper
-    triangular Hessenberg system ``H[:k, :k] y = g[:k]`` (host, float64); Z (m, n) holds the
-    preconditioned directions z_j = M(v_j)."""
+    """The (n,) FGMRES update ``sum_j y_j z_j``, z_j = M(v_j) the rows of Z (m, n): y (k,)
+    solves the rotated triangular Hessenberg system ``H[:k, :k] y = g[:k]`` (host, float64)."""
     y = torch.linalg.solve_triangular(
         H[:k, :k], torch.tensor(g[:k], dtype=torch.float64)[:, None], upper=True
     )[:, 0]
