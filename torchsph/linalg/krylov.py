@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from functools import partial
 
 import torch
 
@@ -457,12 +458,7 @@ def gmres(
     shape = b.shape
     bf = b.reshape(-1)
     n = bf.numel()
-
-    def Af(v):
-        return A(v.view(shape)).reshape(-1)
-
-    def Mf(v):
-        return M(v.view(shape)).reshape(-1)
+    Af, Mf = partial(_flat_apply, A, shape), partial(_flat_apply, M, shape)
 
     x, r, mv = _start(A, b, x0)
     mon.matvecs += mv
@@ -480,12 +476,7 @@ def gmres(
         V[0] = r / beta
         H, g, k_used = _arnoldi_cycle(Af, Mf, red, mon, V, Z, beta, x.view(shape), callback)
         if k_used > 0:
-            y = torch.linalg.solve_triangular(
-                H[:k_used, :k_used],
-                torch.tensor(g[:k_used], dtype=torch.float64)[:, None],
-                upper=True,
-            )[:, 0]
-            x = x + y.to(device=b.device, dtype=b.dtype) @ Z[:k_used]
+            x = x + _cycle_correction(H, g, k_used, Z)
         r = bf - Af(x)
         mon.matvecs += 1
         new_beta = red.host(red.norm(r))[0]
@@ -494,18 +485,38 @@ def gmres(
             raise SolverDivergence(
                 "gmres: non-finite true residual", mon.result(x.view(shape), False, "non-finite")
             )
-        if new_beta <= mon.tol:
-            return mon.result(x.view(shape), True, "converged", new_beta)
-        if mon.iterations >= mon.maxiter:
-            return mon.fail(x.view(shape), f"maximum iterations ({mon.maxiter}) reached", new_beta)
         stagnant_cycles = stagnant_cycles + 1 if new_beta >= 0.999999 * beta else 0
-        if stagnant_cycles >= 3:
-            return mon.fail(
-                x.view(shape),
-                f"stagnation: no residual decrease over 3 restart cycles ({new_beta:.3e})",
-                new_beta,
-            )
+        done = _restart_verdict(mon, x.view(shape), new_beta, stagnant_cycles)
+        if done is not None:
+            return done
         beta = new_beta
+
+
+def _restart_verdict(mon, x_view, beta: float, stagnant_cycles: int) -> SolveResult | None:
+    """The result of a GMRES restart with true residual norm ``beta``: converged, out of
+    iterations, or stagnated (3 cycles without a decrease by 1e-6 relative); None: go on."""
+    if beta <= mon.tol:
+        return mon.result(x_view, True, "converged", beta)
+    if mon.iterations >= mon.maxiter:
+        return mon.fail(x_view, f"maximum iterations ({mon.maxiter}) reached", beta)
+    if stagnant_cycles >= 3:
+        msg = f"stagnation: no residual decrease over 3 restart cycles ({beta:.3e})"
+        return mon.fail(x_view, msg, beta)
+    return None
+
+
+def _flat_apply(op: Operator, shape, v: torch.Tensor) -> torch.Tensor:
+    """``op`` on a flat vector v (n,): op(v viewed as ``shape``) flattened to (n,)."""
+    return op(v.view(shape)).reshape(-1)
+
+
+def _cycle_correction(H, g: list, k: int, Z: torch.Tensor) -> torch.Tensor:
+    """The (n,) FGMRES update ``sum_j y_j z_j``, z_j = M(v_j) the rows of Z (m, n): y (k,)
+    solves the rotated triangular Hessenberg system ``H[:k, :k] y = g[:k]`` (host, float64)."""
+    y = torch.linalg.solve_triangular(
+        H[:k, :k], torch.tensor(g[:k], dtype=torch.float64)[:, None], upper=True
+    )[:, 0]
+    return y.to(device=Z.device, dtype=Z.dtype) @ Z[:k]
 
 
 def _arnoldi_cycle(Af, Mf, red, mon, V, Z, beta: float, x_view, callback):
