@@ -24,6 +24,7 @@ import torch
 
 from ..linalg.krylov import Preconditioner
 from ..linalg.poisson import connected_components
+from .decompose import cell_coords
 
 
 def owned_sum(domain, t: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
@@ -187,7 +188,7 @@ class ReplicatedCoarse(Preconditioner):
             k *= 2
         cshape = [-(-s // k) for s in shape]
         nc = math.prod(cshape)
-        cells = domain._cells(x[rows]) // k
+        cells = cell_coords(domain.search, x[rows]) // k
         cid = torch.zeros(rows.numel(), dtype=torch.int64, device=dev)
         for a in range(len(cshape)):
             cid = cid * cshape[a] + cells[:, a]
