@@ -34,14 +34,14 @@ from torchsph.simulation import Simulation  # noqa: E402
 
 COMMON = {
     "neighbour build": ("neighbours.py", "build"),
-    "pair geometry": ("operators.py", "pair_geometry"),
+    "pair geometry": ("pairs.py", "pair_geometry"),
 }
 PHASES = {
     **COMMON,
     "density rate (continuity + delta-SPH)": ("wcsph.py", "density_rate"),
     "  of which correction matrix": ("operators.py", "correction_matrix"),
     "momentum (walls, pressure, viscosity)": ("wcsph.py", "acceleration"),
-    "  of which wall extrapolation": ("boundary.py", "extrapolate_wall"),
+    "  of which wall extrapolation": ("walls.py", "extrapolate_wall"),
     "  of which pressure + viscous pair pass": ("wcsph.py", "_pressure_viscous"),
     "fused density rate (--compile)": ("wcsph.py", "density_rate_fused"),
     "fused momentum incl. walls (--compile)": ("wcsph.py", "acceleration_fused"),
@@ -51,16 +51,16 @@ PHASES = {
 ISPH_PHASES = {
     **COMMON,
     "correction matrix": ("operators.py", "correction_matrix"),
-    "divergence (source, continuity)": ("isph.py", "_div"),
-    "viscous term": ("isph.py", "viscous"),
+    "divergence (source, continuity)": ("ppe.py", "divergence"),
+    "viscous term": ("isph/scheme.py", "viscous"),
     "free surface": ("free_surface.py", "detect"),
-    "PPE matrix (set-up)": ("isph.py", "_laplacian"),
+    "PPE matrix (set-up)": ("ppe.py", "laplacian"),
     "PPE solve (MG-PCG incl. V-cycle set-up)": ("poisson.py", "solve"),
     "  of which multigrid hierarchy set-up": ("multigrid.py", "__init__"),
     "  of which V-cycle smoothing (Jacobi)": ("multigrid.py", "_smooth"),
     "  of which coarsest-level solve": ("multigrid.py", "_coarse"),
-    "shifting": ("isph.py", "shift"),
-    "wall guard": ("isph.py", "_guard"),
+    "shifting": ("isph/scheme.py", "shift"),
+    "wall guard": ("walls.py", "no_penetration_guard"),
 }
 
 
@@ -133,6 +133,15 @@ def main(argv=None):
         for phase, (f, fn) in phases.items():
             if fname.endswith(f) and func == fn:
                 cum[phase] = cum.get(phase, 0.0) + ct
+    # a phase whose function was renamed or moved would silently read 0: name it
+    files = {(f, fn) for (f, _l, fn) in st.stats}
+    dead = [
+        ph
+        for ph, (f, fn) in phases.items()
+        if not any(name.endswith(f) and func == fn for name, func in files)
+    ]
+    if dead:
+        print(f"warning: no profile entry for {dead} (not run with these settings, or moved)")
     n = s.n
     print(
         f"{n} particles, {s.dtype}, {a.threads} thread(s), {a.steps} steps, {builds} builds, "
