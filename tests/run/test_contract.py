@@ -104,3 +104,20 @@ def test_run_layer_asks_the_contract_only():
         assert not re.search(r"(getattr|hasattr)\(\s*[\w.]*scheme\b", src), path
         assert not re.search(r"scheme\.\w+\s*=[^=]", src), path
         assert "last_stats" not in src, path
+
+
+@pytest.mark.parametrize(
+    "name,extra", [("wcsph", []), ("isph", ["scheme.surface_extrapolation=lagged"]), ("vms", [])]
+)
+def test_a_step_writes_only_declared_extras(name, extra):
+    """The extras a step adds are in ``contract.writes``; those it needs first in
+    ``start_fields`` (and so in ``reads``)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sim = Simulation.from_config(compose([*SMALL, f"scheme={name}", *extra]))
+    c = sim.scheme.contract
+    assert set(c.start_fields) <= c.reads
+    s = sim.initial_state()
+    for _ in range(2):
+        s = sim(s, sim.stable_dt(s))
+    assert set(s.extra) <= c.writes | set(sim.scene.state.extra), (set(s.extra), c.writes)

@@ -30,7 +30,10 @@ class Contract:
 
     Attributes:
         name: the scheme's config name (``scheme.name``).
-        reads / writes: particle fields the step reads / writes (state attributes or extras).
+        reads / writes: particle fields the step reads / writes: state attributes, and extras
+            (``state.extra``) by name; an extra in ``reads`` is read when the scene or an
+            earlier step supplies it (moving walls' ``v_wall`` / ``a_wall``, a lagged
+            ``grad_p``), an extra in ``writes`` is produced by the step.
         start_fields: extra fields the step needs before its first step; the run loop calls
             ``initialise`` on the (halo-exchanged) state when one is missing.
         halo_depth: ghost layers, in kernel supports, that one step needs.

@@ -108,6 +108,7 @@ class WCSPH(Scheme):
         with summation density (sum, wall extrapolation, force)."""
         return Contract(
             name="wcsph",
+            reads=frozenset({"x", "v", "p", "rho", "m", "kind", "dv_dt", "v_wall"}),
             writes=frozenset({"x", "v", "p", "rho", "dv_dt"}),
             start_fields=("dv_dt",),
             halo_depth=2 if self.density == "continuity" else 3,

@@ -77,7 +77,14 @@ class ISPH(Scheme):
     # distributed runs: the step refreshes ghost values of its intermediate fields (u*,
     # surface data, u^{n+1}) and of every Krylov vector, so the halo needs only the
     # dependent passes between two refreshes (3 supports)
-    contract = Contract(name="isph", halo_depth=3, distributed="collective", implicit=True)
+    contract = Contract(
+        name="isph",
+        reads=frozenset({"x", "v", "p", "rho", "m", "kind", "v_wall", "a_wall", "grad_p"}),
+        writes=frozenset({"x", "v", "p", "rho", "grad_p"}),
+        halo_depth=3,
+        distributed="collective",
+        implicit=True,
+    )
     _warned_dt = False
 
     def __init__(

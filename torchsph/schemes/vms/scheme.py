@@ -74,7 +74,14 @@ class VMS(Scheme):
     domain = None
     # distributed runs: the step refreshes ghost values of its intermediate fields and of every
     # Krylov vector, so the halo needs only the dependent passes between two refreshes
-    contract = Contract(name="vms", halo_depth=3, distributed="collective", implicit=True)
+    contract = Contract(
+        name="vms",
+        reads=frozenset({"x", "v", "p", "rho", "m", "kind", "v_wall", "a_wall", "grad_p"}),
+        writes=frozenset({"x", "v", "p", "rho", "grad_p"}),
+        halo_depth=3,
+        distributed="collective",
+        implicit=True,
+    )
 
     def __init__(
         self,
