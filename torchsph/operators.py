@@ -13,7 +13,26 @@ import torch
 from .neighbourhood import Neighbourhood
 from .pairs import Pairs, dot, pair_geometry, scatter_sum
 
-__all__ = ["Neighbourhood", "Pairs", "dot", "pair_geometry", "scatter_sum"]
+__all__ = [
+    "Neighbourhood",
+    "Pairs",
+    "artificial_viscosity",
+    "continuity",
+    "correction_matrix",
+    "density_summation",
+    "divergence",
+    "dot",
+    "gradient",
+    "gradient_sum",
+    "gradient_symmetric",
+    "laplacian_morris",
+    "morris_coefficient",
+    "morris_weights",
+    "pair_geometry",
+    "scatter_sum",
+    "shepard",
+    "viscous_morris",
+]
 
 
 def density_summation(m: torch.Tensor, pairs: Pairs) -> torch.Tensor:

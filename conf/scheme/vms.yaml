@@ -14,7 +14,7 @@ dt_max: null           # largest adaptive step [s]; null = no cap
 kernel_correction: true  # Bonet-Lok correction L_i in G and D (false: plain kernel gradients)
 no_slip: true          # true: no-slip walls (Adami ghost velocity); false: free slip
 surface_method: divergence  # free-surface detection: divergence | number_density (Dirichlet p = 0)
-surface_threshold: null     # detection threshold; null = torchsph.free_surface default per method/dim
+surface_threshold: null     # detection threshold; null = torchsph.physics.free_surface default per method/dim
 surface_offset: 0.5         # surface lies surface_offset*dx beyond marked particles: p_s = surface_offset dx |grad p*| (0: p_s = 0)
 pairing: consistent    # adjoint: sum gradient with D = -G^T (V-weighted); consistent: difference gradient (exact for linear p)
 dry_walls: false       # true: walls whose extrapolated pressure is < 0 (above the free surface) get p_w = 0 for the step
@@ -22,7 +22,7 @@ density_relaxation: 0.0  # relaxed density invariance (Asai 2012): row-2 source 
 air_ghosts: true       # free surface: the missing support holds ghosts p_i + grad p*.x (lagged grad p) in L_p
 oss: false             # orthogonal subscales: stabilise with -beta dt (L_p p - D pi^n), pi^n the previous G p
 wall_guard: 0.8        # fluid closer than this x dx to a wall particle loses its velocity into the wall (0 = off)
-shifting: null         # particle shifting coefficient A (0 = off; torchsph/shifting.py); null = scene default (1 where the scene is disordering: dam_break, taylor_green; else 0); |a| = mean |dr|/dt then enters tau
+shifting: null         # particle shifting coefficient A (0 = off; torchsph/physics/shifting.py); null = scene default (1 where the scene is disordering: dam_break, taylor_green; else 0); |a| = mean |dr|/dt then enters tau
 shifting_walls: null   # tangential: drop the part of a shift that points into a wall | free; null = tangential in disordering scenes (dam break: free leaks a particle through the bottom at dx 0.02), free otherwise (Huppert current: tangential runs the front 6% ahead)
 velocity_block: auto   # velocity-block preconditioner: auto | multigrid | jacobi (auto: MG when viscosity is stiff)
 cahouet_chabard: true  # add the (1-beta) nu dt mass term to the Schur-complement inverse

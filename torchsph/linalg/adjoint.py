@@ -19,11 +19,12 @@ list and masks are closed over: topology carries no gradient).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import torch
 
-from .krylov import SolveResult, cg, gmres
+from .krylov import SolverError, SolveResult, cg, gmres
 
 Apply = Callable[..., torch.Tensor]
 Solver = Callable[[Callable[[torch.Tensor], torch.Tensor], torch.Tensor], torch.Tensor]
@@ -121,8 +122,6 @@ def solve_with_adjoint(
     (``first``: the forward solve, which may warm-start). Returns the forward
     :class:`SolveResult` with ``x`` replaced by the differentiable solution; raises
     :class:`SolverError` when either solve does not converge."""
-    from .krylov import SolverError
-
     box: dict = {}
 
     def run(op, rhs):
@@ -133,6 +132,4 @@ def solve_with_adjoint(
         return r.x
 
     x = linear_solve(apply, b, solver=run, symmetric=symmetric)
-    res = box["forward"]
-    res.x = x
-    return res
+    return dataclasses.replace(box["forward"], x=x)

@@ -5,8 +5,8 @@ method, its stopping rule (||b - A x|| <= max(rtol ||b||, atol), at most maxiter
 the preconditioner and its multigrid options, the fallback and the distributed composition.
 The keys are declared once in :data:`SOLVER_KEYS` (type, check, allowed text:
 :class:`torchsph.config.keys.Key`, checked by :func:`~torchsph.config.keys.check_group`) with
-their defaults in :data:`DEFAULTS`. :class:`SolveInfo` is what one solve reports (the keys of
-``scheme.last_stats`` written to HDF5 ``/solver``).
+their defaults in :data:`DEFAULTS`. :class:`SolveInfo` is what one solve reports (the statistics a
+scheme reports through its ``last_solve`` record, written to HDF5 ``/solver``).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Solid walls as dummy particles (Adami, Hu & Adams 2012, J. Comput. Phys. 231:7057).
 
-One home for the wall rules every scheme uses: the (wall, fluid) pair construction
-(:class:`WallPairs`), the Shepard kernel average of fluid values onto the walls
+One home for the wall rules every scheme uses (the (wall, fluid) pairs themselves are
+:class:`torchsph.pairs.WallPairs`, built once per list by the neighbourhood): the Shepard kernel average of fluid values onto the walls
 (:func:`wall_sum`, :func:`shepard_to_walls`), the Adami closure (:func:`extrapolate_wall`,
 :func:`adami_values`), the mirrored closure's pair-wise pressure difference
 (:func:`mirrored_pressure_difference`) and the kinematic no-penetration guard

@@ -23,7 +23,7 @@ free_surface, p_s = delta |grad p*| (delta = surface_offset dx); shifting: Lind 
 Sun et al. 2017 (torchsph.physics.shifting). Measured runs: docs/history/isph.md.
 
 Shapes: x, v (N, d) [m], [m/s]; p (N,) [Pa]; rho (N,) [kg/m^3]; pairs (P,). Per-step
-statistics on ``scheme.last_stats`` (iterations, residual, seconds, setup_seconds,
+statistics in ``scheme.last_solve`` (iterations, residual, seconds, setup_seconds,
 converged, fallback, unknowns, dirichlet, isolated, preconditioner).
 """
 
