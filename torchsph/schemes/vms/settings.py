@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields, replace
 
 from ...config.keys import check_group
 from ...linalg.spec import DEFAULTS, SolveSpec
-from .keys import CONFIG_KEYS
+from .keys import CONFIG_KEYS, RENAMED_KEYS
 
 __all__ = [
     "Discretisation",
@@ -204,7 +204,9 @@ def settings_from_keywords(keys: Mapping, solver: dict | None = None) -> dict:
         out[name] = cls(**{k: rest.pop(k) for k in list(rest) if k in own})
     block = {k: rest.pop(k) for k in ("velocity_block", "cahouet_chabard") if k in rest}
     if rest:
-        raise TypeError(f"VMS: unknown settings {sorted(rest)}")
+        renamed = {k: RENAMED_KEYS[k] for k in rest if k in RENAMED_KEYS}
+        hint = f" (renamed: {renamed})" if renamed else ""
+        raise TypeError(f"VMS: unknown settings {sorted(rest)}{hint}")
     out["solver"] = SolverSettings.from_solver(solver, **block)
     out["wall_model"] = out["wall_model"].resolved(out["discretisation"])
     return out
