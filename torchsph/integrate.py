@@ -25,6 +25,21 @@ def half_drift(state: ParticleState, dt: float) -> ParticleState:
     return state.replace(x=state.x + 0.5 * dt * torch.where(fl, state.v, 0.0 * state.v))
 
 
+def closing_drift(
+    state: ParticleState, v: torch.Tensor, dt: float, *, midpoint: bool, walls_move: bool
+) -> torch.Tensor:
+    """Positions (N, d) [m] at the end of an implicit step from the new velocity v (N, d):
+    x^{n+1} = x + dt v (Euler) or, after :func:`half_drift`, x^{n+1/2} + dt/2 v (midpoint).
+    ``walls_move``: wall particles advance a full dt with their velocity (VMS; prescribed
+    wall motion), else they stay where they are (ISPH)."""
+    fl = (state.kind == FLUID)[:, None]
+    if walls_move:
+        step = torch.where(fl, 0.5 * dt, dt) if midpoint else dt
+        return state.x + step * v
+    c = 0.5 * dt if midpoint else dt
+    return state.x + c * torch.where(fl, v, torch.zeros_like(v))
+
+
 def kick(state: ParticleState, v: torch.Tensor, a: torch.Tensor, dt: float) -> torch.Tensor:
     """v + dt/2 a (N, d); wall rows at ``state.extra['v_wall']`` when the scene moves walls."""
     out = v + 0.5 * dt * a

@@ -46,3 +46,21 @@ def test_kick_drift_kick_constant_acceleration_is_exact():
     assert torch.allclose(out.v, torch.where(fl, s.v + dt * a, 0.0), rtol=0, atol=1e-15)
     assert r["dv_dt"] is a
     assert torch.equal(kick(s, s.v, a, dt), torch.where(fl, s.v + 0.5 * dt * a, 0.0))
+
+
+def test_closing_drift_fixed_and_moving_walls():
+    """Midpoint: fluid x^{n+1/2} + dt/2 v; walls stay (ISPH) or advance dt v (VMS); Euler: dt v."""
+    import torch as th
+
+    from torchsph.integrate import closing_drift
+    from torchsph.state import FLUID, WALL, make_state
+
+    x = th.tensor([[0.0, 0.0], [1.0, 0.0]], dtype=th.float64)
+    s = make_state(x, rho0=1.0, dx=0.1, kind=th.tensor([FLUID, WALL]))
+    v = th.tensor([[2.0, 0.0], [0.0, 4.0]], dtype=th.float64)
+    fixed = closing_drift(s, v, 0.1, midpoint=True, walls_move=False)
+    moving = closing_drift(s, v, 0.1, midpoint=True, walls_move=True)
+    euler = closing_drift(s, v, 0.1, midpoint=False, walls_move=True)
+    assert th.allclose(fixed, th.tensor([[0.1, 0.0], [1.0, 0.0]], dtype=th.float64))
+    assert th.allclose(moving, th.tensor([[0.1, 0.0], [1.0, 0.4]], dtype=th.float64))
+    assert th.allclose(euler, th.tensor([[0.2, 0.0], [1.0, 0.4]], dtype=th.float64))

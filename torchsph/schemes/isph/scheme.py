@@ -36,7 +36,7 @@ import torch
 
 from ...consistent import Operators
 from ...distributed.solve import HaloOperator, halo_sync, solve_poisson
-from ...integrate import half_drift
+from ...integrate import closing_drift, half_drift
 from ...linalg import JacobiPreconditioner, ParticleLaplacian, SolveInfo, SolveResult, cg
 from ...linalg.adjoint import solve_with_adjoint
 from ...operators import (
@@ -277,8 +277,8 @@ class ISPH(Scheme):
             mo.shifting_correction or self.projection.density == "continuity"
         ):
             (u_new,) = halo_sync(self.domain, u_new)  # their neighbours' u^{n+1}
-        c = 0.5 * dt if mo.time_integration == "midpoint" else dt
-        x_new = state.x + c * torch.where(fl, u_new, torch.zeros_like(u_new))
+        midpoint = mo.time_integration == "midpoint"
+        x_new = closing_drift(state, u_new, dt, midpoint=midpoint, walls_move=False)
         rho_new = self.density_update(state, pairs, geo, u_new, eq.surface, dt)
         if mo.shifting > 0:
             dr = self.shift(state, pairs, V, dt, eq.surface, eq.normal)

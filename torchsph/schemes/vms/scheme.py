@@ -23,7 +23,7 @@ from ...distributed.solve import (
     owned_sum,
     unanchored_roots,
 )
-from ...integrate import half_drift
+from ...integrate import closing_drift, half_drift
 from ...linalg.adjoint import solve_with_adjoint
 from ...linalg.krylov import SolverError, bicgstab, gmres
 from ...neighbourhood import Neighbourhood
@@ -482,8 +482,7 @@ class VMS(Scheme):
         if self.wall_model.wall_guard > 0 and sysm.has_walls:
             v_new = self.guard(state, pairs, v_new)
         p_new = sysm.pressure(X[:, d])
-        step_x = torch.where(fluid[:, None], 0.5 * dt, dt) if half else dt  # walls: full step
-        x_new = state.x + step_x * v_new
+        x_new = closing_drift(state, v_new, dt, midpoint=half, walls_move=True)
         if self.shifting.shifting > 0:
             dr = self.shift(state, pairs, sysm, dt)
             x_new = x_new + dr
