@@ -30,7 +30,12 @@ def _view_args(p: argparse.ArgumentParser) -> None:
         default=None,
         help="keep particles with |x_n - POS| < THICKNESS (default: particle spacing)",
     )
-    g.add_argument("--normal", default="z", help="axis normal to the picture: x, y or z")
+    g.add_argument(
+        "--normal",
+        default=None,
+        choices=("x", "y", "z"),
+        help="axis normal to the picture (default y: a side view, z up)",
+    )
     g.add_argument("--project", action="store_true", help="project all particles instead")
 
 

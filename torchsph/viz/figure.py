@@ -4,6 +4,7 @@ not jitter; frame titles; the ``ax.scatter(rasterized=True)`` alternative to the
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -12,7 +13,16 @@ import numpy as np
 from .render import AXES, MAX_SPLAT_PX, WALL_RGBA, View
 from .source import FIELDS, Run
 
-__all__ = ["Canvas", "frame_title", "matplotlib_agg", "save_figure", "scatter_particles"]
+__all__ = [
+    "Canvas",
+    "frame_title",
+    "matplotlib_agg",
+    "save_figure",
+    "scatter_particles",
+    "time_label",
+    "title_lines",
+    "view_label",
+]
 
 _CMAPS = {
     "speed": "viridis",
@@ -41,19 +51,52 @@ def _field_label(fieldname: str) -> str:
     return f"{label} [{units}]" if units else label
 
 
+def time_label(t: float, interval: float) -> str:
+    """``t = 0.50 s``: the frame time [s] to the decimals that resolve the frame interval
+    ``interval`` [s] (a frame written at 0.5001 s for an output time of 0.5 s reads 0.50 s
+    with frames 0.05 s apart); 4 significant digits where the interval is unknown."""
+    if not np.isfinite(t):
+        return ""
+    if not (np.isfinite(interval) and interval > 0):
+        return f"t = {t:.4g} s"
+    decimals = max(0, math.ceil(-math.log10(interval) - 1e-9))
+    return f"t = {t:.{decimals}f} s"
+
+
+def view_label(view: View) -> str:
+    """The second title line of a 3D picture: ``side view: slice y = 0.15 ± 0.05 m`` (slice
+    position and half-thickness [m]; normal x, y, z: end, side, plan view), or the
+    projection axis."""
+    ax = AXES[view.normal]
+    kind = {"x": "end view", "y": "side view", "z": "plan view"}[ax]
+    if view.project:
+        return f"{kind}: projection along {ax}"
+    c, th = view.center, view.thickness
+    return f"{kind}: slice {ax} = {c:.3g} ± {th:.2g} m"
+
+
 def frame_title(run: Run, k: int, dim: int, view: View) -> str:
+    """Title of frame ``k``: scene, time, frame index; the view of a 3D run (``view`` with its
+    slice resolved, :func:`~torchsph.viz.render.resolve_slice`); for one per-rank file, that
+    it holds that rank's particles only."""
     fr = run.frames[k]
-    ts = f"t = {fr.t:.4g} s" if np.isfinite(fr.t) else f"frame {fr.name}"
-    s = f"{run.scene}   {ts}   (frame {k}/{len(run.frames) - 1})"
+    ts = time_label(fr.t, run.frame_interval()) or f"frame {fr.name}"
+    lines = [f"{run.scene}   {ts}   (frame {k}/{len(run.frames) - 1})"]
     if dim == 3:
-        ax = AXES[view.normal]
-        s += f"\n{'projection along ' + ax if view.project else 'slice ' + ax}"
-    return s
+        lines.append(view_label(view))
+    if run.rank is not None:
+        lines.append(f"rank {run.rank}'s particles only (open the run folder for all ranks)")
+    return "\n".join(lines)
 
 
-# fixed margins in inches (left, right incl. colour bar, bottom, top for 1 / 2 title lines)
+def title_lines(run: Run, dim: int) -> int:
+    """Lines of :func:`frame_title` (the canvas keeps room for them)."""
+    return 1 + (dim == 3) + (run.rank is not None)
+
+
+# fixed margins in inches (left, right incl. colour bar, bottom, top per title line)
 _MARGIN_L, _MARGIN_R, _MARGIN_B = 0.85, 1.45, 0.6
-_MARGIN_T = {2: 0.5, 3: 0.75}
+_MARGIN_T0, _MARGIN_T_LINE = 0.25, 0.25
 _CBAR_PAD, _CBAR_W = 0.15, 0.18
 
 
@@ -65,18 +108,20 @@ class Canvas:
     frames do not jitter.
     """
 
-    def __init__(self, extent, size, dpi, fieldname, lims, dim, view):
+    def __init__(self, extent, size, dpi, fieldname, lims, dim, view, *, lines=1, extend="neither"):
+        """``lines``: title lines to leave room for; ``extend``: colour bar arrows at the ends
+        of ``lims`` that clip the data (``neither|min|max|both``)."""
         matplotlib, Figure, FigureCanvasAgg = matplotlib_agg()
         from matplotlib.cm import ScalarMappable
         from matplotlib.colors import Normalize
 
+        top = _MARGIN_T0 + _MARGIN_T_LINE * lines
         if size is None:
-            size = _auto_size(extent, dim)
+            size = _auto_size(extent, top)
         self.fig = Figure(figsize=size, dpi=dpi)
         FigureCanvasAgg(self.fig)
         self.extent = extent
         W, H = (float(v) for v in size)
-        top = _MARGIN_T[3 if dim == 3 else 2]
         aw = max(W - _MARGIN_L - _MARGIN_R, 0.2 * W)
         ah = max(H - _MARGIN_B - top, 0.2 * H)
         ar = (extent[3] - extent[2]) / max(extent[1] - extent[0], 1e-300)
@@ -101,7 +146,7 @@ class Canvas:
         self.ax.set_xlim(extent[0], extent[1])
         self.ax.set_ylim(extent[2], extent[3])
         sm = ScalarMappable(norm=self.norm, cmap=self.cmap)
-        self.fig.colorbar(sm, cax=cax, label=_field_label(fieldname))
+        self.fig.colorbar(sm, cax=cax, label=_field_label(fieldname), extend=extend)
         self.title = self.ax.set_title("")
 
     def raster_shape(self, dx: float) -> tuple[int, int]:
@@ -116,10 +161,10 @@ class Canvas:
         return ny, nx
 
 
-def _auto_size(extent, dim: int) -> tuple[float, float]:
-    """Figure size in inches that suits the data aspect ratio (colour bar on the right)."""
+def _auto_size(extent, top: float) -> tuple[float, float]:
+    """Figure size in inches that suits the data aspect ratio (colour bar on the right, a
+    top margin of ``top`` inches)."""
     ar = (extent[3] - extent[2]) / max(extent[1] - extent[0], 1e-300)
-    top = _MARGIN_T[3 if dim == 3 else 2]
     aw = 8.0 - _MARGIN_L - _MARGIN_R
     w, h = 8.0, aw * ar + _MARGIN_B + top
     if h > 9.0:  # tall domain: fix the height, narrow the figure

@@ -12,15 +12,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .figure import Canvas, frame_title
+from .figure import Canvas, frame_title, title_lines
 from .render import (
     View,
+    colour_extend,
     colour_range,
     fluid_spacing,
     frame_extent,
     make_view,
     rasterise,
     reduce_view,
+    resolve_slice,
 )
 from .source import Run, VizError, check_field, open_run, read_frame
 
@@ -41,9 +43,11 @@ def _output(run: Run, field: str, out) -> Path:
 
 
 def _common_frame(run: Run, field: str, view: View, vmin, vmax):
-    """Particle spacing [m] (first frame), extent over all frames and the colour range."""
+    """Particle spacing [m] and slice position (first frame), extent over all frames, the
+    colour range and the colour bar's ``extend`` (the ends that clip some frame's values)."""
     x, wall, val = read_frame(run, 0, field)
     dx = fluid_spacing(x, wall)
+    view = resolve_slice(x, wall, run.dim, view, dx)
     rng = np.random.default_rng(0)
     lo = np.full(2, np.inf)
     hi = np.full(2, -np.inf)
@@ -59,12 +63,13 @@ def _common_frame(run: Run, field: str, view: View, vmin, vmax):
         if v.size > per_frame:
             v = rng.choice(v, per_frame, replace=False)
         samples.append(v)
-    lims = colour_range(field, np.concatenate(samples), vmin, vmax)
+    sample = np.concatenate(samples)
+    lims = colour_range(field, sample, vmin, vmax)
     if np.isfinite(lo).all():
         extent = frame_extent(np.array([lo[0], hi[0]]), np.array([lo[1], hi[1]]), dx)
     else:
         extent = (0.0, 1.0, 0.0, 1.0)
-    return dx, extent, lims
+    return dx, view, extent, lims, colour_extend(sample, lims)
 
 
 def animate(
@@ -78,12 +83,14 @@ def animate(
     slice_at: float | None = None,
     thickness: float | None = None,
     project: bool = False,
-    normal: str = "z",
+    normal: str | None = None,
     vmin: float | None = None,
     vmax: float | None = None,
     progress: bool = True,
 ) -> Path:
-    """Animation of all frames with a fixed colour range and extent (GIF or MP4)."""
+    """Animation of all frames with a fixed colour range, extent and slice (GIF or MP4); the
+    options as :func:`~torchsph.viz.plot.plot_frame`'s (the slice position of a 3D run is
+    fixed from the first frame)."""
     from matplotlib import animation
     from tqdm.auto import tqdm
 
@@ -93,8 +100,9 @@ def animate(
         check_field(field, run.dim)
         view = make_view(normal, project, slice_at, thickness)
         out = _output(run, field, out)
-        dx, extent, lims = _common_frame(run, field, view, vmin, vmax)
-        cv = Canvas(extent, size, dpi, field, lims, run.dim, view)
+        dx, view, extent, lims, extend = _common_frame(run, field, view, vmin, vmax)
+        lines = title_lines(run, run.dim)
+        cv = Canvas(extent, size, dpi, field, lims, run.dim, view, lines=lines, extend=extend)
         cv.title.set_text(frame_title(run, 0, run.dim, view))
         shape = cv.raster_shape(dx)
         if out.suffix.lower() == ".gif":

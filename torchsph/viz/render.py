@@ -10,7 +10,7 @@ value through the colour map; wall pixels are grey.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -21,6 +21,7 @@ __all__ = [
     "MAX_SPLAT_PX",
     "WALL_RGBA",
     "View",
+    "colour_extend",
     "colour_limits",
     "colour_range",
     "fluid_spacing",
@@ -29,10 +30,13 @@ __all__ = [
     "particle_spacing",
     "rasterise",
     "reduce_view",
+    "resolve_slice",
+    "SIDE_NORMAL",
 ]
 
 WALL_RGBA = (0.55, 0.55, 0.55, 1.0)
 AXES = "xyz"
+SIDE_NORMAL = "y"  # default normal of a 3D picture: a side view, gravity (z) up the picture
 MAX_SPLAT_PX = 12.0  # particle spacing (raster px) above which the raster is coarsened
 
 
@@ -40,7 +44,7 @@ MAX_SPLAT_PX = 12.0  # particle spacing (raster px) above which the raster is co
 class View:
     """How a 3D frame is reduced to a plane (unused for 2D)."""
 
-    normal: int = 2  # axis index normal to the picture plane
+    normal: int = 1  # axis index normal to the picture plane (default y: a side view)
     project: bool = False  # project all particles instead of slicing
     center: float | None = None  # slice position along the normal (None: middle of fluid)
     thickness: float | None = None  # keep |x_n - center| < thickness (None: particle spacing)
@@ -102,16 +106,25 @@ def particle_spacing(x: np.ndarray) -> float:
     return float(dx) if np.isfinite(dx) and dx > 0 else float(ext.max() / max(n, 1))
 
 
+def resolve_slice(x, wall, dim: int, view: View, dx: float) -> View:
+    """``view`` with its slice position and half-thickness filled in for a 3D slice: the
+    middle of the fluid's extent along the normal [m] and one particle spacing ``dx`` [m]."""
+    if dim != 3 or view.project:
+        return view
+    zn = x[:, view.normal]
+    zsrc = zn[~wall] if (~wall).any() else zn
+    c = view.center if view.center is not None else 0.5 * (zsrc.min() + zsrc.max())
+    th = view.thickness if view.thickness is not None else dx
+    return replace(view, center=float(c), thickness=float(th))
+
+
 def reduce_view(x, wall, val, dim: int, view: View, dx: float):
-    """Slice or project a 3D frame onto its picture plane; returns 2D coords."""
+    """Slice (``|x_n - c| < thickness``) or project a 3D frame onto its picture plane;
+    returns the 2D coordinates, wall mask and values of the particles kept."""
     a, b = view.plane_axes(dim)
     if dim == 3 and not view.project:
-        zn = x[:, view.normal]
-        fl = ~wall
-        zsrc = zn[fl] if fl.any() else zn
-        c = view.center if view.center is not None else 0.5 * (zsrc.min() + zsrc.max())
-        th = view.thickness if view.thickness is not None else dx
-        keep = np.abs(zn - c) < th
+        v = resolve_slice(x, wall, dim, view, dx)
+        keep = np.abs(x[:, v.normal] - v.center) < v.thickness
         x, wall, val = x[keep], wall[keep], val[keep]
     return x[:, a], x[:, b], wall, val
 
@@ -204,8 +217,10 @@ def frame_extent(px, py, dx) -> tuple[float, float, float, float]:
     return float(x0 - pad), float(x1 + pad), float(y0 - pad), float(y1 + pad)
 
 
-def make_view(normal: str, project: bool, slice_at, thickness) -> View:
-    """The :class:`View` of the user's options (normal axis ``x|y|z``); VizError if invalid."""
+def make_view(normal: str | None, project: bool, slice_at, thickness) -> View:
+    """The :class:`View` of the user's options (normal axis ``x|y|z``, None: ``y``, a side
+    view); VizError if invalid."""
+    normal = SIDE_NORMAL if normal is None else normal
     if normal not in AXES:
         raise VizError(f"unknown slice normal {normal!r}; allowed: x, y, z")
     if thickness is not None and not thickness > 0:
@@ -226,3 +241,15 @@ def colour_range(fieldname: str, vals: np.ndarray, vmin=None, vmax=None) -> tupl
     if not lims[1] > lims[0]:
         raise VizError(f"empty colour range: vmin={lims[0]:g} >= vmax={lims[1]:g}")
     return lims
+
+
+def colour_extend(vals: np.ndarray, lims: tuple[float, float]) -> str:
+    """Colour bar ``extend`` (``neither|min|max|both``): which ends of the range ``lims``
+    clip finite values of ``vals`` (an arrow on the bar says the colours saturate there)."""
+    vals = vals[np.isfinite(vals)]
+    if vals.size == 0:
+        return "neither"
+    below, above = bool(vals.min() < lims[0]), bool(vals.max() > lims[1])
+    return {(False, False): "neither", (True, False): "min", (False, True): "max"}.get(
+        (below, above), "both"
+    )

@@ -52,7 +52,9 @@ class Frame:
 
 class Run:
     """An open run for pictures: ``frames`` (readable, time order), ``dim``, ``scene``, the
-    output ``stem`` and ``path``; a context manager around its :class:`RunFile`."""
+    output ``stem`` and ``path``, ``rank`` (the rank of one per-rank file opened alone: its
+    frames hold that rank's particles only; None for a whole run); a context manager around
+    its :class:`RunFile`."""
 
     def __init__(self, rf: RunFile) -> None:
         self.file = rf
@@ -61,6 +63,7 @@ class Run:
         self.frames = [Frame(n, float(t)) for n, t in zip(rf.frames(), rf.times(), strict=True)]
         self.dim: int = rf.dim
         self.scene: str = rf.scene
+        self.rank: int | None = rf.rank
 
     def close(self) -> None:
         self.file.close()
@@ -86,6 +89,11 @@ class Run:
     def n_particles(self, k: int) -> int:
         """Rows of readable frame ``k`` (without reading it)."""
         return int(self.file.frame_fields(self.frames[k].name)["x"][0][0])
+
+    def frame_interval(self) -> float:
+        """Median time between frames [s] (NaN for fewer than two timed frames)."""
+        t = np.sort([fr.t for fr in self.frames if np.isfinite(fr.t)])
+        return float(np.median(np.diff(t))) if t.size > 1 else float("nan")
 
     def frame_range(self) -> str:
         n = len(self.frames)
