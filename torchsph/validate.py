@@ -253,7 +253,50 @@ def metrics(
     return out
 
 
+# drawing order: the band under the model, the experiment on top of both
+Z_BAND, Z_MODEL, Z_EXPERIMENT = 1, 2, 3
+EXP_STYLE = dict(color="black", lw=1.1, zorder=Z_EXPERIMENT)
+
+
+def _clip_marker(a, t_star, P, top: float) -> None:
+    """Where the model's P* leaves the axes (a spike above ``top``): a marker at the top edge
+    with its peak value, so the axes can show the experiment at a readable scale."""
+    over = P > top
+    if not over.any():
+        return
+    k = int(np.argmax(P))
+    a.plot(t_star[k], top, marker="^", color="C0", ms=5, clip_on=False, zorder=Z_EXPERIMENT)
+    a.annotate(
+        f"{P[k]:.1f}",
+        (t_star[k], top),
+        xytext=(3, -9),
+        textcoords="offset points",
+        fontsize=7,
+        color="C0",
+    )
+
+
+def _pressure_panel(a, s: str, t_star, P, e, m: dict, x_max: float) -> None:
+    """Sensor ``s``: the 100-run peak band, the model's filtered P*, the experiment on top."""
+    lo, hi = m["sensors"][s]["exp_band_P*"]
+    a.axhspan(
+        lo, hi, color="C1", alpha=0.25, lw=0, zorder=Z_BAND, label="exp. peak band (100 runs)"
+    )
+    a.plot(t_star, P, color="C0", lw=0.8, alpha=0.9, zorder=Z_MODEL, label="model")
+    e = e[e[:, 0] <= x_max]
+    a.plot(e[:, 0], e[:, 1], label="experiment (Fig. 18; levels Fig. 16)", **EXP_STYLE)
+    top = 1.25 * max(hi, float(e[:, 1].max()) if len(e) else hi, 1.0)
+    bottom = min(-0.1 * top, float(np.min(P[t_star <= x_max], initial=0.0)))
+    a.set_ylim(max(bottom, -0.5 * top), top)
+    _clip_marker(a, t_star, P, top)
+    v = m["sensors"][s]
+    a.set_title(f"{s}   peak P* {v['peak_P*']:.2f} (band {lo:.2f}-{hi:.2f})", fontsize=9)
+
+
 def plot(run: Path, m: dict, png: Path, *, data: Path = DATA, window: float = 1e-3) -> None:
+    """The comparison figure: pressure sensors S1-S4 (P*, filtered over ``window`` [s]) over
+    the experiment's peak band, gauges H1-H4 (h/H), each with the experiment drawn on top;
+    the x axis to ``m["t_star_max"]`` (default t* = 8); one legend below the panels."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -262,29 +305,40 @@ def plot(run: Path, m: dict, png: Path, *, data: Path = DATA, window: float = 1e
     with RunFile(run) as rf:
         pr = _probes(rf)
     H, g, rho = 0.3, 9.81, 1000.0
-    ts = math.sqrt(H / g)
-    t_star = pr["t"] / ts
+    t_star = pr["t"] / math.sqrt(H / g)
+    x_max = T_STAR_MAX if m.get("t_star_max") is None else float(m["t_star_max"])
+    keep = t_star <= x_max
+    t_star = t_star[keep]
     exp = experiment(data)
-    fig, axes = plt.subplots(2, 4, figsize=(15, 6), sharex=True)
-    for a, s in zip(axes[0], PEAK_STATS_MBAR):
-        e = exp["pressure"][s]
-        a.plot(e[:, 0], e[:, 1], color="0.5", lw=0.7, label="experiment (Fig. 18)")
-        P = _moving_average(pr["t"], pr[s] / (rho * g * H), window)
-        a.plot(t_star, P, color="C0", lw=1.0, label=f"{m['scheme']} dx={m['dx']:g}")
-        lo, hi = m["sensors"][s]["exp_band_P*"]
-        a.axhspan(lo, hi, color="C1", alpha=0.2, label="peak band (100 runs)")
-        a.set_title(f"{s}: peak {m['sensors'][s]['peak_P*']:.2f}")
-        a.set_ylabel("P* = p/(rho g H)")
-        a.set_xlim(0, T_STAR_MAX)
-    axes[0][0].legend(fontsize=7)
-    for a, gname in zip(axes[1], exp["level"]):
+    fig, axes = plt.subplots(2, 4, figsize=(15, 6.4), sharex=True, layout="constrained")
+    for a, s in zip(axes[0], PEAK_STATS_MBAR, strict=True):
+        P = _moving_average(pr["t"], pr[s] / (rho * g * H), window)[keep]
+        _pressure_panel(a, s, t_star, P, exp["pressure"][s], m, x_max)
+    for a, gname in zip(axes[1], exp["level"], strict=True):
+        a.plot(t_star, pr[gname][keep] / H, color="C0", lw=0.9, zorder=Z_MODEL)
         for k, e in enumerate(exp["level"][gname]):
-            a.plot(e[:, 0], e[:, 1], color="0.5", lw=0.7, ls="-" if k == 0 else "--")
-        a.plot(t_star, pr[gname] / H, color="C0", lw=1.0)
-        a.set_title(f"{gname}: RMS {m['gauges'][gname]['rms_h/H_mean']:.3f}")
-        a.set_ylabel("h/H")
-        a.set_xlabel("t* = t sqrt(g/H)")
-    fig.tight_layout()
+            e = e[e[:, 0] <= x_max]  # the y range follows what the x range shows
+            a.plot(e[:, 0], e[:, 1], ls="-" if k == 0 else "--", **EXP_STYLE)
+        a.set_title(f"{gname}   RMS error h/H {m['gauges'][gname]['rms_h/H_mean']:.3f}", fontsize=9)
+        a.set_xlabel("t* = t (g/H)^1/2  [-]")
+    for a in axes.ravel():
+        a.set_xlim(0.0, x_max)
+        a.grid(True, alpha=0.3)
+    axes[0][0].set_ylabel("P* = p / (rho g H)  [-]")
+    axes[1][0].set_ylabel("h / H  [-]")
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    handles.append(plt.Line2D([], [], ls="--", **EXP_STYLE))
+    labels = [
+        f"{m['scheme']}, dx = {m['dx']:g} m ({window * 1e3:g} ms moving average)"
+        if lab == "model"
+        else lab
+        for lab in labels
+    ] + ["experiment, a second repetition (Fig. 16)"]
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=8, frameon=False)
+    fig.suptitle(
+        "Lobovsky et al. (2014) dam break, H = 300 mm: wall pressure (top), water level (bottom)",
+        fontsize=11,
+    )
     fig.savefig(png, dpi=110)
     plt.close(fig)
 
