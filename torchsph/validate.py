@@ -293,10 +293,12 @@ def _pressure_panel(a, s: str, t_star, P, e, m: dict, x_max: float) -> None:
     a.set_title(f"{s}   peak P* {v['peak_P*']:.2f} (band {lo:.2f}-{hi:.2f})", fontsize=9)
 
 
-def plot(run: Path, m: dict, png: Path, *, data: Path = DATA, window: float = 1e-3) -> None:
-    """The comparison figure: pressure sensors S1-S4 (P*, filtered over ``window`` [s]) over
-    the experiment's peak band, gauges H1-H4 (h/H), each with the experiment drawn on top;
-    the x axis to ``m["t_star_max"]`` (default t* = 8); one legend below the panels."""
+def comparison_figure(run: Path, m: dict, *, data: Path = DATA, window: float = 1e-3):
+    """The comparison figure (a matplotlib Figure on the Agg backend): pressure sensors S1-S4
+    (P* = p / (rho g H), filtered over ``window`` [s]) over the experiment's 100-run peak band,
+    gauges H1-H4 (h/H) against t* = t (g/H)^1/2, each with the experiment drawn on top of the
+    model (zorder :data:`Z_EXPERIMENT`); the x axis and the model's curves to
+    ``m["t_star_max"]`` (default t* = 8); one legend below the panels, none on them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -339,6 +341,14 @@ def plot(run: Path, m: dict, png: Path, *, data: Path = DATA, window: float = 1e
         "Lobovsky et al. (2014) dam break, H = 300 mm: wall pressure (top), water level (bottom)",
         fontsize=11,
     )
+    return fig
+
+
+def plot(run: Path, m: dict, png: Path, *, data: Path = DATA, window: float = 1e-3) -> None:
+    """Write :func:`comparison_figure` to ``png`` (110 dpi)."""
+    import matplotlib.pyplot as plt
+
+    fig = comparison_figure(run, m, data=data, window=window)
     fig.savefig(png, dpi=110)
     plt.close(fig)
 

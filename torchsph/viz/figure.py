@@ -146,7 +146,7 @@ class Canvas:
         self.ax.set_xlim(extent[0], extent[1])
         self.ax.set_ylim(extent[2], extent[3])
         sm = ScalarMappable(norm=self.norm, cmap=self.cmap)
-        self.fig.colorbar(sm, cax=cax, label=_field_label(fieldname), extend=extend)
+        self.cbar = self.fig.colorbar(sm, cax=cax, label=_field_label(fieldname), extend=extend)
         self.title = self.ax.set_title("")
 
     def raster_shape(self, dx: float) -> tuple[int, int]:
