@@ -145,7 +145,12 @@ def frame_series(run: Run) -> list[dict]:
 
 
 def _is_constant(raw: np.ndarray) -> bool:
-    return raw.shape[0] > 1 and bool(np.all(raw == raw[:1]))
+    """All rows equal (floats to 1e-9 relative: a fluid mass summed in another order)."""
+    if raw.shape[0] < 2:
+        return False
+    if raw.dtype.kind == "f":
+        return bool(np.allclose(raw, raw[:1], rtol=1e-9, atol=0.0, equal_nan=True))
+    return bool(np.all(raw == raw[:1]))
 
 
 def _value(c: dict) -> str:
@@ -200,7 +205,9 @@ def _draw(ax, p: dict, t_end: float) -> None:
         for j in range(ys.shape[1]):
             ax.plot(x, ys[:, j], lw=0.9, label=label if ys.shape[1] == 1 else f"{label}[{j}]")
             n += 1
-    if p["log"] and min(np.nanmin(c[2]) for c in p["curves"]) > 0:
+    lo = min(np.nanmin(c[2]) for c in p["curves"])
+    hi = max(np.nanmax(c[2]) for c in p["curves"])
+    if p["log"] and lo > 0 and hi > 10.0 * lo:  # log where positive and over a decade
         ax.set_yscale("log")
     else:
         ax.ticklabel_format(axis="y", useOffset=False)
@@ -235,7 +242,8 @@ def _run_title(run: Run, t_end: float) -> str:
         if isinstance(sc, dict) and "dx" in sc:
             what.append(f"dx = {float(sc['dx']):g} m")
     head = run.scene + (f" ({', '.join(what)})" if what else "")
-    return f"{head}: {run.path.name}, {len(run.frames)} frames to t = {t_end:.4g} s"
+    name = run.path.name if run.file.ranks == 1 else f"{run.stem} ({run.file.ranks} rank files)"
+    return f"{head}: {name}, {len(run.frames)} frames to t = {t_end:.4g} s"
 
 
 def report(path, out=None, *, dpi: int = 120) -> Path:
