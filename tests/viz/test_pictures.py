@@ -39,12 +39,13 @@ def test_3d_default_is_a_side_view_titled_with_its_slice(tmp_path):
         assert v.center == pytest.approx(0.5 * (x[~wall, 1].min() + x[~wall, 1].max()))
         assert v.thickness == pytest.approx(dx)
         title = frame_title(r, 2, 3, v)
-    assert f"side view: slice y = {v.center:.3g} ± {dx:.2g} m" in title
+    d = max(0, int(np.ceil(-np.log10(dx))) + 1)
+    assert f"side view: slice y = {v.center:.{d}f} ± {dx:.{d}f} m" in title
     with open_run(run) as r:
         t_plan = frame_title(
             r, 2, 3, resolve_slice(x, wall, 3, make_view("z", False, 0.3, 0.1), dx)
         )
-    assert "plan view: slice z = 0.3 ± 0.1 m" in t_plan
+    assert "plan view: slice z = 0.30 ± 0.10 m" in t_plan
     assert viz.plot_frame(run, out=tmp_path / "side.png").exists()
 
 

@@ -64,15 +64,16 @@ def time_label(t: float, interval: float) -> str:
 
 
 def view_label(view: View) -> str:
-    """The second title line of a 3D picture: ``side view: slice y = 0.15 ± 0.05 m`` (slice
-    position and half-thickness [m]; normal x, y, z: end, side, plan view), or the
-    projection axis."""
+    """The second title line of a 3D picture: ``side view: slice y = 0.150 ± 0.044 m`` (slice
+    position and half-thickness [m], to the decimals of two significant digits of the
+    thickness; normal x, y, z: end, side, plan view), or the projection axis."""
     ax = AXES[view.normal]
     kind = {"x": "end view", "y": "side view", "z": "plan view"}[ax]
     if view.project:
         return f"{kind}: projection along {ax}"
     c, th = view.center, view.thickness
-    return f"{kind}: slice {ax} = {c:.3g} ± {th:.2g} m"
+    d = max(0, math.ceil(-math.log10(th)) + 1)  # two significant digits of the thickness
+    return f"{kind}: slice {ax} = {c:.{d}f} ± {th:.{d}f} m"
 
 
 def frame_title(run: Run, k: int, dim: int, view: View) -> str:
