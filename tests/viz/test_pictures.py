@@ -115,7 +115,7 @@ def test_report_panels_grouped_with_units_no_constant_series(tmp_path):
         ps, constant = panels(r)
     by_key = {p["key"]: p for p in ps}
     # the steps' wall time and the set-up share one panel in seconds
-    assert [c[0] for c in by_key["wall"]["curves"]] == ["solve", "preconditioner set-up"]
+    assert [c[0] for c in by_key["wall"]["curves"]] == ["solve (total)", "preconditioner set-up"]
     assert by_key["wall"]["units"] == "s" and by_key["wall"]["log"]
     # the pressure sensors on one panel [Pa], the gauge on another [m]: never Pa and m together
     assert [c[0] for c in by_key["pressure"]["curves"]] == ["P1", "P2"]

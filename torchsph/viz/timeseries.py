@@ -1,7 +1,7 @@
 """``torchsph report RUN``: the run's time series as grouped panels with units (PNG).
 
 Each panel is one quantity with its units, its related columns as curves of one panel (the
-wall time of a step and of its set-up; the pressure-system rows: unknowns, Dirichlet surface
+wall time of a step and of its set-up; the linear-system rows: unknowns, Dirichlet surface
 rows, pinned isolated rows; the four wall pressure sensors; the four water-level gauges), in
 the order: time stepping, linear solver, flow, probes, then any column the report does not
 know (titled by its name, with its ``units`` attribute). Columns that do not change over the
@@ -32,7 +32,9 @@ PANELS: dict[str, tuple[str, str, bool]] = {
     "wall": ("linear-solve wall time per step", "s", True),
     "iterations": ("linear-solver iterations per step", "", False),
     "residual": ("final relative residual of the linear solve", "", True),
-    "rows": ("pressure-system rows", "particles", False),
+    "rows": ("linear-system rows", "particles", False),
+    "beta": ("VMS stabilisation beta", "", False),
+    "op_fallback": ("particles on the fallback operators", "particles", False),
     "failures": ("solver failures (cumulative)", "steps", False),
     "ke": ("kinetic energy of the fluid", "J", False),
     "speed": ("max fluid speed", "m/s", False),
@@ -46,7 +48,8 @@ PANELS: dict[str, tuple[str, str, bool]] = {
 #: column name -> (panel key, curve label)
 COLUMNS: dict[str, tuple[str, str]] = {
     "dt": ("dt", "dt"),
-    "seconds": ("wall", "solve"),
+    "seconds": ("wall", "solve (total)"),
+    "solve_seconds": ("wall", "Krylov iterations"),
     "setup_seconds": ("wall", "preconditioner set-up"),
     "iterations": ("iterations", "iterations"),
     "iters": ("iterations", "iterations"),
@@ -55,6 +58,10 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "unknowns": ("rows", "unknowns"),
     "dirichlet": ("rows", "Dirichlet (free surface)"),
     "isolated": ("rows", "pinned (isolated)"),
+    "n_dirichlet": ("rows", "Dirichlet (free surface)"),
+    "n_pinned": ("rows", "pinned (isolated)"),
+    "beta": ("beta", "beta"),
+    "operator_fallback": ("op_fallback", "fallback operators"),
     "converged": ("failures", "not converged"),
     "fallback": ("failures", "fallback solves"),
     "kinetic_energy": ("ke", "kinetic energy"),
@@ -68,6 +75,8 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "front": ("front", "front"),
 }
 _SKIP = ("t", "step")  # the time axis and step counters
+_MULTI = ("wall", "rows", "failures", "removed", "pressure", "level")  # curves named in a legend
+_FLAGS = ("converged", "fallback")  # per-step flags (bool, or 0/1 integers)
 
 
 def _probe_panel(name: str, units: str | None) -> str:
@@ -94,8 +103,9 @@ def series_curves(run: Run, group: str) -> list[dict]:
             continue
         raw = np.asarray(d)
         y = raw.astype(float)
-        if raw.dtype.kind == "b":  # a flag: cumulative count of the failing steps
-            y = np.cumsum(~raw if n == "converged" else raw, axis=0).astype(float)
+        if n in _FLAGS or raw.dtype.kind == "b":  # a flag: cumulative count of failing steps
+            bad = raw == 0 if n == "converged" else raw != 0
+            y = np.cumsum(bad, axis=0).astype(float)
         x = t if t is not None and len(t) == y.shape[0] else np.arange(y.shape[0], dtype=float)
         if group == "probes":
             key, label = _probe_panel(n, units.get(n)), n
@@ -224,7 +234,7 @@ def _draw(ax, p: dict, t_end: float) -> None:
         ax.set_xlim(0.0, t_end)
     ax.grid(True, alpha=0.3)
     ax.tick_params(labelsize=8)
-    if n > 1:  # beside the axes: a legend never covers a curve
+    if n > 1 or p["key"] in _MULTI:  # beside the axes: a legend never covers a curve
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
 
 
