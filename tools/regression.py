@@ -141,7 +141,32 @@ def main(argv):
             )
 
 
+def compare(names) -> int:
+    """Rerun each case and print its largest relative differences and whether it is bitwise
+    equal to the reference; exit status 1 when any exceeds 1e-12."""
+    import tempfile
+
+    torch.set_num_threads(1)
+    bad = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in names or list(cases()):
+            ref = torch.load(OUT / f"{name}.pt")
+            got = run(name, Path(tmp))
+            diff = max_relative_difference(ref, got)
+            same = ref["t"] == got["t"] and all(
+                torch.equal(ref[k], got[k]) for k in ("x", "v", "p", "rho", "id")
+            )
+            bad += max(diff.values()) > 1e-12
+            cols = " ".join(f"{k} {v:.1e}" for k, v in diff.items())
+            print(
+                f"{name:26s} N = {ref['id'].numel():5d}  bitwise {str(same):5s}  {cols}", flush=True
+            )
+    return 1 if bad else 0
+
+
 if __name__ == "__main__":
-    if len(sys.argv) < 2 or sys.argv[1] != "record":
-        sys.exit("usage: python tools/regression.py record [CASE ...]")
+    if len(sys.argv) < 2 or sys.argv[1] not in ("record", "compare"):
+        sys.exit("usage: python tools/regression.py record|compare [CASE ...]")
+    if sys.argv[1] == "compare":
+        sys.exit(compare(sys.argv[2:]))
     main(sys.argv[1:])
