@@ -33,17 +33,19 @@ def _setup_runtime(rt: dict) -> None:
         rt["device"] = f"cuda:{comm.local_rank() % torch.cuda.device_count()}"
 
 
-def _start(sim, c: dict):
+def _start(sim, c: dict, payload: dict | None):
     """(state, step0, schedule): the checkpoint's with ``restart``, else the scene's."""
     import torch
 
-    from .io.checkpoint import load_checkpoint
+    from .run.restart import check_particles
     from .simulation import DTYPES
 
-    if not c["restart"]:
+    if payload is None:
         return sim.initial_state(), 0, None
+    n0 = sim.scene.state
+    check_particles(payload, c["restart"], n_scene=n0.n, dim=n0.dim)
     return sim.restore(
-        load_checkpoint(c["restart"]),
+        payload,
         device=torch.device(c["runtime"]["device"]),
         dtype=DTYPES[c["runtime"]["dtype"]],
     )
@@ -102,8 +104,28 @@ def _writer(sim, c: dict, state, run_dir: Path, resolved: str, meta: dict):
     return GatheringWriter(sim.domain, writer, derived_fields=kw["derived_fields"])
 
 
-def run_from_config(cfg, run_dir: Path) -> Path:
-    """Run the composed config, writing into ``run_dir``; returns the HDF5 path."""
+def _restart_config(cfg, overrides) -> tuple[dict, dict | None]:
+    """(config, checkpoint payload): with ``restart``, the checkpoint's own config under the
+    command line's ``overrides`` (:func:`torchsph.run.restart.restart_config`)."""
+    from omegaconf import DictConfig, OmegaConf
+
+    from .io.checkpoint import load_checkpoint
+    from .run.restart import restart_config
+
+    c = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    c.pop("hydra", None)
+    path = c.get("restart")
+    if not path or not isinstance(path, str):
+        return c, None
+    payload = load_checkpoint(path)
+    return restart_config(c, payload, path, overrides), payload
+
+
+def run_from_config(cfg, run_dir: Path, overrides=None) -> Path:
+    """Run the composed config, writing into ``run_dir``; returns the HDF5 path.
+
+    ``overrides``: the command line's Hydra overrides; with ``restart`` the keys they do not
+    name come from the checkpoint's config (None: ``cfg`` as given, checked against it)."""
     import torch
     from omegaconf import OmegaConf
 
@@ -111,7 +133,8 @@ def run_from_config(cfg, run_dir: Path) -> Path:
     from .distributed import comm
     from .simulation import Simulation
 
-    c = validate(cfg)
+    c, payload = _restart_config(cfg, overrides)
+    c = validate(c)
     _setup_runtime(c["runtime"])
     rank0 = comm.rank() == 0  # distributed: rank 0 writes, every rank computes
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -123,7 +146,7 @@ def run_from_config(cfg, run_dir: Path) -> Path:
         # small runs: one thread (OpenMP barriers cost more than two threads gain, and far
         # more on a busy machine: measured 20x slower with 2 threads under load)
         torch.set_num_threads(1)
-    state, step0, schedule = _start(sim, c)
+    state, step0, schedule = _start(sim, c, payload)
     meta = _metadata(sim, c, state)
     writer = _writer(sim, c, state, run_dir, resolved, meta)
     out, ckpt = c["output"], run_dir / "checkpoint.pt"
@@ -222,9 +245,10 @@ def _hydra_main(argv: list[str]) -> int:
 
     @hydra.main(config_path="pkg://torchsph.conf", config_name="config", version_base="1.3")
     def task(cfg) -> None:
-        run_dir = Path(HydraConfig.get().runtime.output_dir)
+        hc = HydraConfig.get()
+        run_dir = Path(hc.runtime.output_dir)
         try:
-            path = run_from_config(cfg, run_dir)
+            path = run_from_config(cfg, run_dir, overrides=list(hc.overrides.task))
         except (ConfigError, CheckpointError) as exc:
             print(f"torchsph: error: {exc}", file=sys.stderr)
             result["rc"] = 2

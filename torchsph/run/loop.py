@@ -334,6 +334,7 @@ class RunLoop:
             if sim.domain is not None:  # no collectives on the failure path
                 fail = fail.with_suffix(f".rank{sim.domain.rank}.pt")
                 pl = sim.checkpoint_payload(self.last_good, snapshot=self.good, gather=False)
+                pl["part"] = {"rank": sim.domain.rank, "world": sim.domain.world}  # not whole
             else:
                 pl = sim.checkpoint_payload(self.last_good, snapshot=self.good)
             save_checkpoint(fail, pl)

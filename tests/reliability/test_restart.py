@@ -1,0 +1,62 @@
+"""``restart=``: the checkpoint's own config, refusals of contradicting overrides and of
+per-rank failure checkpoints (issue 24 item 2)."""
+
+import shutil
+
+import h5py
+import pytest
+
+from torchsph.cli import main
+
+TG = ["scene=taylor_green", "scene.dx=0.1", "runtime.threads=1", "output.progress=false"]
+RUN = ["runtime.threads=1", "output.progress=false", "output.max_steps=3"]
+
+
+@pytest.fixture(scope="module")
+def tg_checkpoint(tmp_path_factory):
+    """A 5-step Taylor-Green run at dx = 0.1: its checkpoint."""
+    run_dir = tmp_path_factory.mktemp("tg") / "run"
+    assert main([*TG, "output.max_steps=5", f"hydra.run.dir={run_dir}"]) == 0
+    return run_dir / "checkpoint.pt"
+
+
+def test_restart_continues_the_checkpoints_scene(tmp_path, tg_checkpoint):
+    """Without scene=taylor_green the restart is still Taylor-Green at the stored dx."""
+    rc = main([*RUN, f"restart={tg_checkpoint}", f"hydra.run.dir={tmp_path / 'more'}"])
+    assert rc == 0
+    with h5py.File(tmp_path / "more" / "taylor_green.h5", "r") as f:
+        assert f.attrs["scene"] == "taylor_green" and f.attrs["dx"] == 0.1
+    assert not (tmp_path / "more" / "dam_break.h5").exists()
+
+
+def test_restart_keeps_stored_keys_when_the_scene_is_repeated(tmp_path, tg_checkpoint):
+    rc = main([*RUN, "scene=taylor_green", f"restart={tg_checkpoint}", f"hydra.run.dir={tmp_path}"])
+    assert rc == 0  # the scene's default dx (not 0.1) is not taken as a contradiction
+
+
+@pytest.mark.parametrize(
+    "override, words",
+    [
+        ("scene=dam_break", ["scene = dam_break", "taylor_green"]),
+        ("scene.dx=0.05", ["scene.dx = 0.05", "scene.dx = 0.1"]),
+        ("scene.L=1.2", ["particles", "geometry"]),
+    ],
+)
+def test_restart_refuses_a_contradiction(tmp_path, capsys, tg_checkpoint, override, words):
+    rc = main([*RUN, override, f"restart={tg_checkpoint}", f"hydra.run.dir={tmp_path}"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    for w in [*words, str(tg_checkpoint)]:
+        assert w in err, (w, err)
+
+
+def test_restart_refuses_a_per_rank_failure_checkpoint(tmp_path, capsys, tg_checkpoint):
+    part = tg_checkpoint.with_name("checkpoint.failed.rank1.pt")
+    shutil.copy(tg_checkpoint, part)
+    try:
+        rc = main([*RUN, f"restart={part}", f"hydra.run.dir={tmp_path}"])
+    finally:
+        part.unlink()
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "rank 1" in err and f"restart={tg_checkpoint}" in err, err
