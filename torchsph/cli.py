@@ -121,6 +121,31 @@ def _restart_config(cfg, overrides) -> tuple[dict, dict | None]:
     return restart_config(c, payload, path, overrides), payload
 
 
+def _refuse_finished_run(run_dir: Path, c: dict) -> None:
+    """Refuse (ConfigError) a run folder holding a finished run (its ``<stem>.h5``, per-rank
+    files or ``checkpoint.pt``) unless the run continues one of that folder's own checkpoints
+    or ``output.overwrite`` is true."""
+    from .errors import ConfigError
+
+    stem = c["output"]["name"] or c["scene"]["name"]
+    found = [run_dir / f"{stem}.h5", run_dir / "checkpoint.pt"]
+    found = sorted(
+        {p.name for p in found if p.exists()} | {p.name for p in run_dir.glob(f"{stem}.rank*.h5")}
+    )
+    r = c["restart"]
+    if (
+        not found
+        or c["output"]["overwrite"]
+        or (r and Path(r).resolve().parent == run_dir.resolve())
+    ):
+        return
+    raise ConfigError(
+        f"hydra.run.dir = {run_dir} holds a finished run ({', '.join(found)}): not overwritten; "
+        f"continue it with restart={run_dir / 'checkpoint.pt'} (into the same folder), or "
+        "replace it with output.overwrite=true (or pick another hydra.run.dir)"
+    )
+
+
 def run_from_config(cfg, run_dir: Path, overrides=None) -> Path:
     """Run the composed config, writing into ``run_dir``; returns the HDF5 path.
 
@@ -135,6 +160,7 @@ def run_from_config(cfg, run_dir: Path, overrides=None) -> Path:
 
     c, payload = _restart_config(cfg, overrides)
     c = validate(c)
+    _refuse_finished_run(run_dir, c)
     _setup_runtime(c["runtime"])
     rank0 = comm.rank() == 0  # distributed: rank 0 writes, every rank computes
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -9,3 +9,6 @@ probe_every: 5.0e-4  # simulated seconds between probe samples (scenes with prob
                      # sensors S1-S4, gauges H1-H4, front); 0 = every step
 per_rank: false      # > 1 rank: each rank writes <name>.rank<r>.h5 (its own particles, no gather)
                      # and rank 0 an assembling <name>.xdmf; false: one <name>.h5 (rank 0)
+overwrite: false     # true: a run into a hydra.run.dir holding a finished run (<name>.h5 or
+                     # checkpoint.pt) replaces it; false: refused (exit 2) unless the run
+                     # continues that folder's own checkpoint (restart=<dir>/checkpoint.pt)

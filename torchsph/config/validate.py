@@ -54,6 +54,7 @@ OUTPUT_KEYS = {
     "max_steps": integer(lambda v: v >= 0, "an integer >= 0", nullable=True),
     "probe_every": number(*NONNEG),
     "per_rank": boolean(),
+    "overwrite": boolean(),
 }
 
 FRAME_FIELDS = {"x", "v", "p", "rho", "kind", "id", "speed", "m"}
