@@ -105,12 +105,16 @@ def save_checkpoint(path: os.PathLike | str, payload: dict, *, fsync: bool = Tru
     _check_plain(payload, "payload")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        torch.save(payload, fh)
-        fh.flush()
-        if fsync:
-            os.fsync(fh.fileno())
-    atomic_replace(tmp, path, fsync=fsync)
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(payload, fh)
+            fh.flush()
+            if fsync:
+                os.fsync(fh.fileno())
+        atomic_replace(tmp, path, fsync=fsync)
+    except BaseException:  # full disk, a signal: no partial file left, the old one intact
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 

@@ -6,8 +6,9 @@ smaller dt under ``on_failure = retry``, :func:`step_with_retry`) -> probes -> t
 and before a frame) -> frame and diagnostics -> checkpoint. Of the scheme the loop reads
 its contract only (``scheme.last_solve``); the step itself goes through the simulation.
 
-Failures: SIGTERM (and an inherited-ignored SIGINT) stop the run like Ctrl-C, saving the last
-completed step to ``<checkpoint>.interrupted.pt``; any other error saves the last *checked*
+Failures: SIGTERM and SIGINT (Ctrl-C) stop the run, saving the last completed step to
+``<checkpoint>.interrupted.pt`` (later signals deferred until that save is done,
+:class:`StopSignals`); any other error saves the last *checked*
 state with its own step count, schedule and counters to ``<checkpoint>.failed.pt`` (one per
 rank when distributed: no collectives on the failure path), so a restart continues exactly.
 """
@@ -19,6 +20,7 @@ import signal
 import threading
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -132,28 +134,53 @@ def frame_extras(state, writer) -> dict | None:
     return out or None
 
 
-def install_stop_handlers() -> dict:
-    """SIGTERM (schedulers, kill) and an inherited-ignored SIGINT (a run started in the
-    background) raise KeyboardInterrupt, like Ctrl-C; returns the previous handlers (main
-    thread only, else none)."""
-    handlers = {}
-    if threading.current_thread() is not threading.main_thread():
-        return handlers
+class StopSignals:
+    """SIGTERM (schedulers, kill) and SIGINT (Ctrl-C; also when inherited ignored, a run
+    started in the background) raise KeyboardInterrupt once; a later signal, and any signal
+    while a last checkpoint is saved (:meth:`saving`), is deferred (named in ``deferred``), so
+    that save completes. Handlers are installed from the main thread only."""
 
-    def stop(signum, frame):
-        raise KeyboardInterrupt(signal.Signals(signum).name)
+    def __init__(self):
+        self.previous: dict = {}
+        self.stopping = False
+        self.deferred: list[str] = []
 
-    sigs = [signal.SIGTERM]
-    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
-        sigs.append(signal.SIGINT)
-    for sig in sigs:
-        handlers[sig] = signal.signal(sig, stop)
-    return handlers
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        sigs = [signal.SIGTERM]
+        if signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, signal.default_int_handler):
+            sigs.append(signal.SIGINT)
+        for sig in sigs:
+            self.previous[sig] = signal.signal(sig, self._stop)
 
+    def _stop(self, signum, frame) -> None:
+        name = signal.Signals(signum).name
+        if self.stopping:
+            self.deferred.append(name)
+            return
+        self.stopping = True
+        raise KeyboardInterrupt(name)
 
-def restore_handlers(handlers: dict) -> None:
-    for sig, h in handlers.items():
-        signal.signal(sig, h)
+    @contextmanager
+    def saving(self):
+        """Defer stop signals while the block runs (a last checkpoint's save)."""
+        stopping, self.stopping = self.stopping, True
+        try:
+            yield
+        finally:
+            self.stopping = stopping
+
+    def note(self) -> str:
+        """A message tail naming the deferred signals ('' for none)."""
+        if not self.deferred:
+            return ""
+        return f"; {', '.join(self.deferred)} during the save deferred"
+
+    def restore(self) -> None:
+        for sig, h in self.previous.items():
+            signal.signal(sig, h)
+        self.previous = {}
 
 
 class Progress:
@@ -215,6 +242,7 @@ class RunLoop:
         self.eps = 1e-12 * max(1.0, abs(t_end) if math.isfinite(t_end) else 1.0)
         self.state = self.last_good = self.good = self.bar = None
         self.t_begin = self.t0 = 0.0
+        self.signals = StopSignals()
 
     def run(self, state, *, progress: bool):
         """(final state, RunInfo)."""
@@ -226,7 +254,7 @@ class RunLoop:
         self.last_good, self.t_begin = self.state, self.state.t
         self.t0 = time.perf_counter()
         self.good = sim.snapshot(self.step0, self.schedule.as_dict())
-        handlers = install_stop_handlers()
+        self.signals.install()
         try:
             while self.state.t < self.t_end - self.eps and self.step < self.n_max:
                 self._iterate()
@@ -239,10 +267,11 @@ class RunLoop:
                 raise
             raise err from exc
         finally:
-            restore_handlers(handlers)
-            if self.bar is not None:
-                self.bar.close()
-            self._segment()
+            with self.signals.saving():  # the last /segments row too
+                if self.bar is not None:
+                    self.bar.close()
+                self._segment()
+            self.signals.restore()
         return self.state, self._finish(builds0)
 
     # ---------------------------------------------------------------- one iteration
@@ -321,9 +350,10 @@ class RunLoop:
         msg = f"interrupted{why} at step {self.step}, t = {self.state.t:.6g} s"
         if self.checkpoint_path is not None and self.sim.domain is None:
             stop = Path(self.checkpoint_path).with_suffix(".interrupted.pt")
-            save_checkpoint(stop, self._payload())
+            with self.signals.saving():
+                save_checkpoint(stop, self._payload())
             msg += f"; state saved to {stop} (restart={stop} continues)"
-        return RunInterrupted(msg)
+        return RunInterrupted(msg + self.signals.note())
 
     def _failed(self, exc: Exception) -> SimulationError | None:
         """The error to raise (None: re-raise ``exc``), after saving the last checked state
@@ -337,7 +367,8 @@ class RunLoop:
                 pl["part"] = {"rank": sim.domain.rank, "world": sim.domain.world}  # not whole
             else:
                 pl = sim.checkpoint_payload(self.last_good, snapshot=self.good)
-            save_checkpoint(fail, pl)
+            with self.signals.saving():
+                save_checkpoint(fail, pl)
             return SimulationError(f"{exc}\nlast good state saved to {fail}")
         if isinstance(exc, SimulationError):
             return None
