@@ -43,6 +43,8 @@ RUNTIME_KEYS = {
     "on_failure": string({"stop", "retry"}),
     "max_retries": integer(lambda v: 0 <= v <= 20, "an integer in [0, 20]"),
     "retry_factor": number(lambda v: 0 < v < 1, "a number in (0, 1)"),
+    "max_speed_factor": number(lambda v: v == 0 or v >= 2, "0 (off) or a number >= 2"),
+    "min_dt_fraction": number(lambda v: 0 <= v < 1, "a fraction in [0, 1) (0 = off)"),
 }
 
 OUTPUT_KEYS = {

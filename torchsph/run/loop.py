@@ -243,6 +243,7 @@ class RunLoop:
         self.state = self.last_good = self.good = self.bar = None
         self.t_begin = self.t0 = 0.0
         self.signals = StopSignals()
+        self.dt_first = self.dt_stable = 0.0  # [s] the stable dt: the run's first, the latest
 
     def run(self, state, *, progress: bool):
         """(final state, RunInfo)."""
@@ -289,7 +290,8 @@ class RunLoop:
         sim, w, eps = self.sim, self.writer, self.eps
         if sim.policy.spray_speed > 0:
             self.state = sim.remove_spray(self.state, self.step)
-        dt = sim.stable_dt(self.state)
+        dt = self.dt_stable = sim.stable_dt(self.state)
+        self.dt_first = self.dt_first or dt
         if math.isfinite(self.t_end):
             dt = min(dt, self.t_end - self.state.t)
         self.state = sim.advance(self.state, dt, self.step)
@@ -323,8 +325,18 @@ class RunLoop:
         self.schedule = replace(self.schedule, next_probe=nxt)
 
     def _check(self) -> None:
+        """Remove lost particles, check the state (non-finite, outside, too fast) and the
+        stable dt against its first value (a host float: no further sync)."""
         self.state = self.sim.remove_lost(self.state, self.step)
         self.sim.check(self.state, self.step)
+        frac = self.sim.policy.min_dt_fraction
+        if frac > 0 and self.dt_stable < frac * self.dt_first:
+            raise SimulationError(
+                f"dt collapse at step {self.step}, t = {self.state.t:.6g} s: the stable dt "
+                f"{self.dt_stable:.3g} s is below runtime.min_dt_fraction x the first dt = "
+                f"{frac:g} x {self.dt_first:.3g} s: the run diverges "
+                "(runtime.min_dt_fraction=0 turns the guard off)"
+            )
 
     def _frame(self, dt: float) -> None:
         w, state = self.writer, self.state

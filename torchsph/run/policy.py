@@ -31,6 +31,10 @@ class RunPolicy:
             ``spray_neighbours`` x the bulk's median count.
         spray_neighbours: the isolation threshold, a fraction of the bulk's median pairs.
         probe_every: [s] interval of the probe samples (0 = every step).
+        max_speed: [m/s] the blow-up guard: the run stops when a fluid particle is faster
+            (checked with the state, every ``check_every`` steps); 0 = off.
+        min_dt_fraction: the run stops when the stable dt falls below this fraction of the
+            run's first one (a collapsing step: the run diverges); 0 = off.
     """
 
     on_failure: str = "stop"
@@ -41,6 +45,8 @@ class RunPolicy:
     spray_speed: float = 0.0
     spray_neighbours: float = 0.15
     probe_every: float = 0.0
+    max_speed: float = 0.0
+    min_dt_fraction: float = 0.0
 
     def __post_init__(self):
         if self.on_failure not in ON_FAILURE:
@@ -59,7 +65,8 @@ class RunPolicy:
     @classmethod
     def from_config(cls, c: dict, *, spray: float, u_ref: float) -> RunPolicy:
         """From a validated config ``c``; ``neighbours.spray_speed`` is in units of the
-        scene's reference speed ``u_ref`` [m/s], null = the scene's ``spray`` default."""
+        scene's reference speed ``u_ref`` [m/s], null = the scene's ``spray`` default; so is
+        ``runtime.max_speed_factor``."""
         nb, rt = c["neighbours"], c["runtime"]
         factor = spray if nb["spray_speed"] is None else nb["spray_speed"]
         return cls(
@@ -71,4 +78,6 @@ class RunPolicy:
             spray_speed=factor * u_ref,
             spray_neighbours=nb["spray_neighbours"],
             probe_every=c["output"]["probe_every"],
+            max_speed=rt["max_speed_factor"] * u_ref,
+            min_dt_fraction=rt["min_dt_fraction"],
         )

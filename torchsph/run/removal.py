@@ -114,23 +114,37 @@ def remove_spray(
     return state.select(~spray), removed
 
 
-def check_state(state: ParticleState, step: int, *, search, lo, hi) -> None:
+def check_state(state: ParticleState, step: int, *, search, lo, hi, max_speed: float = 0.0) -> None:
     """Raise SimulationError naming the field, step, time and first particle ids on
-    non-finite values or particles outside the domain ``lo`` .. ``hi`` [m]."""
-    for name in ("x", "v", "p", "rho"):
-        t = getattr(state, name)
-        bad = ~torch.isfinite(t)
-        if bad.dim() > 1:
-            bad = bad.any(-1)
-        if bool(bad.any()):
-            ids = state.id[bad][:5].tolist()
+    non-finite values, particles outside the domain ``lo`` .. ``hi`` [m] or (``max_speed`` >
+    0, the blow-up guard) a fluid particle faster than ``max_speed`` [m/s]. One host sync
+    for all the checks (the flags and max |v_i| together); the ids are read on failure only."""
+    names = ("x", "v", "p", "rho")
+    bad = []
+    for name in names:
+        b = ~torch.isfinite(getattr(state, name))
+        bad.append(b.any(-1) if b.dim() > 1 else b)
+    out = search.overflow(state.x)
+    speed = torch.linalg.vector_norm(state.v, dim=-1) * (state.kind == FLUID)
+    v_max = speed.max() if state.n else speed.new_zeros(())
+    flags = torch.stack([*(b.any().to(v_max.dtype) for b in (*bad, out)), v_max]).tolist()
+    for name, b, flag in zip(names, bad, flags):
+        if flag:
+            ids = state.id[b][:5].tolist()
             raise SimulationError(
                 f"non-finite {name} at step {step}, t = {state.t:.6g} s, particle ids {ids}"
             )
-    out = search.overflow(state.x)
-    if bool(out.any()):
+    if flags[4]:
         ids = state.id[out][:5].tolist()
         raise SimulationError(
             f"{int(out.sum())} particle(s) left the domain {lo} .. {hi} "
             f"at step {step}, t = {state.t:.6g} s; first ids {ids}"
+        )
+    if max_speed > 0 and flags[5] > max_speed:
+        ids = state.id[speed > max_speed][:5].tolist()
+        raise SimulationError(
+            f"blow-up at step {step}, t = {state.t:.6g} s: the fluid's maximum speed "
+            f"{flags[5]:.3g} m/s is above runtime.max_speed_factor x u_ref = {max_speed:.3g} "
+            f"m/s (particle ids {ids}); a smaller scheme.dt or cfl, or other operators, may "
+            "hold it (runtime.max_speed_factor=0 turns the guard off)"
         )

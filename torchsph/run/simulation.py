@@ -243,8 +243,16 @@ class Simulation(nn.Module):
         return new
 
     def check(self, state: ParticleState, step: int) -> None:
-        """Raise SimulationError on non-finite fields or particles outside the domain."""
-        check_state(state, step, search=self.neighbours.search, lo=self.scene.lo, hi=self.scene.hi)
+        """Raise SimulationError on non-finite fields, particles outside the domain or a fluid
+        particle faster than the policy's ``max_speed`` (the blow-up guard)."""
+        check_state(
+            state,
+            step,
+            search=self.neighbours.search,
+            lo=self.scene.lo,
+            hi=self.scene.hi,
+            max_speed=self.policy.max_speed,
+        )
 
     def run(
         self,
