@@ -16,6 +16,7 @@ rank when distributed: no collectives on the failure path), so a restart continu
 from __future__ import annotations
 
 import math
+import re
 import signal
 import threading
 import time
@@ -92,6 +93,7 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
     step may have rebuilt or reordered)."""
     if not policy.retry:
         return forward(state, dt)
+    last = None
     for attempt in range(policy.max_retries + 1):
         try:
             new = forward(state, dt)
@@ -104,9 +106,7 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
                 return new
             why = "non-finite fields"
         except (RuntimeError, FloatingPointError, ValueError) as exc:
-            if attempt == policy.max_retries:
-                raise
-            why = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
+            last, why = exc, f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
         if attempt == policy.max_retries:
             break
         on_retry()
@@ -119,7 +119,7 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
     raise SimulationError(
         f"step {step + 1}, t = {state.t:.6g} s: still failing after {policy.max_retries} "
         f"retries with dt down to {dt:.3g} s ({why})"
-    )
+    ) from last
 
 
 def frame_extras(state, writer) -> dict | None:
@@ -381,10 +381,18 @@ class RunLoop:
                 pl = sim.checkpoint_payload(self.last_good, snapshot=self.good)
             with self.signals.saving():
                 save_checkpoint(fail, pl)
-            return SimulationError(f"{exc}\nlast good state saved to {fail}")
+            return SimulationError(f"{self._located(exc)}\nlast good state saved to {fail}")
         if isinstance(exc, SimulationError):
             return None
         return SimulationError(f"step {self.step}, t = {self.state.t:.6g} s: {exc}")
+
+    def _located(self, exc: Exception) -> str:
+        """``exc``'s message, led by the failing step and its start time unless it names a
+        step already (solver failures, e.g. a Poisson solve not converged, do not)."""
+        msg = str(exc)
+        if re.search(r"\bstep \d+", msg):
+            return msg
+        return f"step {self.step + 1}, t = {self.state.t:.6g} s: {type(exc).__name__}: {msg}"
 
     def _segment(self) -> None:
         """This process's share of the run in ``/segments`` (kept across restarts)."""
