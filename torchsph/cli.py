@@ -259,6 +259,66 @@ def compose(overrides=()):
         return hydra_compose("config", overrides=list(overrides))
 
 
+def _composition_error(argv: list[str]) -> str | None:
+    """What Hydra would refuse in ``argv`` (an unknown key without ``+``, a group option that
+    does not exist, an override that does not parse), as one line naming the key or option
+    and what is allowed; None when the overrides compose (or ``argv`` holds flags such as
+    ``-m``, which Hydra handles itself)."""
+    import re
+
+    from hydra.errors import HydraException, MissingConfigException
+    from omegaconf.errors import OmegaConfBaseException
+
+    if any(a.startswith("-") for a in argv):
+        return None
+    try:
+        compose(argv)
+        return None
+    except MissingConfigException as exc:
+        msg = str(exc)
+        m = re.search(r"Could not find '([^/']+)/([^']+)'", msg)
+        if m is None:
+            return msg.splitlines()[0]
+        opts = re.findall(r"^\t(\S+)$", msg.split("Config search path")[0], flags=re.M)
+        return f"{m.group(1)}={m.group(2)}: no such option; allowed {', '.join(opts)}"
+    except (HydraException, OmegaConfBaseException) as exc:
+        msg = str(exc)
+        m = re.match(r"Could not override '([^']+)'", msg)
+        if m is None:
+            bad = [a for a in argv if not _parses(a)]
+            return "; ".join([*(f"{a}: does not parse" for a in bad[:1]), *msg.splitlines()])
+        return _unknown_key(m.group(1), argv)
+
+
+def _parses(override: str) -> bool:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        OverridesParser.create().parse_override(override)
+        return True
+    except HydraException:
+        return False
+
+
+def _unknown_key(key: str, argv: list[str]) -> str:
+    """The message for an unknown ``key`` given without ``+``: the group's keys."""
+    from omegaconf import OmegaConf
+
+    group, _, name = key.rpartition(".")
+    rest = [a for a in argv if a.split("=", 1)[0].lstrip("+~") != key]
+    try:
+        node = OmegaConf.select(compose(rest), group) if group else compose(rest)
+        have = sorted(k for k in node if k != "hydra")
+    except Exception:  # noqa: BLE001 - the other overrides fail too: no list of keys
+        have = []
+    known = f"; {group or 'the config'} has {', '.join(have)}" if have else ""
+    return (
+        f"{key}: unknown key{known} (a key the config does not set is added with a +, "
+        f"+{key}=..., and then checked against what the {group or 'config'} takes)"
+    )
+
+
 def _hydra_main(argv: list[str]) -> int:
     import hydra
     from hydra.core.hydra_config import HydraConfig
@@ -268,6 +328,10 @@ def _hydra_main(argv: list[str]) -> int:
     from .io.checkpoint import CheckpointError
 
     result = {"rc": 0}
+    refused = _composition_error(argv)
+    if refused is not None:  # before Hydra, which would print it with exit 1
+        print(f"torchsph: error: {refused}", file=sys.stderr)
+        return 2
 
     @hydra.main(config_path="pkg://torchsph.conf", config_name="config", version_base="1.3")
     def task(cfg) -> None:

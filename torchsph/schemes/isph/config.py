@@ -180,6 +180,12 @@ def cross_check(cfg: dict) -> None:
     if cfg.get("solver") is None:
         raise ConfigError("scheme = isph needs a solver group (e.g. solver=mgcg)")
     sk = cfg["scheme"]
+    if sk["operators"] != "standard" and sk["walls"] == "mirror":
+        raise ConfigError(
+            f"scheme.walls = mirror with scheme.operators = {sk['operators']}: the consistent "
+            "operators need scheme.walls = active (the mirrored wall pressure is per pair, not "
+            "a field they can take); allowed: scheme.walls=active, or scheme.operators=standard"
+        )
     alpha = sk["density_relaxation"]
     if has_free_surface(cfg["scene"]) and sk["density"] == "summation" and alpha > 0.05:
         raise ConfigError(
