@@ -60,3 +60,27 @@ def test_restart_refuses_a_per_rank_failure_checkpoint(tmp_path, capsys, tg_chec
     err = capsys.readouterr().err
     assert rc == 2, err
     assert "rank 1" in err and f"restart={tg_checkpoint}" in err, err
+
+
+def test_a_key_given_on_purpose_wins(tmp_path, tg_checkpoint):
+    rc = main(
+        [*RUN[:2], "scene.t_end=0.02", f"restart={tg_checkpoint}", f"hydra.run.dir={tmp_path}"]
+    )
+    assert rc == 0
+    with h5py.File(tmp_path / "taylor_green.h5", "r") as f:
+        assert max(f["frames"][k].attrs["t"] for k in f["frames"]) == pytest.approx(0.02)
+
+
+def test_a_checkpoint_from_before_a_new_key_restarts(tmp_path, tg_checkpoint):
+    """A stored config lacking a key added since takes that key's default."""
+    from omegaconf import OmegaConf
+
+    from torchsph.io.checkpoint import load_checkpoint, save_checkpoint
+
+    payload = load_checkpoint(tg_checkpoint)
+    cfg = OmegaConf.to_container(OmegaConf.create(payload["config"]))
+    dropped = next(k for k in cfg["scheme"] if k != "name")
+    del cfg["scheme"][dropped]
+    old = save_checkpoint(tmp_path / "old.pt", {**payload, "config": OmegaConf.to_yaml(cfg)})
+    rc = main([*RUN, f"restart={old}", f"hydra.run.dir={tmp_path / 'run'}"])
+    assert rc == 0

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import re
+from importlib.resources import files
 from pathlib import Path
 
 from omegaconf import OmegaConf
@@ -46,6 +47,17 @@ def stored_config(payload: dict, path) -> dict | None:
     except Exception as exc:  # noqa: BLE001 - any parse error of the stored text
         raise ConfigError(f"checkpoint {path}: its stored config does not parse: {exc}") from None
     return cfg if isinstance(cfg, dict) else None
+
+
+def option_defaults(group: str, name) -> dict:
+    """The keys of config option ``conf/<group>/<name>.yaml`` (empty when there is none): the
+    defaults of keys added since a checkpoint was written."""
+    if not isinstance(name, str):
+        return {}
+    path = files("torchsph.conf") / group / f"{name}.yaml"
+    if not path.is_file():
+        return {}
+    return OmegaConf.to_container(OmegaConf.load(path))
 
 
 def refuse_rank_part(path, payload: dict) -> None:
@@ -98,7 +110,7 @@ def restart_config(composed: dict, payload: dict, path, overrides) -> dict:
         mine, theirs = composed.get(g), stored.get(g)
         if theirs is None or (g in groups and (mine or {}).get("name") != theirs.get("name")):
             continue  # another scheme/solver/kernel chosen on purpose: the command line's
-        merged = copy.deepcopy(theirs)
+        merged = {**option_defaults(g, theirs.get("name")), **copy.deepcopy(theirs)}
         for k in mine or {}:
             if f"{g}.{k}" in keys:
                 merged[k] = mine[k]
