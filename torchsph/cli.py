@@ -259,6 +259,18 @@ def compose(overrides=()):
         return hydra_compose("config", overrides=list(overrides))
 
 
+def _with_restart_scene(argv: list[str]) -> list[str]:
+    """``argv`` with ``scene=<the checkpoint's scene>`` for a ``restart=`` that names no scene:
+    the composed defaults and the run folder (``runs/<scene>/...``) are the checkpoint's."""
+    from .run.restart import stored_scene
+
+    restart = [a.split("=", 1)[1] for a in argv if a.lstrip("+").startswith("restart=")]
+    if not restart or any(a.lstrip("+").startswith(("scene=", "experiment=")) for a in argv):
+        return argv
+    name = stored_scene(restart[-1])
+    return argv if name is None else [f"scene={name}", *argv]
+
+
 def _composition_error(argv: list[str]) -> str | None:
     """What Hydra would refuse in ``argv`` (an unknown key without ``+``, a group option that
     does not exist, an override that does not parse), as one line naming the key or option
@@ -328,6 +340,7 @@ def _hydra_main(argv: list[str]) -> int:
     from .io.checkpoint import CheckpointError
 
     result = {"rc": 0}
+    argv = _with_restart_scene(argv)
     refused = _composition_error(argv)
     if refused is not None:  # before Hydra, which would print it with exit 1
         print(f"torchsph: error: {refused}", file=sys.stderr)

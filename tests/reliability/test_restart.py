@@ -84,3 +84,11 @@ def test_a_checkpoint_from_before_a_new_key_restarts(tmp_path, tg_checkpoint):
     old = save_checkpoint(tmp_path / "old.pt", {**payload, "config": OmegaConf.to_yaml(cfg)})
     rc = main([*RUN, f"restart={old}", f"hydra.run.dir={tmp_path / 'run'}"])
     assert rc == 0
+
+
+def test_the_restart_folder_is_named_after_the_checkpoints_scene(
+    tmp_path, monkeypatch, tg_checkpoint
+):
+    monkeypatch.chdir(tmp_path)
+    assert main([*RUN, f"restart={tg_checkpoint}"]) == 0
+    assert [p.name for p in (tmp_path / "runs").iterdir()] == ["taylor_green"]

@@ -18,6 +18,7 @@ import re
 from importlib.resources import files
 from pathlib import Path
 
+import torch
 from omegaconf import OmegaConf
 
 from ..errors import ConfigError
@@ -47,6 +48,16 @@ def stored_config(payload: dict, path) -> dict | None:
     except Exception as exc:  # noqa: BLE001 - any parse error of the stored text
         raise ConfigError(f"checkpoint {path}: its stored config does not parse: {exc}") from None
     return cfg if isinstance(cfg, dict) else None
+
+
+def stored_scene(path) -> str | None:
+    """The scene name in the checkpoint at ``path`` (tensors memory-mapped, not read), None
+    where it cannot be told (the restart's own load then reports why)."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        return str(stored_config(payload, path)["scene"]["name"])
+    except Exception:  # noqa: BLE001 - any unreadable file: no name
+        return None
 
 
 def option_defaults(group: str, name) -> dict:
