@@ -156,11 +156,14 @@ def run_from_config(cfg, run_dir: Path, overrides=None) -> Path:
 
     from .config.validate import validate
     from .distributed import comm
+    from .run.restart import check_time
     from .simulation import Simulation
 
     c, payload = _restart_config(cfg, overrides)
     c = validate(c)
     _refuse_finished_run(run_dir, c)
+    if payload is not None:
+        check_time(payload, c["restart"], t_end=c["scene"]["t_end"])
     _setup_runtime(c["runtime"])
     rank0 = comm.rank() == 0  # distributed: rank 0 writes, every rank computes
     run_dir.mkdir(parents=True, exist_ok=True)

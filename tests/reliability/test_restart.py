@@ -92,3 +92,9 @@ def test_the_restart_folder_is_named_after_the_checkpoints_scene(
     monkeypatch.chdir(tmp_path)
     assert main([*RUN, f"restart={tg_checkpoint}"]) == 0
     assert [p.name for p in (tmp_path / "runs").iterdir()] == ["taylor_green"]
+
+
+def test_a_restart_past_t_end_is_refused(tmp_path, capsys, tg_checkpoint):
+    rc = main([*RUN, "scene.t_end=0.01", f"restart={tg_checkpoint}", f"hydra.run.dir={tmp_path}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "scene.t_end = 0.01" in err and "nothing to continue" in err, err

@@ -151,3 +151,13 @@ def check_particles(payload: dict, path, *, n_scene: int, dim: int) -> None:
             f"the scene has {n_scene} particles, the checkpoint {path} {n_saved} (+ {removed} "
             "removed): the geometry differs from the checkpoint's (drop the geometry overrides)"
         )
+
+
+def check_time(payload: dict, path, *, t_end: float) -> None:
+    """Refuse a restart with nothing to do: the checkpoint at or past ``scene.t_end`` [s]."""
+    t = float(payload["state"]["t"])
+    if t >= t_end - 1e-12 * max(1.0, abs(t_end)):
+        raise ConfigError(
+            f"scene.t_end = {t_end:g}: the checkpoint {path} is at t = {t:.6g} s already, "
+            "nothing to continue; give a later scene.t_end"
+        )
