@@ -98,3 +98,13 @@ def test_a_restart_past_t_end_is_refused(tmp_path, capsys, tg_checkpoint):
     rc = main([*RUN, "scene.t_end=0.01", f"restart={tg_checkpoint}", f"hydra.run.dir={tmp_path}"])
     err = capsys.readouterr().err
     assert rc == 2 and "scene.t_end = 0.01" in err and "nothing to continue" in err, err
+
+
+def test_a_rank_part_is_told_by_its_payload_too(tmp_path):
+    """A renamed per-rank failure checkpoint is still known by its ``part`` entry."""
+    from torchsph.errors import ConfigError
+    from torchsph.run.restart import refuse_rank_part
+
+    with pytest.raises(ConfigError, match="rank 1 of 4"):
+        refuse_rank_part(tmp_path / "renamed.pt", {"part": {"rank": 1, "world": 4}})
+    refuse_rank_part(tmp_path / "checkpoint.pt", {})  # a whole checkpoint passes
