@@ -33,17 +33,19 @@ def _setup_runtime(rt: dict) -> None:
         rt["device"] = f"cuda:{comm.local_rank() % torch.cuda.device_count()}"
 
 
-def _start(sim, c: dict):
+def _start(sim, c: dict, payload: dict | None):
     """(state, step0, schedule): the checkpoint's with ``restart``, else the scene's."""
     import torch
 
-    from .io.checkpoint import load_checkpoint
+    from .run.restart import check_particles
     from .simulation import DTYPES
 
-    if not c["restart"]:
+    if payload is None:
         return sim.initial_state(), 0, None
+    n0 = sim.scene.state
+    check_particles(payload, c["restart"], n_scene=n0.n, dim=n0.dim)
     return sim.restore(
-        load_checkpoint(c["restart"]),
+        payload,
         device=torch.device(c["runtime"]["device"]),
         dtype=DTYPES[c["runtime"]["dtype"]],
     )
@@ -102,16 +104,66 @@ def _writer(sim, c: dict, state, run_dir: Path, resolved: str, meta: dict):
     return GatheringWriter(sim.domain, writer, derived_fields=kw["derived_fields"])
 
 
-def run_from_config(cfg, run_dir: Path) -> Path:
-    """Run the composed config, writing into ``run_dir``; returns the HDF5 path."""
+def _restart_config(cfg, overrides) -> tuple[dict, dict | None]:
+    """(config, checkpoint payload): with ``restart``, the checkpoint's own config under the
+    command line's ``overrides`` (:func:`torchsph.run.restart.restart_config`)."""
+    from omegaconf import DictConfig, OmegaConf
+
+    from .io.checkpoint import load_checkpoint
+    from .run.restart import restart_config
+
+    c = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    c.pop("hydra", None)
+    path = c.get("restart")
+    if not path or not isinstance(path, str):
+        return c, None
+    payload = load_checkpoint(path)
+    return restart_config(c, payload, path, overrides), payload
+
+
+def _refuse_finished_run(run_dir: Path, c: dict) -> None:
+    """Refuse (ConfigError) a run folder holding a finished run (its ``<stem>.h5``, per-rank
+    files or ``checkpoint.pt``) unless the run continues one of that folder's own checkpoints
+    or ``output.overwrite`` is true."""
+    from .errors import ConfigError
+
+    stem = c["output"]["name"] or c["scene"]["name"]
+    found = [run_dir / f"{stem}.h5", run_dir / "checkpoint.pt"]
+    found = sorted(
+        {p.name for p in found if p.exists()} | {p.name for p in run_dir.glob(f"{stem}.rank*.h5")}
+    )
+    r = c["restart"]
+    if (
+        not found
+        or c["output"]["overwrite"]
+        or (r and Path(r).resolve().parent == run_dir.resolve())
+    ):
+        return
+    raise ConfigError(
+        f"hydra.run.dir = {run_dir} holds a finished run ({', '.join(found)}): not overwritten; "
+        f"continue it with restart={run_dir / 'checkpoint.pt'} (into the same folder), or "
+        "replace it with output.overwrite=true (or pick another hydra.run.dir)"
+    )
+
+
+def run_from_config(cfg, run_dir: Path, overrides=None) -> Path:
+    """Run the composed config, writing into ``run_dir``; returns the HDF5 path.
+
+    ``overrides``: the command line's Hydra overrides; with ``restart`` the keys they do not
+    name come from the checkpoint's config (None: ``cfg`` as given, checked against it)."""
     import torch
     from omegaconf import OmegaConf
 
     from .config.validate import validate
     from .distributed import comm
+    from .run.restart import check_time
     from .simulation import Simulation
 
-    c = validate(cfg)
+    c, payload = _restart_config(cfg, overrides)
+    c = validate(c)
+    _refuse_finished_run(run_dir, c)
+    if payload is not None:
+        check_time(payload, c["restart"], t_end=c["scene"]["t_end"])
     _setup_runtime(c["runtime"])
     rank0 = comm.rank() == 0  # distributed: rank 0 writes, every rank computes
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -123,7 +175,7 @@ def run_from_config(cfg, run_dir: Path) -> Path:
         # small runs: one thread (OpenMP barriers cost more than two threads gain, and far
         # more on a busy machine: measured 20x slower with 2 threads under load)
         torch.set_num_threads(1)
-    state, step0, schedule = _start(sim, c)
+    state, step0, schedule = _start(sim, c, payload)
     meta = _metadata(sim, c, state)
     writer = _writer(sim, c, state, run_dir, resolved, meta)
     out, ckpt = c["output"], run_dir / "checkpoint.pt"
@@ -210,6 +262,78 @@ def compose(overrides=()):
         return hydra_compose("config", overrides=list(overrides))
 
 
+def _with_restart_scene(argv: list[str]) -> list[str]:
+    """``argv`` with ``scene=<the checkpoint's scene>`` for a ``restart=`` that names no scene:
+    the composed defaults and the run folder (``runs/<scene>/...``) are the checkpoint's."""
+    from .run.restart import stored_scene
+
+    restart = [a.split("=", 1)[1] for a in argv if a.lstrip("+").startswith("restart=")]
+    if not restart or any(a.lstrip("+").startswith(("scene=", "experiment=")) for a in argv):
+        return argv
+    name = stored_scene(restart[-1])
+    return argv if name is None else [f"scene={name}", *argv]
+
+
+def _composition_error(argv: list[str]) -> str | None:
+    """What Hydra would refuse in ``argv`` (an unknown key without ``+``, a group option that
+    does not exist, an override that does not parse), as one line naming the key or option
+    and what is allowed; None when the overrides compose (or ``argv`` holds flags such as
+    ``-m``, which Hydra handles itself)."""
+    import re
+
+    from hydra.errors import HydraException, MissingConfigException
+    from omegaconf.errors import OmegaConfBaseException
+
+    if any(a.startswith("-") for a in argv):
+        return None
+    try:
+        compose(argv)
+        return None
+    except MissingConfigException as exc:
+        msg = str(exc)
+        m = re.search(r"Could not find '([^/']+)/([^']+)'", msg)
+        if m is None:
+            return msg.splitlines()[0]
+        opts = re.findall(r"^\t(\S+)$", msg.split("Config search path")[0], flags=re.M)
+        return f"{m.group(1)}={m.group(2)}: no such option; allowed {', '.join(opts)}"
+    except (HydraException, OmegaConfBaseException) as exc:
+        msg = str(exc)
+        m = re.match(r"Could not override '([^']+)'", msg)
+        if m is None:
+            bad = [a for a in argv if not _parses(a)]
+            return "; ".join([*(f"{a}: does not parse" for a in bad[:1]), *msg.splitlines()])
+        return _unknown_key(m.group(1), argv)
+
+
+def _parses(override: str) -> bool:
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        OverridesParser.create().parse_override(override)
+        return True
+    except HydraException:
+        return False
+
+
+def _unknown_key(key: str, argv: list[str]) -> str:
+    """The message for an unknown ``key`` given without ``+``: the group's keys."""
+    from omegaconf import OmegaConf
+
+    group, _, name = key.rpartition(".")
+    rest = [a for a in argv if a.split("=", 1)[0].lstrip("+~") != key]
+    try:
+        node = OmegaConf.select(compose(rest), group) if group else compose(rest)
+        have = sorted(k for k in node if k != "hydra")
+    except Exception:  # noqa: BLE001 - the other overrides fail too: no list of keys
+        have = []
+    known = f"; {group or 'the config'} has {', '.join(have)}" if have else ""
+    return (
+        f"{key}: unknown key{known} (a key the config does not set is added with a +, "
+        f"+{key}=..., and then checked against what the {group or 'config'} takes)"
+    )
+
+
 def _hydra_main(argv: list[str]) -> int:
     import hydra
     from hydra.core.hydra_config import HydraConfig
@@ -219,12 +343,18 @@ def _hydra_main(argv: list[str]) -> int:
     from .io.checkpoint import CheckpointError
 
     result = {"rc": 0}
+    argv = _with_restart_scene(argv)
+    refused = _composition_error(argv)
+    if refused is not None:  # before Hydra, which would print it with exit 1
+        print(f"torchsph: error: {refused}", file=sys.stderr)
+        return 2
 
     @hydra.main(config_path="pkg://torchsph.conf", config_name="config", version_base="1.3")
     def task(cfg) -> None:
-        run_dir = Path(HydraConfig.get().runtime.output_dir)
+        hc = HydraConfig.get()
+        run_dir = Path(hc.runtime.output_dir)
         try:
-            path = run_from_config(cfg, run_dir)
+            path = run_from_config(cfg, run_dir, overrides=list(hc.overrides.task))
         except (ConfigError, CheckpointError) as exc:
             print(f"torchsph: error: {exc}", file=sys.stderr)
             result["rc"] = 2

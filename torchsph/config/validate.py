@@ -43,6 +43,8 @@ RUNTIME_KEYS = {
     "on_failure": string({"stop", "retry"}),
     "max_retries": integer(lambda v: 0 <= v <= 20, "an integer in [0, 20]"),
     "retry_factor": number(lambda v: 0 < v < 1, "a number in (0, 1)"),
+    "max_speed_factor": number(lambda v: v == 0 or v >= 2, "0 (off) or a number >= 2"),
+    "min_dt_fraction": number(lambda v: 0 <= v < 1, "a fraction in [0, 1) (0 = off)"),
 }
 
 OUTPUT_KEYS = {
@@ -54,6 +56,7 @@ OUTPUT_KEYS = {
     "max_steps": integer(lambda v: v >= 0, "an integer >= 0", nullable=True),
     "probe_every": number(*NONNEG),
     "per_rank": boolean(),
+    "overwrite": boolean(),
 }
 
 FRAME_FIELDS = {"x", "v", "p", "rho", "kind", "id", "speed", "m"}

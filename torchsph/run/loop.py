@@ -6,8 +6,9 @@ smaller dt under ``on_failure = retry``, :func:`step_with_retry`) -> probes -> t
 and before a frame) -> frame and diagnostics -> checkpoint. Of the scheme the loop reads
 its contract only (``scheme.last_solve``); the step itself goes through the simulation.
 
-Failures: SIGTERM (and an inherited-ignored SIGINT) stop the run like Ctrl-C, saving the last
-completed step to ``<checkpoint>.interrupted.pt``; any other error saves the last *checked*
+Failures: SIGTERM and SIGINT (Ctrl-C) stop the run, saving the last completed step to
+``<checkpoint>.interrupted.pt`` (later signals deferred until that save is done,
+:class:`StopSignals`); any other error saves the last *checked*
 state with its own step count, schedule and counters to ``<checkpoint>.failed.pt`` (one per
 rank when distributed: no collectives on the failure path), so a restart continues exactly.
 """
@@ -15,10 +16,12 @@ rank when distributed: no collectives on the failure path), so a restart continu
 from __future__ import annotations
 
 import math
+import re
 import signal
 import threading
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -90,6 +93,7 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
     step may have rebuilt or reordered)."""
     if not policy.retry:
         return forward(state, dt)
+    last = None
     for attempt in range(policy.max_retries + 1):
         try:
             new = forward(state, dt)
@@ -102,9 +106,7 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
                 return new
             why = "non-finite fields"
         except (RuntimeError, FloatingPointError, ValueError) as exc:
-            if attempt == policy.max_retries:
-                raise
-            why = f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
+            last, why = exc, f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"
         if attempt == policy.max_retries:
             break
         on_retry()
@@ -117,7 +119,7 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
     raise SimulationError(
         f"step {step + 1}, t = {state.t:.6g} s: still failing after {policy.max_retries} "
         f"retries with dt down to {dt:.3g} s ({why})"
-    )
+    ) from last
 
 
 def frame_extras(state, writer) -> dict | None:
@@ -132,28 +134,53 @@ def frame_extras(state, writer) -> dict | None:
     return out or None
 
 
-def install_stop_handlers() -> dict:
-    """SIGTERM (schedulers, kill) and an inherited-ignored SIGINT (a run started in the
-    background) raise KeyboardInterrupt, like Ctrl-C; returns the previous handlers (main
-    thread only, else none)."""
-    handlers = {}
-    if threading.current_thread() is not threading.main_thread():
-        return handlers
+class StopSignals:
+    """SIGTERM (schedulers, kill) and SIGINT (Ctrl-C; also when inherited ignored, a run
+    started in the background) raise KeyboardInterrupt once; a later signal, and any signal
+    while a last checkpoint is saved (:meth:`saving`), is deferred (named in ``deferred``), so
+    that save completes. Handlers are installed from the main thread only."""
 
-    def stop(signum, frame):
-        raise KeyboardInterrupt(signal.Signals(signum).name)
+    def __init__(self):
+        self.previous: dict = {}
+        self.stopping = False
+        self.deferred: list[str] = []
 
-    sigs = [signal.SIGTERM]
-    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
-        sigs.append(signal.SIGINT)
-    for sig in sigs:
-        handlers[sig] = signal.signal(sig, stop)
-    return handlers
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        sigs = [signal.SIGTERM]
+        if signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, signal.default_int_handler):
+            sigs.append(signal.SIGINT)
+        for sig in sigs:
+            self.previous[sig] = signal.signal(sig, self._stop)
 
+    def _stop(self, signum, frame) -> None:
+        name = signal.Signals(signum).name
+        if self.stopping:
+            self.deferred.append(name)
+            return
+        self.stopping = True
+        raise KeyboardInterrupt(name)
 
-def restore_handlers(handlers: dict) -> None:
-    for sig, h in handlers.items():
-        signal.signal(sig, h)
+    @contextmanager
+    def saving(self):
+        """Defer stop signals while the block runs (a last checkpoint's save)."""
+        stopping, self.stopping = self.stopping, True
+        try:
+            yield
+        finally:
+            self.stopping = stopping
+
+    def note(self) -> str:
+        """A message tail naming the deferred signals ('' for none)."""
+        if not self.deferred:
+            return ""
+        return f"; {', '.join(self.deferred)} during the save deferred"
+
+    def restore(self) -> None:
+        for sig, h in self.previous.items():
+            signal.signal(sig, h)
+        self.previous = {}
 
 
 class Progress:
@@ -215,6 +242,8 @@ class RunLoop:
         self.eps = 1e-12 * max(1.0, abs(t_end) if math.isfinite(t_end) else 1.0)
         self.state = self.last_good = self.good = self.bar = None
         self.t_begin = self.t0 = 0.0
+        self.signals = StopSignals()
+        self.dt_first = self.dt_stable = 0.0  # [s] the stable dt: the run's first, the latest
 
     def run(self, state, *, progress: bool):
         """(final state, RunInfo)."""
@@ -226,7 +255,7 @@ class RunLoop:
         self.last_good, self.t_begin = self.state, self.state.t
         self.t0 = time.perf_counter()
         self.good = sim.snapshot(self.step0, self.schedule.as_dict())
-        handlers = install_stop_handlers()
+        self.signals.install()
         try:
             while self.state.t < self.t_end - self.eps and self.step < self.n_max:
                 self._iterate()
@@ -239,10 +268,11 @@ class RunLoop:
                 raise
             raise err from exc
         finally:
-            restore_handlers(handlers)
-            if self.bar is not None:
-                self.bar.close()
-            self._segment()
+            with self.signals.saving():  # the last /segments row too
+                if self.bar is not None:
+                    self.bar.close()
+                self._segment()
+            self.signals.restore()
         return self.state, self._finish(builds0)
 
     # ---------------------------------------------------------------- one iteration
@@ -260,7 +290,8 @@ class RunLoop:
         sim, w, eps = self.sim, self.writer, self.eps
         if sim.policy.spray_speed > 0:
             self.state = sim.remove_spray(self.state, self.step)
-        dt = sim.stable_dt(self.state)
+        dt = self.dt_stable = sim.stable_dt(self.state)
+        self.dt_first = self.dt_first or dt
         if math.isfinite(self.t_end):
             dt = min(dt, self.t_end - self.state.t)
         self.state = sim.advance(self.state, dt, self.step)
@@ -294,8 +325,18 @@ class RunLoop:
         self.schedule = replace(self.schedule, next_probe=nxt)
 
     def _check(self) -> None:
+        """Remove lost particles, check the state (non-finite, outside, too fast) and the
+        stable dt against its first value (a host float: no further sync)."""
         self.state = self.sim.remove_lost(self.state, self.step)
         self.sim.check(self.state, self.step)
+        frac = self.sim.policy.min_dt_fraction
+        if frac > 0 and self.dt_stable < frac * self.dt_first:
+            raise SimulationError(
+                f"dt collapse at step {self.step}, t = {self.state.t:.6g} s: the stable dt "
+                f"{self.dt_stable:.3g} s is below runtime.min_dt_fraction x the first dt = "
+                f"{frac:g} x {self.dt_first:.3g} s: the run diverges "
+                "(runtime.min_dt_fraction=0 turns the guard off)"
+            )
 
     def _frame(self, dt: float) -> None:
         w, state = self.writer, self.state
@@ -321,9 +362,10 @@ class RunLoop:
         msg = f"interrupted{why} at step {self.step}, t = {self.state.t:.6g} s"
         if self.checkpoint_path is not None and self.sim.domain is None:
             stop = Path(self.checkpoint_path).with_suffix(".interrupted.pt")
-            save_checkpoint(stop, self._payload())
+            with self.signals.saving():
+                save_checkpoint(stop, self._payload())
             msg += f"; state saved to {stop} (restart={stop} continues)"
-        return RunInterrupted(msg)
+        return RunInterrupted(msg + self.signals.note())
 
     def _failed(self, exc: Exception) -> SimulationError | None:
         """The error to raise (None: re-raise ``exc``), after saving the last checked state
@@ -334,13 +376,23 @@ class RunLoop:
             if sim.domain is not None:  # no collectives on the failure path
                 fail = fail.with_suffix(f".rank{sim.domain.rank}.pt")
                 pl = sim.checkpoint_payload(self.last_good, snapshot=self.good, gather=False)
+                pl["part"] = {"rank": sim.domain.rank, "world": sim.domain.world}  # not whole
             else:
                 pl = sim.checkpoint_payload(self.last_good, snapshot=self.good)
-            save_checkpoint(fail, pl)
-            return SimulationError(f"{exc}\nlast good state saved to {fail}")
+            with self.signals.saving():
+                save_checkpoint(fail, pl)
+            return SimulationError(f"{self._located(exc)}\nlast good state saved to {fail}")
         if isinstance(exc, SimulationError):
             return None
         return SimulationError(f"step {self.step}, t = {self.state.t:.6g} s: {exc}")
+
+    def _located(self, exc: Exception) -> str:
+        """``exc``'s message, led by the failing step and its start time unless it names a
+        step already (solver failures, e.g. a Poisson solve not converged, do not)."""
+        msg = str(exc)
+        if re.search(r"\bstep \d+", msg):
+            return msg
+        return f"step {self.step + 1}, t = {self.state.t:.6g} s: {type(exc).__name__}: {msg}"
 
     def _segment(self) -> None:
         """This process's share of the run in ``/segments`` (kept across restarts)."""
