@@ -327,6 +327,16 @@ def _unknown_key(key: str, argv: list[str]) -> str:
         have = sorted(k for k in node if k != "hydra")
     except Exception:  # noqa: BLE001 - the other overrides fail too: no list of keys
         have = []
+    if group == "scheme" and have:  # a renamed setting: name its new spelling
+        from .schemes.registry import scheme_module
+
+        renamed = getattr(scheme_module(node["name"]), "RENAMED_KEYS", {})
+        if name in renamed:
+            value = next(a.split("=", 1)[1] for a in argv if a.split("=", 1)[0] == key)
+            return (
+                f"{key}: renamed to scheme.{renamed[name]} (one spelling per setting); "
+                f"use scheme.{renamed[name]}={value}"
+            )
     known = f"; {group or 'the config'} has {', '.join(have)}" if have else ""
     return (
         f"{key}: unknown key{known} (a key the config does not set is added with a +, "

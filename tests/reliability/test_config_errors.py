@@ -14,10 +14,14 @@ from torchsph.errors import ConfigError
         ("scene.foo=1", ["scene.foo", "unknown key", "dx", "+scene.foo"]),
         ("scheme=ispx", ["scheme=ispx", "isph, vms, wcsph"]),
         ("scene.dx=[1", ["scene.dx=[1", "does not parse"]),
+        # an old spelling on the command line (no +) names its new key
+        ("scheme=vms scheme.fs_method=divergence", ["renamed to scheme.surface_method"]),
+        ("scheme=wcsph scheme.alpha=0.1", ["use scheme.artificial_viscosity=0.1"]),
+        ("scheme=isph scheme.alpha=0.1", ["renamed to scheme.density_relaxation"]),
     ],
 )
 def test_hydra_errors_exit_2(tmp_path, capsys, override, words):
-    rc = main([override, "output.progress=false", f"hydra.run.dir={tmp_path}"])
+    rc = main([*override.split(), "output.progress=false", f"hydra.run.dir={tmp_path}"])
     err = capsys.readouterr().err
     assert rc == 2, err
     for w in words:

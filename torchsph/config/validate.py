@@ -183,7 +183,7 @@ def validate(cfg: Mapping) -> dict:
     for old, new in getattr(smod, "RENAMED_KEYS", {}).items():  # one spelling per setting
         if old in scheme:
             raise ConfigError(
-                f"scheme.{old}: renamed to scheme.{new} (the same setting in every scheme); "
+                f"scheme.{old}: renamed to scheme.{new} (one spelling per setting); "
                 f"use scheme.{new}={scheme[old]!r}"
             )
     out["scheme"] = check_group("scheme", scheme, smod.CONFIG_KEYS)
