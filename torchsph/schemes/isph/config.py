@@ -132,7 +132,9 @@ def settings(given: dict) -> tuple[Projection, Surface, Walls, Motion]:
     :data:`DEFAULTS`), each value checked by its key of :data:`CONFIG_KEYS`."""
     unknown = sorted(set(given) - set(DEFAULTS))
     if unknown:
-        raise TypeError(f"ISPH: unknown settings {unknown}; allowed {sorted(DEFAULTS)}")
+        renamed = {k: RENAMED_KEYS[k] for k in unknown if k in RENAMED_KEYS}
+        hint = f" (renamed: {renamed})" if renamed else ""
+        raise TypeError(f"ISPH: unknown settings {unknown}{hint}; allowed {sorted(DEFAULTS)}")
     c = {**DEFAULTS, **given}
     c = check_group("scheme", c, {k: CONFIG_KEYS[k] for k in c})
     if c["walls"] is None:
