@@ -185,7 +185,7 @@ def cross_check(cfg: dict) -> None:
     if sk["operators"] != "standard" and sk["walls"] == "mirror":
         raise ConfigError(
             f"scheme.walls = mirror with scheme.operators = {sk['operators']}: the consistent "
-            "operators need scheme.walls = active (the mirrored wall pressure is per pair, not "
+            "operators need scheme.walls = 'active' (the mirrored wall pressure is per pair, not "
             "a field they can take); allowed: scheme.walls=active, or scheme.operators=standard"
         )
     alpha = sk["density_relaxation"]
