@@ -1,5 +1,7 @@
-"""Command line: ``torchsph [hydra overrides]`` runs a simulation; ``torchsph plot|animate|report
-RUN.h5`` makes pictures of a run.
+"""Command line: ``torchsph [hydra overrides]`` runs a simulation (``-m``: a sweep, every job
+run, the failures counted); ``torchsph plot|animate|report RUN`` makes pictures of a run,
+``validate`` compares it with an experiment, ``export`` writes its series as CSV, ``list``
+names the config groups' options; ``--help`` and ``--version`` describe the app.
 
 The run's last line on standard output is ``output: <path of the HDF5 file>``.
 """
@@ -10,7 +12,10 @@ import os
 import sys
 from pathlib import Path
 
+from .commands import catalog
+
 VIZ_COMMANDS = ("plot", "animate", "report")
+OTHER_COMMANDS = ("validate", "export", "list")
 
 
 AUTO_ONE_THREAD_BELOW = 20_000  # particles; runtime.threads = 0 (auto) uses one thread below
@@ -400,6 +405,14 @@ def main(argv: list[str] | None = None) -> int:
         from . import viz
 
         return viz.main(argv)
+    if argv and argv[0] in OTHER_COMMANDS:
+        return _other_command(argv)
+    if "--help" in argv or "-h" in argv:
+        print(catalog.help_text())
+        return 0
+    if "--version" in argv:
+        print(catalog.version_text())
+        return 0
     from .distributed.launch import launcher
 
     if launcher() is None:
@@ -410,6 +423,19 @@ def main(argv: list[str] | None = None) -> int:
         return _hydra_main(_distributed_argv(argv))
     finally:
         comm.shutdown()
+
+
+def _other_command(argv: list[str]) -> int:
+    """``torchsph validate|export|list ...``."""
+    if argv[0] == "list":
+        return catalog.list_main(argv[1:])
+    if argv[0] == "export":
+        from .commands import export
+
+        return export.main(argv[1:])
+    from . import validate
+
+    return validate.main(argv[1:])
 
 
 def entry() -> None:  # pragma: no cover
