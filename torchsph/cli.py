@@ -253,8 +253,9 @@ def _distributed_argv(argv: list[str]) -> list[str]:
     return argv
 
 
-def compose(overrides=()):
-    """The composed (unvalidated) config for ``overrides``, as the command line would build it.
+def compose(overrides=(), *, hydra_config: bool = False):
+    """The composed (unvalidated) config for ``overrides``, as the command line would build it
+    (``hydra_config``: with the ``hydra`` node, e.g. ``hydra.run.dir``).
 
     For scripts and tests: ``Simulation.from_config(compose(["scene=hydrostatic"]))``.
     """
@@ -264,7 +265,7 @@ def compose(overrides=()):
 
     GlobalHydra.instance().clear()
     with initialize_config_module("torchsph.conf", version_base="1.3"):
-        return hydra_compose("config", overrides=list(overrides))
+        return hydra_compose("config", overrides=list(overrides), return_hydra_config=hydra_config)
 
 
 def _with_restart_scene(argv: list[str]) -> list[str]:
@@ -349,43 +350,25 @@ def _unknown_key(key: str, argv: list[str]) -> str:
     )
 
 
+SWEEP_FAILED_MAX_RC = 125  # a sweep's exit code: the number of failed jobs, at most this
+
+
 def _hydra_main(argv: list[str]) -> int:
     import hydra
     from hydra.core.hydra_config import HydraConfig
 
-    from .distributed import comm
-    from .errors import ConfigError, RunInterrupted, SimulationError
-    from .io.checkpoint import CheckpointError
-
-    result = {"rc": 0}
     argv = _with_restart_scene(argv)
-    refused = _composition_error(argv)
+    refused = _composition_error(argv) or _run_dir_error(argv)
     if refused is not None:  # before Hydra, which would print it with exit 1
         print(f"torchsph: error: {refused}", file=sys.stderr)
         return 2
+    jobs: list[str | None] = []  # per job: None (done) or its failure line
 
     @hydra.main(config_path="pkg://torchsph.conf", config_name="config", version_base="1.3")
     def task(cfg) -> None:
         hc = HydraConfig.get()
-        run_dir = Path(hc.runtime.output_dir)
-        try:
-            path = run_from_config(cfg, run_dir, overrides=list(hc.overrides.task))
-        except (ConfigError, CheckpointError) as exc:
-            print(f"torchsph: error: {exc}", file=sys.stderr)
-            result["rc"] = 2
-            if HydraConfig.get().mode.name == "RUN":
-                raise SystemExit(2) from None
-            return
-        except RunInterrupted as exc:
-            print(f"torchsph: {exc}", file=sys.stderr)
-            result["rc"] = 130
-            raise SystemExit(130) from None
-        except SimulationError as exc:
-            print(f"torchsph: simulation failed: {exc}", file=sys.stderr)
-            result["rc"] = 3
-            raise SystemExit(3) from None
-        if comm.rank() == 0:
-            print(f"output: {path}", flush=True)
+        failure = _run_job(cfg, hc, sweep=hc.mode.name == "MULTIRUN")
+        jobs.append(failure)
 
     saved = sys.argv
     sys.argv = [saved[0], *argv]
@@ -396,7 +379,95 @@ def _hydra_main(argv: list[str]) -> int:
         return code if isinstance(code, int) else (0 if code is None else 1)
     finally:
         sys.argv = saved
-    return result["rc"]
+    failed = [f for f in jobs if f is not None]
+    if not failed:
+        return 0
+    print(f"torchsph: {len(failed)} of {len(jobs)} jobs failed:", file=sys.stderr)
+    for line in failed:
+        print(f"  {line}", file=sys.stderr)
+    print(f"{len(failed)} of {len(jobs)} jobs failed", file=sys.stderr)
+    return min(len(failed), SWEEP_FAILED_MAX_RC)
+
+
+def _run_job(cfg, hc, *, sweep: bool) -> str | None:
+    """Run one (Hydra) job; None when it finished (``output: <path>`` printed), else its
+    failure line. A single run exits (2: config, 3: simulation failed, 130: interrupted); a
+    sweep job's failure is printed with its overrides and returned, so the sweep goes on
+    (only an interrupt stops it)."""
+    import traceback
+
+    from .distributed import comm
+    from .errors import ConfigError, RunInterrupted, SimulationError
+    from .io.checkpoint import CheckpointError
+
+    overrides = list(hc.overrides.task)
+    try:
+        path = run_from_config(cfg, Path(hc.runtime.output_dir), overrides=overrides)
+    except RunInterrupted as exc:
+        print(f"torchsph: {exc}", file=sys.stderr)
+        raise SystemExit(130) from None
+    except (ConfigError, CheckpointError) as exc:
+        message, code = f"error: {exc}", 2
+    except SimulationError as exc:
+        message, code = f"simulation failed: {exc}", 3
+    except Exception as exc:  # noqa: BLE001 - a sweep records it and goes on
+        if not sweep:
+            raise
+        traceback.print_exc()
+        message, code = f"failed: {type(exc).__name__}: {exc}", 1
+    else:
+        if comm.rank() == 0:
+            print(f"output: {path}", flush=True)
+        return None
+    if not sweep:
+        print(f"torchsph: {message}", file=sys.stderr)
+        raise SystemExit(code)
+    line = f"job {hc.job.num} ({' '.join(overrides)}): {message}"
+    print(f"torchsph: {line}", file=sys.stderr)
+    return line
+
+
+def _run_dir_error(argv: list[str]) -> str | None:
+    """Why the run folder (``hydra.run.dir``; with ``-m`` ``hydra.sweep.dir``) cannot be
+    written (a path through an existing file, a folder that is not writable), as one line; None
+    when it can, or when ``argv`` holds other flags (``--cfg``, ``--help``...)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    sweep = any(a in ("-m", "--multirun") for a in argv)
+    overrides = [a for a in argv if a not in ("-m", "--multirun")]
+    if any(a.startswith("-") for a in overrides):
+        return None
+    parser = OverridesParser.create()
+    overrides = [a for a in overrides if not parser.parse_override(a).is_sweep_override()]
+    key = "hydra.sweep.dir" if sweep else "hydra.run.dir"
+    try:
+        path = Path(str(OmegaConf.select(compose(overrides, hydra_config=True), key)))
+    except Exception:  # noqa: BLE001 - Hydra reports what does not compose
+        return None
+    return path_problem(key, path)
+
+
+def _writable(folder: Path) -> bool:
+    return os.access(folder, os.W_OK | os.X_OK)
+
+
+def path_problem(key: str, path: Path, writable=_writable) -> str | None:
+    """What stops a run writing into folder ``path`` (named by config key ``key``): an
+    existing file on the way, or the deepest existing folder not ``writable``; None if
+    nothing."""
+    for q in [path, *path.parents]:
+        if not os.path.lexists(q):
+            continue
+        if not q.is_dir():
+            where = "" if q == path else ", on the way,"
+            return (
+                f"{key} = {path}: {q}{where} is an existing file, not a folder (pick another {key})"
+            )
+        if not writable(q):
+            return f"{key} = {path}: folder {q} is not writable (pick another {key})"
+        return None
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
