@@ -1,6 +1,6 @@
 """Compare a dam-break run with the Lobovsky et al. (2014) experiment (H = 300 mm).
 
-    python -m torchsph.validate lobovsky RUN [--out DIR] [--data DIR]
+    torchsph validate lobovsky RUN [--out DIR] [--data DIR]
 
 ``RUN`` is a run folder, its .h5 file or its .xdmf (read through ``torchsph.io.reader``; a
 file that is missing, corrupt, truncated or not HDF5 is one error line and exit status 2).
@@ -355,7 +355,7 @@ def plot(run: Path, m: dict, png: Path, *, data: Path = DATA, window: float = 1e
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m torchsph.validate", description=__doc__.split("\n")[0]
+        prog="torchsph validate", description=__doc__.split("\n")[0]
     )
     ap.add_argument("case", choices=["lobovsky"])
     ap.add_argument("run", type=Path, help="run folder, .h5 file or .xdmf")
