@@ -1,7 +1,8 @@
 """Atomic checkpoints that restart bit-for-bit.
 
-A checkpoint is a dict saved with ``torch.save`` to ``<path>.tmp``, fsync'ed and ``os.replace``'d
-over ``path``, so a crash leaves either the previous checkpoint or the new one. It holds only
+A checkpoint is a dict serialised with ``torch.save`` in memory, written to ``<path>.tmp``,
+fsync'ed and ``os.replace``'d over ``path``, so a crash leaves either the previous checkpoint or
+the new one; a full disk raises ``DiskFullError`` (bytes needed and free) and leaves no ``.tmp``. It holds only
 tensors and plain Python values (dict, list, tuple, set, str, bytes, int, float, complex, bool,
 None, torch.dtype/device/Size) so it loads with ``torch.load(weights_only=True)``.
 
@@ -13,6 +14,7 @@ Required keys: ``state`` (``state_to_dict`` output; a ``ParticleState`` is conve
 from __future__ import annotations
 
 import collections
+import io
 import os
 import pathlib
 
@@ -20,7 +22,7 @@ import torch
 
 from torchsph.state import ParticleState
 
-from .files import atomic_replace, torchsph_version
+from .files import torchsph_version, write_bytes_atomic
 
 __all__ = [
     "CHECKPOINT_VERSION",
@@ -104,18 +106,10 @@ def save_checkpoint(path: os.PathLike | str, payload: dict, *, fsync: bool = Tru
     payload.setdefault("torch_version", str(torch.__version__))
     _check_plain(payload, "payload")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            torch.save(payload, fh)
-            fh.flush()
-            if fsync:
-                os.fsync(fh.fileno())
-        atomic_replace(tmp, path, fsync=fsync)
-    except BaseException:  # full disk, a signal: no partial file left, the old one intact
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    buf = io.BytesIO()  # serialised first: a full disk is then one clean error with the size
+    torch.save(payload, buf)
+    # full disk (DiskFullError), a signal: no partial file left, the old one intact
+    return write_bytes_atomic(path, buf.getbuffer(), fsync=fsync)
 
 
 def load_checkpoint(path: os.PathLike | str, *, map_location=None) -> dict:

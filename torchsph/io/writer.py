@@ -35,6 +35,7 @@ import json
 import os
 import pathlib
 import shutil
+import sys
 import warnings
 from dataclasses import dataclass
 
@@ -42,7 +43,16 @@ import h5py
 import numpy as np
 import torch
 
-from .files import atomic_replace, fsync_dir, sort_frame_names, torchsph_version
+from .files import (
+    DiskFullError,
+    atomic_replace,
+    free_bytes,
+    fsync_dir,
+    is_full,
+    sort_frame_names,
+    torchsph_version,
+    write_h5_atomic,
+)
 from .xdmf import write_xdmf
 
 __all__ = ["RunWriter", "DEFAULT_FIELDS", "atomic_replace", "fsync_dir", "torchsph_version"]
@@ -308,13 +318,14 @@ class RunWriter:
         name = _frame_name(k)
         rel = self._frame_file(name)
         dst = self._dir / rel
-        tmp = dst.with_name(dst.name + ".tmp")
-        with h5py.File(tmp, "w") as f:
+
+        def fill(f: h5py.File) -> None:
             g = f.create_group(_FRAME_GROUP)
             g.attrs["t"] = t
             for key, arr in data.items():
                 g.create_dataset(key, data=arr, compression=self._compression)
-        atomic_replace(tmp, dst, fsync=self._fsync)
+
+        write_h5_atomic(dst, fill, fsync=self._fsync)
         self._frames.append(_Frame(name=name, t=t, file=rel, obj=_FRAME_GROUP))
         self._infer_attrs(state)
         self._write_main()
@@ -331,9 +342,15 @@ class RunWriter:
         self._series.setdefault(group, _Series()).append(group, row)
 
     def flush(self) -> None:
-        """Rewrite the main file with all frames and series rows so far."""
+        """Rewrite the main file with all frames and series rows so far. Called while an
+        exception is handled (a failing run), a full disk keeps the previous main file, which
+        lists every complete frame, and does not mask that exception."""
         self._check_open()
-        self._write_main()
+        try:
+            self._write_main()
+        except DiskFullError:
+            if sys.exc_info()[1] is None:
+                raise
 
     def close(self, consolidate: bool = True, *, xdmf: bool = True) -> pathlib.Path:
         """Finish the run and return the path of the run file.
@@ -343,7 +360,7 @@ class RunWriter:
         """
         if self._closed:
             return self._path
-        if consolidate:
+        if consolidate and self._room_to_consolidate():
             self._consolidate()
         else:
             self._write_main()
@@ -461,16 +478,34 @@ class RunWriter:
 
     def _write_main(self) -> None:
         """Rewrite the linked main file to ``<stem>.h5.tmp`` and replace ``<stem>.h5``."""
-        with h5py.File(self._tmp, "w") as f:
+
+        def fill(f: h5py.File) -> None:
             self._write_root(f)
             frames = f.create_group("frames")
             for fr in self._frames:
                 frames[fr.name] = h5py.ExternalLink(fr.file, fr.obj)
             self._write_series_into(f)
-        atomic_replace(self._tmp, self._path, fsync=self._fsync)
+
+        write_h5_atomic(self._path, fill, fsync=self._fsync)
+
+    def _room_to_consolidate(self) -> bool:
+        """Whether the file system has room for the consolidated copy (the frame files and the
+        main file, + 10% + 1 MiB); if not, a warning says so and the linked form stays."""
+        files = {self._dir / fr.file for fr in self._frames} | {self._path}
+        needed = int(1.1 * sum(p.stat().st_size for p in files if p.exists())) + 2**20
+        free = free_bytes(self._dir)
+        if free is None or free >= needed:
+            return True
+        warnings.warn(
+            f"{self._path} not consolidated: about {needed} bytes needed, {free} free; the "
+            f"linked form ({self._path.name} + {self._frames_dir.name}/) holds every frame",
+            stacklevel=3,
+        )
+        return False
 
     def _consolidate(self) -> None:
-        """Write a self-contained ``<stem>.h5`` (tmp + replace), then delete the frames folder."""
+        """Write a self-contained ``<stem>.h5`` (tmp + replace), then delete the frames folder.
+        A full disk meanwhile removes the temporary file and keeps the linked form."""
         sources: dict[str, h5py.File] = {}
         try:
             with h5py.File(self._tmp, "w") as f:
@@ -482,6 +517,12 @@ class RunWriter:
                         src = sources[fr.file] = h5py.File(self._dir / fr.file, "r")
                     src.copy(src[fr.obj], frames, name=fr.name)
                 self._write_series_into(f)
+        except Exception as exc:
+            self._tmp.unlink(missing_ok=True)
+            if not is_full(exc):
+                raise
+            self._write_main()
+            raise DiskFullError(self._tmp, None, free_bytes(self._dir), "consolidating") from exc
         finally:
             for src in sources.values():
                 src.close()

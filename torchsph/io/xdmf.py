@@ -26,10 +26,9 @@ import os
 import pathlib
 import xml.etree.ElementTree as ET
 
-import h5py
 import numpy as np
 
-from .files import atomic_replace
+from .files import write_bytes_atomic, write_h5_atomic
 from .reader import RunFile, RunFileError
 
 __all__ = ["point_ids_path", "write_xdmf", "write_xdmf_ranks"]
@@ -69,11 +68,12 @@ def _write_point_ids(xdmf: pathlib.Path, n_max: int, fsync: bool) -> str:
     """Write ``point_ids`` = 0 .. n_max-1 (int32, or int64 past 2**31 - 1) atomically into
     ``point_ids_path(xdmf)``; returns its XDMF reference ``<file name>:/point_ids``."""
     out = point_ids_path(xdmf)
-    tmp = out.with_name(out.name + ".tmp")
     dtype = np.int64 if n_max > 2**31 - 1 else np.int32
-    with h5py.File(tmp, "w") as f:
-        f.create_dataset("point_ids", data=np.arange(n_max, dtype=dtype))
-    atomic_replace(tmp, out, fsync=fsync)
+    write_h5_atomic(
+        out,
+        lambda f: f.create_dataset("point_ids", data=np.arange(n_max, dtype=dtype)),
+        fsync=fsync,
+    )
     return f"{out.name}:/point_ids"
 
 
@@ -133,13 +133,13 @@ def _frame_grid(
 
 def _write(root: ET.Element, out: pathlib.Path, fsync: bool) -> pathlib.Path:
     ET.indent(root)
-    tmp = out.with_name(out.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(b'<?xml version="1.0" encoding="utf-8"?>\n')
-        fh.write(b'<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n')
-        fh.write(ET.tostring(root, encoding="unicode").encode("utf-8"))
-        fh.write(b"\n")
-    atomic_replace(tmp, out, fsync=fsync)
+    text = (
+        b'<?xml version="1.0" encoding="utf-8"?>\n'
+        b'<!DOCTYPE Xdmf SYSTEM "Xdmf.dtd" []>\n'
+        + ET.tostring(root, encoding="unicode").encode("utf-8")
+        + b"\n"
+    )
+    write_bytes_atomic(out, text, fsync=fsync)
     return out
 
 

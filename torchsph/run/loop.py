@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from ..errors import RunInterrupted, SimulationError
 from ..io.checkpoint import save_checkpoint
+from ..io.files import DiskFullError
 from .policy import RunPolicy
 
 
@@ -244,6 +245,7 @@ class RunLoop:
         self.t_begin = self.t0 = 0.0
         self.signals = StopSignals()
         self.dt_first = self.dt_stable = 0.0  # [s] the stable dt: the run's first, the latest
+        self.saved: tuple[int, float] | None = None  # (step, t) of this call's last checkpoint
 
     def run(self, state, *, progress: bool):
         """(final state, RunInfo)."""
@@ -350,6 +352,7 @@ class RunLoop:
         nxt = past(self.schedule.next_checkpoint, self.state.t, self.checkpoint_every, self.eps)
         self.schedule = replace(self.schedule, next_checkpoint=nxt)
         save(self.checkpoint_path, self._payload())
+        self.saved = (self.step, self.state.t)
 
     def _payload(self) -> dict | None:
         return self.sim.checkpoint_payload(
@@ -362,9 +365,10 @@ class RunLoop:
         msg = f"interrupted{why} at step {self.step}, t = {self.state.t:.6g} s"
         if self.checkpoint_path is not None and self.sim.domain is None:
             stop = Path(self.checkpoint_path).with_suffix(".interrupted.pt")
-            with self.signals.saving():
-                save_checkpoint(stop, self._payload())
-            msg += f"; state saved to {stop} (restart={stop} continues)"
+            saved = self._save_last(stop, self._payload())
+            if saved.startswith("last good"):
+                saved = f"state saved to {stop} (restart={stop} continues)"
+            msg += f"; {saved}"
         return RunInterrupted(msg + self.signals.note())
 
     def _failed(self, exc: Exception) -> SimulationError | None:
@@ -379,12 +383,26 @@ class RunLoop:
                 pl["part"] = {"rank": sim.domain.rank, "world": sim.domain.world}  # not whole
             else:
                 pl = sim.checkpoint_payload(self.last_good, snapshot=self.good)
-            with self.signals.saving():
-                save_checkpoint(fail, pl)
-            return SimulationError(f"{self._located(exc)}\nlast good state saved to {fail}")
+            saved = self._save_last(fail, pl)
+            return SimulationError(f"{self._located(exc)}\n{saved}")
         if isinstance(exc, SimulationError):
             return None
         return SimulationError(f"step {self.step}, t = {self.state.t:.6g} s: {exc}")
+
+    def _save_last(self, path: Path, payload: dict) -> str:
+        """Save a last checkpoint (signals deferred); the sentence that says where it is or,
+        on a full disk, that it is not and which earlier checkpoint is intact."""
+        try:
+            with self.signals.saving():
+                save_checkpoint(path, payload)
+        except DiskFullError as err:
+            ck = Path(self.checkpoint_path)
+            at = f" (step {self.saved[0]}, t = {self.saved[1]:.6g} s)" if self.saved else ""
+            last = (
+                f"the last checkpoint {ck}{at} is intact" if ck.is_file() else "no checkpoint yet"
+            )
+            return f"{path.name} not saved: {err}; {last}"
+        return f"last good state saved to {path}"
 
     def _located(self, exc: Exception) -> str:
         """``exc``'s message, led by the failing step and its start time unless it names a
