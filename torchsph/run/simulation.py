@@ -31,6 +31,7 @@ from ..schemes.registry import scheme_module
 from ..state import FLUID, ParticleState
 from . import loop
 from .loop import RunInfo
+from .memory import check_fits
 from .policy import RunPolicy
 from .removal import Removed, check_state, remove_lost, remove_spray
 
@@ -132,6 +133,7 @@ class Simulation(nn.Module):
         kernel = make_kernel(
             c["kernel"]["name"], sc.get("dim", 2), c["kernel"]["h_factor"] * sc["dx"]
         )
+        check_fits(c, kernel.support)  # before anything of the run is allocated
         scene = build_scene(name, support=kernel.support, device=device, dtype=dtype, **sc)
         nb_cfg = c["neighbours"]
         try:
