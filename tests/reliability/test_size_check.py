@@ -40,7 +40,8 @@ def test_the_count_estimate_is_within_a_factor_1_5(scene, dx):
         sim = Simulation.from_config(c)
     sc = dict(c["scene"])
     name, dx = sc.pop("name"), sc.pop("dx")
-    est = estimate_count(name, dx=dx, support=sim.neighbours.kernel.support, **sc)
+    support = sim.neighbours.kernel.support
+    est = estimate_count(name, dx=dx, support=support, min_coarse=300, **sc)
     n = sim.scene.state.n
     assert est is not None and n / 1.5 < est < 1.5 * n, (est, n)
 
