@@ -86,12 +86,15 @@ def past(t_next: float, t: float, interval: float, eps: float) -> float:
     return t_next
 
 
-def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, on_retry):
+def step_with_retry(
+    forward, state, dt: float, *, step: int, policy: RunPolicy, on_retry, check=None
+):
     """``forward(state, dt)``; under ``policy.on_failure = retry`` a step that raises (solver
-    divergence, non-convergence with raise_on_fail, overflow) or returns non-finite x, v or p
-    is repeated from the same state with dt x ``retry_factor``, up to ``max_retries`` times;
-    ``on_retry()`` is called before each repeat (count it, drop the neighbour list the failed
-    step may have rebuilt or reordered)."""
+    divergence, non-convergence with raise_on_fail, overflow), returns non-finite x, v or p
+    or fails ``check(new, step + 1)`` (a SimulationError: particles outside, the blow-up
+    guard) is repeated from the same state with dt x ``retry_factor``, up to ``max_retries``
+    times; ``on_retry()`` is called before each repeat (count it, drop the neighbour list the
+    failed step may have rebuilt or reordered)."""
     if not policy.retry:
         return forward(state, dt)
     last = None
@@ -103,6 +106,8 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
                 & torch.isfinite(new.v).all()
                 & torch.isfinite(new.p).all()
             )
+            if ok and check is not None:
+                check(new, step + 1)
             if ok:
                 return new
             why = "non-finite fields"
@@ -121,6 +126,18 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
         f"step {step + 1}, t = {state.t:.6g} s: still failing after {policy.max_retries} "
         f"retries with dt down to {dt:.3g} s ({why})"
     ) from last
+
+
+WARN_DT_FACTOR = 2.0  # a fixed dt above this x the stability limit: a warning at the start
+
+
+def _dt_excess(fixed: float, limit: float) -> str:
+    """The sentence naming a fixed dt [s] above the stability limit [s] by their ratio."""
+    return (
+        f"the fixed time step scheme.dt = {fixed:.3g} s is {fixed / limit:.3g} x the scheme's "
+        f"stability limit {limit:.3g} s (its CFL, viscous and force rules); use a smaller "
+        "scheme.dt or scheme.dt=null (the adaptive step)"
+    )
 
 
 def frame_extras(state, writer) -> dict | None:
@@ -279,8 +296,12 @@ class RunLoop:
 
     # ---------------------------------------------------------------- one iteration
     def _start(self) -> None:
-        """The first frame of a new file and the first probe sample."""
+        """The first frame of a new file and the first probe sample; a warning for a fixed
+        dt above ``WARN_DT_FACTOR`` x the scheme's stability limit."""
         w, state = self.writer, self.state
+        dts = self.sim.dt_limit(state)
+        if dts is not None and dts[0] > WARN_DT_FACTOR * dts[1]:
+            warnings.warn(f"{_dt_excess(*dts)}; the run may blow up", stacklevel=4)
         if w is not None and w.n_frames == 0:
             w.write_frame(state, extra_fields=frame_extras(state, w))
         if self.probing and state.t >= self.schedule.next_probe - 1e-15:
@@ -384,10 +405,26 @@ class RunLoop:
             else:
                 pl = sim.checkpoint_payload(self.last_good, snapshot=self.good)
             saved = self._save_last(fail, pl)
-            return SimulationError(f"{self._located(exc)}\n{saved}")
-        if isinstance(exc, SimulationError):
+            return SimulationError(f"{self._diagnosed(self._located(exc))}\n{saved}")
+        if isinstance(exc, SimulationError) and self._diagnosed("") == "":
             return None
-        return SimulationError(f"step {self.step}, t = {self.state.t:.6g} s: {exc}")
+        return SimulationError(
+            self._diagnosed(f"step {self.step}, t = {self.state.t:.6g} s: {exc}")
+        )
+
+    def _diagnosed(self, msg: str) -> str:
+        """``msg`` led by the cause when the scheme's fixed dt is above its stability limit
+        at the last good state (the spray / lost-particle advice then dropped: the symptom)."""
+        try:
+            dts = self.sim.dt_limit(self.last_good)
+        except Exception:  # noqa: BLE001 - the diagnosis must not hide the failure
+            dts = None
+        if dts is None or dts[0] <= dts[1]:
+            return msg
+        msg = re.sub(r"; raise neighbours\.spray_speed or max_lost$", "", msg)
+        return f"{_dt_excess(*dts)} (at the last good state, step {self.good['step']}): " + (
+            f"the likely cause of\n{msg}" if msg else ""
+        )
 
     def _save_last(self, path: Path, payload: dict) -> str:
         """Save a last checkpoint (signals deferred); the sentence that says where it is or,

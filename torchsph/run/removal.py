@@ -114,10 +114,20 @@ def remove_spray(
     return state.select(~spray), removed
 
 
-def check_state(state: ParticleState, step: int, *, search, lo, hi, max_speed: float = 0.0) -> None:
+def check_state(
+    state: ParticleState,
+    step: int,
+    *,
+    search,
+    lo,
+    hi,
+    max_speed: float = 0.0,
+    outside: bool = True,
+) -> None:
     """Raise SimulationError naming the field, step, time and first particle ids on
-    non-finite values, particles outside the domain ``lo`` .. ``hi`` [m] or (``max_speed`` >
-    0, the blow-up guard) a fluid particle faster than ``max_speed`` [m/s]. One host sync
+    non-finite values, particles outside the domain ``lo`` .. ``hi`` [m] (unless not
+    ``outside``: they are removed later) or (``max_speed`` > 0, the blow-up guard) a fluid
+    particle faster than ``max_speed`` [m/s]. One host sync
     for all the checks (the flags and max |v_i| together); the ids are read on failure only."""
     names = ("x", "v", "p", "rho")
     bad = []
@@ -134,7 +144,7 @@ def check_state(state: ParticleState, step: int, *, search, lo, hi, max_speed: f
             raise SimulationError(
                 f"non-finite {name} at step {step}, t = {state.t:.6g} s, particle ids {ids}"
             )
-    if flags[4]:
+    if flags[4] and outside:
         ids = state.id[out][:5].tolist()
         raise SimulationError(
             f"{int(out.sum())} particle(s) left the domain {lo} .. {hi} "

@@ -195,8 +195,37 @@ class Simulation(nn.Module):
         """One step of dt [s] under the failure policy (:func:`~torchsph.run.loop.step_with_retry`);
         ``step``: the number of steps done so far (for messages)."""
         return loop.step_with_retry(
-            self.forward, state, dt, step=step, policy=self.policy, on_retry=self._retried
+            self.forward,
+            state,
+            dt,
+            step=step,
+            policy=self.policy,
+            on_retry=self._retried,
+            check=self._check_step,
         )
+
+    def _check_step(self, state: ParticleState, step: int) -> None:
+        """The state check of a retried step (every step under ``on_failure = retry``):
+        non-finite fields, the blow-up guard, particles outside unless they are removed."""
+        check_state(
+            state,
+            step,
+            search=self.neighbours.search,
+            lo=self.scene.lo,
+            hi=self.scene.hi,
+            max_speed=self.policy.max_speed,
+            outside=not self.policy.remove_out_of_domain,
+        )
+
+    def dt_limit(self, state: ParticleState) -> tuple[float, float] | None:
+        """(the fixed dt, the scheme's stability limit at ``state``) [s] for a scheme that
+        runs a fixed dt and states its limit (``limit_dt``); None otherwise. This rank's
+        limit (no collective: also called on the failure path)."""
+        fixed = getattr(self.scheme, "dt_fixed", None)
+        limit = getattr(self.scheme, "limit_dt", None)
+        if fixed is None or limit is None or not state.n:
+            return None
+        return float(fixed), float(limit(state))
 
     def _retried(self) -> None:
         self.n_retries += 1
