@@ -134,9 +134,9 @@ WARN_DT_FACTOR = 2.0  # a fixed dt above this x the stability limit: a warning a
 def _dt_excess(fixed: float, limit: float) -> str:
     """The sentence naming a fixed dt [s] above the stability limit [s] by their ratio."""
     return (
-        f"the fixed time step scheme.dt = {fixed:.3g} s is {fixed / limit:.3g} x the scheme's "
-        f"stability limit {limit:.3g} s (its CFL, viscous and force rules); use a smaller "
-        "scheme.dt or scheme.dt=null (the adaptive step)"
+        f"the fixed time step {fixed:.3g} s (scheme.dt) is {fixed / limit:.3g} x the scheme's "
+        f"stability limit {limit:.3g} s (its CFL, viscous and force rules); lower scheme.dt, "
+        "or set it to null (the adaptive step)"
     )
 
 

@@ -107,8 +107,10 @@ class Simulation(nn.Module):
         policy: RunPolicy | None = None,
         probes=None,
         config: dict | None = None,
+        dt_rule=None,
     ):
         super().__init__()
+        self.dt_rule = dt_rule  # state -> [s]: the scheme's stable dt with its fixed dt left out
         self.scene = scene
         self.scheme = scheme
         self.neighbours = neighbours
@@ -149,6 +151,15 @@ class Simulation(nn.Module):
             sk.pop("name"), neighbours=neighbours, scene=scene, solver=c.get("solver"), **sk
         )
         domain = _domain(search, kernel, scheme)
+        rule = None
+        if sk.get("dt") is not None:  # the same scheme, adaptive: its stability limit
+            rule = make_scheme(
+                c["scheme"]["name"],
+                neighbours=neighbours,
+                scene=scene,
+                solver=c.get("solver"),
+                **{**sk, "dt": None},
+            ).stable_dt
         return cls(
             scene=scene,
             scheme=scheme,
@@ -157,6 +168,7 @@ class Simulation(nn.Module):
             policy=RunPolicy.from_config(c, spray=scene.spray, u_ref=scene.u_ref),
             probes=_probes(scene, kernel, domain, device=device, dtype=dtype),
             config=c,
+            dt_rule=rule,
         )
 
     def initial_state(self) -> ParticleState:
@@ -218,14 +230,12 @@ class Simulation(nn.Module):
         )
 
     def dt_limit(self, state: ParticleState) -> tuple[float, float] | None:
-        """(the fixed dt, the scheme's stability limit at ``state``) [s] for a scheme that
-        runs a fixed dt and states its limit (``limit_dt``); None otherwise. This rank's
-        limit (no collective: also called on the failure path)."""
-        fixed = getattr(self.scheme, "dt_fixed", None)
-        limit = getattr(self.scheme, "limit_dt", None)
-        if fixed is None or limit is None or not state.n:
+        """(the fixed ``scheme.dt``, the scheme's stable dt at ``state`` without it) [s] for a
+        run with a fixed dt; None otherwise. This rank's limit (no collective: also called on
+        the failure path)."""
+        if self.dt_rule is None or not state.n:
             return None
-        return float(fixed), float(limit(state))
+        return float(self.config["scheme"]["dt"]), float(self.dt_rule(state))
 
     def _retried(self) -> None:
         self.n_retries += 1

@@ -175,14 +175,9 @@ class WCSPH(Scheme):
 
     # ------------------------------------------------------------------ time step
     def stable_dt(self, state: ParticleState) -> float:
-        """The fixed ``dt`` where given, else :meth:`limit_dt` [s]."""
+        """dt = min(cfl h / (c0 + |v|max), 0.125 h^2 / nu, 0.25 sqrt(h / |a|max)) [s]."""
         if self.dt_fixed is not None:
             return float(self.dt_fixed)
-        return self.limit_dt(state)
-
-    def limit_dt(self, state: ParticleState) -> float:
-        """The stability limit, a fixed dt ignored:
-        dt = min(cfl h / (c0 + |v|max), 0.125 h^2 / nu, 0.25 sqrt(h / |a|max)) [s]."""
         h = self.h
         vmax = state.v.abs().amax() if state.n else state.v.new_zeros(())
         a = state.extra.get("dv_dt")
