@@ -41,6 +41,13 @@ def free_bytes(directory: os.PathLike | str) -> int | None:
         return None
 
 
+def space_for_copy(paths, directory) -> tuple[int, int | None]:
+    """(bytes a copy of the files ``paths`` needs, + 10% + 1 MiB; bytes free in ``directory``)."""
+    return int(1.1 * sum(pathlib.Path(p).stat().st_size for p in paths)) + 2**20, free_bytes(
+        directory
+    )
+
+
 def is_full(exc: BaseException) -> bool:
     """Whether ``exc`` (or an exception it was raised from) is a full-disk OSError."""
     seen = 0

@@ -50,6 +50,7 @@ from .files import (
     fsync_dir,
     is_full,
     sort_frame_names,
+    space_for_copy,
     torchsph_version,
     write_h5_atomic,
 )
@@ -249,8 +250,7 @@ class RunWriter:
         attrs.update(metadata)
         self._attrs = {k: _attr_value(v) for k, v in attrs.items()}
 
-        if self._tmp.exists():
-            self._tmp.unlink()
+        self._tmp.unlink(missing_ok=True)
         self._write_main()
         for stale in self._unlink_after_write:
             stale.unlink(missing_ok=True)
@@ -342,9 +342,8 @@ class RunWriter:
         self._series.setdefault(group, _Series()).append(group, row)
 
     def flush(self) -> None:
-        """Rewrite the main file with all frames and series rows so far. Called while an
-        exception is handled (a failing run), a full disk keeps the previous main file, which
-        lists every complete frame, and does not mask that exception."""
+        """Rewrite the main file with all frames and series rows so far (while an exception
+        is handled, a full disk keeps the previous main file and does not mask it)."""
         self._check_open()
         try:
             self._write_main()
@@ -489,11 +488,10 @@ class RunWriter:
         write_h5_atomic(self._path, fill, fsync=self._fsync)
 
     def _room_to_consolidate(self) -> bool:
-        """Whether the file system has room for the consolidated copy (the frame files and the
-        main file, + 10% + 1 MiB); if not, a warning says so and the linked form stays."""
+        """Room for the consolidated copy (frame and main files + 10% + 1 MiB)? If not, a
+        warning says so and the linked form stays."""
         files = {self._dir / fr.file for fr in self._frames} | {self._path}
-        needed = int(1.1 * sum(p.stat().st_size for p in files if p.exists())) + 2**20
-        free = free_bytes(self._dir)
+        needed, free = space_for_copy(files, self._dir)
         if free is None or free >= needed:
             return True
         warnings.warn(
