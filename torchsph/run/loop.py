@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from ..errors import RunInterrupted, SimulationError
 from ..io.checkpoint import save_checkpoint
+from ..io.files import DiskFullError
 from .policy import RunPolicy
 
 
@@ -85,12 +86,15 @@ def past(t_next: float, t: float, interval: float, eps: float) -> float:
     return t_next
 
 
-def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, on_retry):
+def step_with_retry(
+    forward, state, dt: float, *, step: int, policy: RunPolicy, on_retry, check=None
+):
     """``forward(state, dt)``; under ``policy.on_failure = retry`` a step that raises (solver
-    divergence, non-convergence with raise_on_fail, overflow) or returns non-finite x, v or p
-    is repeated from the same state with dt x ``retry_factor``, up to ``max_retries`` times;
-    ``on_retry()`` is called before each repeat (count it, drop the neighbour list the failed
-    step may have rebuilt or reordered)."""
+    divergence, non-convergence with raise_on_fail, overflow), returns non-finite x, v or p
+    or fails ``check(new, step + 1)`` (a SimulationError: particles outside, the blow-up
+    guard) is repeated from the same state with dt x ``retry_factor``, up to ``max_retries``
+    times; ``on_retry()`` is called before each repeat (count it, drop the neighbour list the
+    failed step may have rebuilt or reordered)."""
     if not policy.retry:
         return forward(state, dt)
     last = None
@@ -102,6 +106,8 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
                 & torch.isfinite(new.v).all()
                 & torch.isfinite(new.p).all()
             )
+            if ok and check is not None:
+                check(new, step + 1)
             if ok:
                 return new
             why = "non-finite fields"
@@ -120,6 +126,18 @@ def step_with_retry(forward, state, dt: float, *, step: int, policy: RunPolicy, 
         f"step {step + 1}, t = {state.t:.6g} s: still failing after {policy.max_retries} "
         f"retries with dt down to {dt:.3g} s ({why})"
     ) from last
+
+
+WARN_DT_FACTOR = 2.0  # a fixed dt above this x the stability limit: a warning at the start
+
+
+def _dt_excess(fixed: float, limit: float) -> str:
+    """The sentence naming a fixed dt [s] above the stability limit [s] by their ratio."""
+    return (
+        f"the fixed time step {fixed:.3g} s (scheme.dt) is {fixed / limit:.3g} x the scheme's "
+        f"stability limit {limit:.3g} s (its CFL, viscous and force rules); lower scheme.dt, "
+        "or set it to null (the adaptive step)"
+    )
 
 
 def frame_extras(state, writer) -> dict | None:
@@ -244,6 +262,7 @@ class RunLoop:
         self.t_begin = self.t0 = 0.0
         self.signals = StopSignals()
         self.dt_first = self.dt_stable = 0.0  # [s] the stable dt: the run's first, the latest
+        self.saved: tuple[int, float] | None = None  # (step, t) of this call's last checkpoint
 
     def run(self, state, *, progress: bool):
         """(final state, RunInfo)."""
@@ -277,8 +296,12 @@ class RunLoop:
 
     # ---------------------------------------------------------------- one iteration
     def _start(self) -> None:
-        """The first frame of a new file and the first probe sample."""
+        """The first frame of a new file and the first probe sample; a warning for a fixed
+        dt above ``WARN_DT_FACTOR`` x the scheme's stability limit."""
         w, state = self.writer, self.state
+        dts = self.sim.dt_limit(state)
+        if dts is not None and dts[0] > WARN_DT_FACTOR * dts[1]:
+            warnings.warn(f"{_dt_excess(*dts)}; the run may blow up", stacklevel=4)
         if w is not None and w.n_frames == 0:
             w.write_frame(state, extra_fields=frame_extras(state, w))
         if self.probing and state.t >= self.schedule.next_probe - 1e-15:
@@ -350,6 +373,7 @@ class RunLoop:
         nxt = past(self.schedule.next_checkpoint, self.state.t, self.checkpoint_every, self.eps)
         self.schedule = replace(self.schedule, next_checkpoint=nxt)
         save(self.checkpoint_path, self._payload())
+        self.saved = (self.step, self.state.t)
 
     def _payload(self) -> dict | None:
         return self.sim.checkpoint_payload(
@@ -362,9 +386,10 @@ class RunLoop:
         msg = f"interrupted{why} at step {self.step}, t = {self.state.t:.6g} s"
         if self.checkpoint_path is not None and self.sim.domain is None:
             stop = Path(self.checkpoint_path).with_suffix(".interrupted.pt")
-            with self.signals.saving():
-                save_checkpoint(stop, self._payload())
-            msg += f"; state saved to {stop} (restart={stop} continues)"
+            saved = self._save_last(stop, self._payload())
+            if saved.startswith("last good"):
+                saved = f"state saved to {stop} (restart={stop} continues)"
+            msg += f"; {saved}"
         return RunInterrupted(msg + self.signals.note())
 
     def _failed(self, exc: Exception) -> SimulationError | None:
@@ -379,12 +404,42 @@ class RunLoop:
                 pl["part"] = {"rank": sim.domain.rank, "world": sim.domain.world}  # not whole
             else:
                 pl = sim.checkpoint_payload(self.last_good, snapshot=self.good)
-            with self.signals.saving():
-                save_checkpoint(fail, pl)
-            return SimulationError(f"{self._located(exc)}\nlast good state saved to {fail}")
-        if isinstance(exc, SimulationError):
+            saved = self._save_last(fail, pl)
+            return SimulationError(f"{self._diagnosed(self._located(exc))}\n{saved}")
+        if isinstance(exc, SimulationError) and self._diagnosed("") == "":
             return None
-        return SimulationError(f"step {self.step}, t = {self.state.t:.6g} s: {exc}")
+        return SimulationError(
+            self._diagnosed(f"step {self.step}, t = {self.state.t:.6g} s: {exc}")
+        )
+
+    def _diagnosed(self, msg: str) -> str:
+        """``msg`` led by the cause when the scheme's fixed dt is above its stability limit
+        at the last good state (the spray / lost-particle advice then dropped: the symptom)."""
+        try:
+            dts = self.sim.dt_limit(self.last_good)
+        except Exception:  # noqa: BLE001 - the diagnosis must not hide the failure
+            dts = None
+        if dts is None or dts[0] <= dts[1]:
+            return msg
+        msg = re.sub(r"; raise neighbours\.spray_speed or max_lost$", "", msg)
+        return f"{_dt_excess(*dts)} (at the last good state, step {self.good['step']}): " + (
+            f"the likely cause of\n{msg}" if msg else ""
+        )
+
+    def _save_last(self, path: Path, payload: dict) -> str:
+        """Save a last checkpoint (signals deferred); the sentence that says where it is or,
+        on a full disk, that it is not and which earlier checkpoint is intact."""
+        try:
+            with self.signals.saving():
+                save_checkpoint(path, payload)
+        except DiskFullError as err:
+            ck = Path(self.checkpoint_path)
+            at = f" (step {self.saved[0]}, t = {self.saved[1]:.6g} s)" if self.saved else ""
+            last = (
+                f"the last checkpoint {ck}{at} is intact" if ck.is_file() else "no checkpoint yet"
+            )
+            return f"{path.name} not saved: {err}; {last}"
+        return f"last good state saved to {path}"
 
     def _located(self, exc: Exception) -> str:
         """``exc``'s message, led by the failing step and its start time unless it names a

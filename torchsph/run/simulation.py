@@ -31,6 +31,7 @@ from ..schemes.registry import scheme_module
 from ..state import FLUID, ParticleState
 from . import loop
 from .loop import RunInfo
+from .memory import check_fits
 from .policy import RunPolicy
 from .removal import Removed, check_state, remove_lost, remove_spray
 
@@ -106,8 +107,10 @@ class Simulation(nn.Module):
         policy: RunPolicy | None = None,
         probes=None,
         config: dict | None = None,
+        dt_rule=None,
     ):
         super().__init__()
+        self.dt_rule = dt_rule  # state -> [s]: the scheme's stable dt with its fixed dt left out
         self.scene = scene
         self.scheme = scheme
         self.neighbours = neighbours
@@ -132,6 +135,7 @@ class Simulation(nn.Module):
         kernel = make_kernel(
             c["kernel"]["name"], sc.get("dim", 2), c["kernel"]["h_factor"] * sc["dx"]
         )
+        check_fits(c, kernel.support)  # before anything of the run is allocated
         scene = build_scene(name, support=kernel.support, device=device, dtype=dtype, **sc)
         nb_cfg = c["neighbours"]
         try:
@@ -147,6 +151,15 @@ class Simulation(nn.Module):
             sk.pop("name"), neighbours=neighbours, scene=scene, solver=c.get("solver"), **sk
         )
         domain = _domain(search, kernel, scheme)
+        rule = None
+        if sk.get("dt") is not None:  # the same scheme, adaptive: its stability limit
+            rule = make_scheme(
+                c["scheme"]["name"],
+                neighbours=neighbours,
+                scene=scene,
+                solver=c.get("solver"),
+                **{**sk, "dt": None},
+            ).stable_dt
         return cls(
             scene=scene,
             scheme=scheme,
@@ -155,6 +168,7 @@ class Simulation(nn.Module):
             policy=RunPolicy.from_config(c, spray=scene.spray, u_ref=scene.u_ref),
             probes=_probes(scene, kernel, domain, device=device, dtype=dtype),
             config=c,
+            dt_rule=rule,
         )
 
     def initial_state(self) -> ParticleState:
@@ -193,8 +207,35 @@ class Simulation(nn.Module):
         """One step of dt [s] under the failure policy (:func:`~torchsph.run.loop.step_with_retry`);
         ``step``: the number of steps done so far (for messages)."""
         return loop.step_with_retry(
-            self.forward, state, dt, step=step, policy=self.policy, on_retry=self._retried
+            self.forward,
+            state,
+            dt,
+            step=step,
+            policy=self.policy,
+            on_retry=self._retried,
+            check=self._check_step,
         )
+
+    def _check_step(self, state: ParticleState, step: int) -> None:
+        """The state check of a retried step (every step under ``on_failure = retry``):
+        non-finite fields, the blow-up guard, particles outside unless they are removed."""
+        check_state(
+            state,
+            step,
+            search=self.neighbours.search,
+            lo=self.scene.lo,
+            hi=self.scene.hi,
+            max_speed=self.policy.max_speed,
+            outside=not self.policy.remove_out_of_domain,
+        )
+
+    def dt_limit(self, state: ParticleState) -> tuple[float, float] | None:
+        """(the fixed ``scheme.dt``, the scheme's stable dt at ``state`` without it) [s] for a
+        run with a fixed dt; None otherwise. This rank's limit (no collective: also called on
+        the failure path)."""
+        if self.dt_rule is None or not state.n:
+            return None
+        return float(self.config["scheme"]["dt"]), float(self.dt_rule(state))
 
     def _retried(self) -> None:
         self.n_retries += 1
