@@ -354,9 +354,7 @@ def plot(run: Path, m: dict, png: Path, *, data: Path = DATA, window: float = 1e
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(
-        prog="torchsph validate", description=__doc__.split("\n")[0]
-    )
+    ap = argparse.ArgumentParser(prog="torchsph validate", description=__doc__.split("\n")[0])
     ap.add_argument("case", choices=["lobovsky"])
     ap.add_argument("run", type=Path, help="run folder, .h5 file or .xdmf")
     ap.add_argument("--out", type=Path, default=None, help="output folder (default: the run's)")

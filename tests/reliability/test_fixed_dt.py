@@ -12,7 +12,9 @@ TOO_LARGE_DT = ["scheme=wcsph", "scheme.dt=0.01", "scene.t_end=0.3"]
 
 
 def _factor(err):
-    m = re.search(r"fixed time step 0\.01 s \(scheme\.dt\) is ([\d.e+]+) x the scheme's stability limit", err)
+    m = re.search(
+        r"fixed time step 0\.01 s \(scheme\.dt\) is ([\d.e+]+) x the scheme's stability limit", err
+    )
     assert m, err
     return float(m.group(1))
 
