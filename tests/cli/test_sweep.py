@@ -23,7 +23,8 @@ def test_failing_first_job_does_not_stop_the_second(tmp_path):
     assert err[-1] == "1 of 2 jobs failed"
     failed = [line for line in err if line.startswith("torchsph: job 0 (")]
     assert len(failed) == 1 and "scheme.dt=0.01" in failed[0]
-    assert "simulation failed: blow-up" in failed[0]
+    # the job's own reason: its fixed step against the stability limit (issue 24 item 7)
+    assert "simulation failed" in failed[0] and "stability limit" in failed[0], failed[0]
     outputs = [line for line in proc.stdout.splitlines() if line.startswith("output: ")]
     assert len(outputs) == 1 and "scheme.dt=null" in outputs[0]
     assert os.path.exists(outputs[0].removeprefix("output: "))
