@@ -152,7 +152,9 @@ class Simulation(nn.Module):
         )
         domain = _domain(search, kernel, scheme)
         rule = None
-        if sk.get("dt") is not None:  # the same scheme, adaptive: its stability limit
+        # an explicit scheme with a fixed dt: the same scheme, adaptive, gives its stability
+        # limit (implicit schemes run above their CFL step by design: no limit to compare)
+        if sk.get("dt") is not None and not scheme.contract.implicit:
             rule = make_scheme(
                 c["scheme"]["name"],
                 neighbours=neighbours,

@@ -56,6 +56,21 @@ class Contract:
             raise ValueError(f"Contract.halo_depth = {self.halo_depth}: expected >= 1")
 
 
+def implicit_contract(name: str) -> Contract:
+    """The contract of a projection or monolithic implicit scheme: it reads the moving walls'
+    ``v_wall`` / ``a_wall`` and a lagged ``grad_p`` when present, writes ``grad_p``; its solves
+    are collective and it refreshes the ghosts of its intermediate fields itself, so the halo
+    needs the dependent passes between two refreshes (3 supports)."""
+    return Contract(
+        name=name,
+        reads=frozenset({"x", "v", "p", "rho", "m", "kind", "v_wall", "a_wall", "grad_p"}),
+        writes=frozenset({"x", "v", "p", "rho", "grad_p"}),
+        halo_depth=3,
+        distributed="collective",
+        implicit=True,
+    )
+
+
 @dataclass
 class SolveRecord:
     """The linear solves of one step (PhiML's ``SolveInfo``): statistics the run loop writes

@@ -100,21 +100,6 @@ class WCSPH(Scheme):
 
     name = "wcsph"
 
-    @property
-    def contract(self) -> Contract:
-        """Explicit: no communication inside the step; the domain refreshes the ghosts when
-        the step asks for pairs after its drift, so the halo needs the passes between two
-        refreshes: 2 supports (continuity: density gradient, then the wall extrapolation), 3
-        with summation density (sum, wall extrapolation, force)."""
-        return Contract(
-            name="wcsph",
-            reads=frozenset({"x", "v", "p", "rho", "m", "kind", "dv_dt", "v_wall"}),
-            writes=frozenset({"x", "v", "p", "rho", "dv_dt"}),
-            start_fields=("dv_dt",),
-            halo_depth=2 if self.density == "continuity" else 3,
-            distributed="halo",
-        )
-
     def __init__(
         self,
         *,
@@ -155,6 +140,18 @@ class WCSPH(Scheme):
         self.no_slip, self.p_clamp_walls = bool(no_slip), bool(p_clamp_walls)
         self.p_background = float(p_background)
         self.density = density
+        # explicit: no communication inside the step; the domain refreshes the ghosts when the
+        # step asks for pairs after its drift, so the halo needs the passes between two
+        # refreshes: 2 supports (continuity: density gradient, then the wall extrapolation),
+        # 3 with summation density (sum, wall extrapolation, force)
+        self.contract = Contract(
+            name="wcsph",
+            reads=frozenset({"x", "v", "p", "rho", "m", "kind", "dv_dt", "v_wall"}),
+            writes=frozenset({"x", "v", "p", "rho", "dv_dt"}),
+            start_fields=("dv_dt",),
+            halo_depth=2 if density == "continuity" else 3,
+            distributed="halo",
+        )
         self.shifting, self.u_ref = float(shifting), float(u_ref)
         # fused per-pair kernels on the padded neighbour table, compiled by torch.compile
         # (torchsph.fused): no stored pair geometry, one loop per rate

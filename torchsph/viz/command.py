@@ -94,41 +94,24 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:  # argparse already printed the message
         return int(e.code) if isinstance(e.code, int) else 2
     try:
+        if args.command in ("plot", "animate"):
+            _check_size(args)
+            view = dict(
+                field=args.field,
+                out=args.out,
+                dpi=args.dpi,
+                size=None if args.size is None else tuple(args.size),
+                slice_at=args.slice_at,
+                thickness=args.thickness,
+                project=args.project,
+                normal=args.normal,
+                vmin=args.vmin,
+                vmax=args.vmax,
+            )
         if args.command == "plot":
-            _check_size(args)
-            out = plot_frame(
-                args.run,
-                field=args.field,
-                frame=args.frame,
-                t=args.t,
-                out=args.out,
-                dpi=args.dpi,
-                size=None if args.size is None else tuple(args.size),
-                slice_at=args.slice_at,
-                thickness=args.thickness,
-                project=args.project,
-                normal=args.normal,
-                vmin=args.vmin,
-                vmax=args.vmax,
-                method=args.method,
-            )
+            out = plot_frame(args.run, frame=args.frame, t=args.t, method=args.method, **view)
         elif args.command == "animate":
-            _check_size(args)
-            out = animate(
-                args.run,
-                field=args.field,
-                out=args.out,
-                fps=args.fps,
-                dpi=args.dpi,
-                size=None if args.size is None else tuple(args.size),
-                slice_at=args.slice_at,
-                thickness=args.thickness,
-                project=args.project,
-                normal=args.normal,
-                vmin=args.vmin,
-                vmax=args.vmax,
-                progress=not args.no_progress,
-            )
+            out = animate(args.run, fps=args.fps, progress=not args.no_progress, **view)
         else:
             out = report(args.run, out=args.out, dpi=args.dpi)
     except (VizError, RunFileError) as e:

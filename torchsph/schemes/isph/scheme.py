@@ -52,7 +52,7 @@ from ...operators import gradient as operators_gradient
 from ...physics.shifting import fluid_speed_max, shift_displacement
 from ...physics.walls import extrapolate_wall, no_penetration_guard, shepard_to_walls
 from ...state import FLUID, WALL, ParticleState
-from ..base import Contract, Scheme, SolveRecord
+from ..base import Scheme, SolveRecord, implicit_contract
 from . import ppe
 from .config import settings
 from .ppe import Geometry, PPEConstants, Prediction, PressureEquation
@@ -77,14 +77,7 @@ class ISPH(Scheme):
     # distributed runs: the step refreshes ghost values of its intermediate fields (u*,
     # surface data, u^{n+1}) and of every Krylov vector, so the halo needs only the
     # dependent passes between two refreshes (3 supports)
-    contract = Contract(
-        name="isph",
-        reads=frozenset({"x", "v", "p", "rho", "m", "kind", "v_wall", "a_wall", "grad_p"}),
-        writes=frozenset({"x", "v", "p", "rho", "grad_p"}),
-        halo_depth=3,
-        distributed="collective",
-        implicit=True,
-    )
+    contract = implicit_contract("isph")
     _warned_dt = False
 
     def __init__(

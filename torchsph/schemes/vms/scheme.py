@@ -33,7 +33,7 @@ from ...physics.free_surface import detect, outward_normal, surface_pressure
 from ...physics.shifting import fluid_speed_max, shift_displacement
 from ...physics.walls import no_penetration_guard
 from ...state import FLUID, ParticleState
-from ..base import Contract, Scheme, SolveRecord
+from ..base import Scheme, SolveRecord, implicit_contract
 from .preconditioner import BlockPreconditioner
 from .settings import (
     Discretisation,
@@ -74,14 +74,7 @@ class VMS(Scheme):
     domain = None
     # distributed runs: the step refreshes ghost values of its intermediate fields and of every
     # Krylov vector, so the halo needs only the dependent passes between two refreshes
-    contract = Contract(
-        name="vms",
-        reads=frozenset({"x", "v", "p", "rho", "m", "kind", "v_wall", "a_wall", "grad_p"}),
-        writes=frozenset({"x", "v", "p", "rho", "grad_p"}),
-        halo_depth=3,
-        distributed="collective",
-        implicit=True,
-    )
+    contract = implicit_contract("vms")
 
     def __init__(
         self,
