@@ -97,6 +97,10 @@ def run_ranks(name: str, tmp: Path) -> dict:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     out = Path(tmp) / f"{name}.pt"
+    # Inductor compiles in-process in the workers: its default pool of compile subprocesses
+    # (one per core) left a rank aborting at exit ("terminate called without an active
+    # exception") on a cold cache in CI; one compile thread per rank avoids the pool.
+    os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
     mp.start_processes(
         _worker,
         args=(ranks, port, str(out), ov, steps),
