@@ -1,6 +1,7 @@
 """The run loop: particles leaving the domain, spray removal, the retry policy, signals
 (SIGINT, SIGTERM) saving the last completed step, the failure checkpoint."""
 
+import logging
 import os
 import signal
 
@@ -15,10 +16,8 @@ from torchsph.simulation import Simulation
 
 
 @pytest.mark.parametrize("policy", ["remove", "error"])
-def test_particle_leaving_the_domain(policy):
+def test_particle_leaving_the_domain(policy, caplog):
     """A fluid particle thrown out of the tank is removed (and counted) or stops the run."""
-    import warnings
-
     from torchsph.simulation import SimulationError
 
     sim = Simulation.from_config(
@@ -33,12 +32,11 @@ def test_particle_leaving_the_domain(policy):
         with pytest.raises(SimulationError, match="(left|outside) the domain"):
             sim.run(s, n_steps=40, check_every=5)
         return
-    with warnings.catch_warnings(record=True) as w:
-        warnings.simplefilter("always")
+    with caplog.at_level(logging.WARNING, logger="torchsph"):
         out, info = sim.run(s, n_steps=40, check_every=5)
     assert out.n == s.n - 1 and sim.n_lost == 1
     assert int(s.id[k]) not in set(out.id.tolist())
-    assert any("removed 1 fluid particle" in str(x.message) for x in w)
+    assert any("removed 1 fluid particle" in r.getMessage() for r in caplog.records)
 
 
 @pytest.mark.parametrize("scheme", ["wcsph", "isph"])
@@ -77,7 +75,7 @@ def test_spray_removal(scheme):
 
 
 @pytest.mark.parametrize("policy", ["retry", "stop"])
-def test_failed_step_retry_policy(policy):
+def test_failed_step_retry_policy(policy, caplog):
     """runtime.on_failure=retry halves dt until the step succeeds; stop raises at once."""
     from torchsph.linalg import SolverDivergence
     from torchsph.simulation import SimulationError
@@ -99,8 +97,9 @@ def test_failed_step_retry_policy(policy):
         with pytest.raises(SimulationError, match="residual grew"):
             sim.run(s, n_steps=3)
         return
-    with pytest.warns(UserWarning, match="retrying with dt"):
+    with caplog.at_level(logging.WARNING, logger="torchsph"):
         out, info = sim.run(s, n_steps=3)
+    assert any("retrying with dt" in r.getMessage() for r in caplog.records)
     assert info.steps == 3 and sim.n_retries == 6
     assert dts[:3] == [3e-4, 1.5e-4, 7.5e-5]
     assert abs(out.t - 3 * 7.5e-5) < 1e-15

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import warnings
 
 import pytest
@@ -42,7 +43,7 @@ def test_policy_refuses_unknown_choices():
         RunPolicy(out_of_domain="keep")
 
 
-def test_retry_multiplies_dt_until_the_step_succeeds():
+def test_retry_multiplies_dt_until_the_step_succeeds(caplog):
     dts, retries = [], []
 
     def forward(state, dt):
@@ -52,10 +53,11 @@ def test_retry_multiplies_dt_until_the_step_succeeds():
         return state.replace(t=state.t + dt)
 
     policy = RunPolicy(on_failure="retry", max_retries=3, retry_factor=0.5)
-    with pytest.warns(UserWarning, match="retrying with dt"):
+    with caplog.at_level(logging.WARNING, logger="torchsph"):
         out = step_with_retry(
             forward, _state(), 4e-4, step=0, policy=policy, on_retry=lambda: retries.append(1)
         )
+    assert sum("retrying with dt" in r.getMessage() for r in caplog.records) == 2
     assert dts == [4e-4, 2e-4, 1e-4] and len(retries) == 2 and out.t == 1e-4
 
 
@@ -76,14 +78,15 @@ def test_retry_gives_up_after_max_retries_and_stop_raises_at_once():
         step_with_retry(failing, _state(), 1.0, step=0, policy=RunPolicy(), on_retry=None)
 
 
-def test_removal_within_the_lost_budget_only():
+def test_removal_within_the_lost_budget_only(caplog):
     s = _state(10, n_wall=2)
     keep = RunPolicy(out_of_domain="error", max_lost=1.0)
     out, rem = remove_lost(s, Removed(), policy=keep, search=Outside([5]), step=1)
     assert out is s and rem == Removed()
     policy = RunPolicy(out_of_domain="remove", max_lost=0.125)  # 1 of the 8 fluid particles
-    with pytest.warns(UserWarning, match="removed 1 fluid particle"):
+    with caplog.at_level(logging.WARNING, logger="torchsph"):
         out, rem = remove_lost(s, Removed(), policy=policy, search=Outside([5]), step=1)
+    assert any("removed 1 fluid particle" in r.getMessage() for r in caplog.records)
     assert out.n == 9 and int(s.id[5]) not in out.id.tolist() and rem.n_lost == 1
     out2, rem2 = remove_lost(out, rem, policy=policy, search=Outside([6]), step=2)
     assert out2 is out and rem2 == rem  # over budget: left for the check to report

@@ -27,6 +27,7 @@ from .files import torchsph_version, write_bytes_atomic
 __all__ = [
     "CHECKPOINT_VERSION",
     "CheckpointError",
+    "checkpoint_time",
     "load_checkpoint",
     "save_checkpoint",
     "state_from_dict",
@@ -146,3 +147,16 @@ def load_checkpoint(path: os.PathLike | str, *, map_location=None) -> dict:
             f"checkpoint {path}: 'state' must hold {[*_STATE_TENSORS, 't']}, has {have}"
         )
     return payload
+
+
+def checkpoint_time(path: os.PathLike | str) -> float | None:
+    """The time [s] of the checkpoint at ``path`` (tensors memory-mapped, not read); None when
+    there is no readable checkpoint there."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        return None
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        return float(payload["state"]["t"])
+    except Exception:  # noqa: BLE001 - any unreadable file: no time
+        return None

@@ -8,7 +8,10 @@ its contract only (``scheme.last_solve``); the step itself goes through the simu
 
 Failures: SIGTERM and SIGINT (Ctrl-C) stop the run, saving the last completed step to
 ``<checkpoint>.interrupted.pt`` (later signals deferred until that save is done,
-:class:`StopSignals`); any other error saves the last *checked*
+:class:`StopSignals`). Distributed, a signal only marks the stop: at the next step boundary
+the ranks agree on it in the stable-dt reduction they do anyway (no extra collective) and rank 0
+saves the gathered state. A checkpoint saved at or past an earlier run's
+``<checkpoint>.interrupted.pt`` in the same folder removes that stale file. Any other error saves the last *checked*
 state with its own step count, schedule and counters to ``<checkpoint>.failed.pt`` (one per
 rank when distributed: no collectives on the failure path), so a restart continues exactly.
 """
@@ -29,9 +32,12 @@ import torch
 from tqdm import tqdm
 
 from ..errors import RunInterrupted, SimulationError
-from ..io.checkpoint import save_checkpoint
+from ..io.checkpoint import checkpoint_time, save_checkpoint
 from ..io.files import DiskFullError
+from ..logs import get as get_logger
 from .policy import RunPolicy
+
+LOG = get_logger("run")  # run events (retries, removed files): logged (torchsph.logs)
 
 
 @dataclass
@@ -116,10 +122,14 @@ def step_with_retry(
         if attempt == policy.max_retries:
             break
         on_retry()
-        warnings.warn(
-            f"step {step + 1}, t = {state.t:.6g} s: {why}; retrying with dt = "
-            f"{dt * policy.retry_factor:.3g} s (attempt {attempt + 1}/{policy.max_retries})",
-            stacklevel=3,
+        LOG.warning(
+            "step %d, t = %.6g s: %s; retrying with dt = %.3g s (attempt %d/%d)",
+            step + 1,
+            state.t,
+            why,
+            dt * policy.retry_factor,
+            attempt + 1,
+            policy.max_retries,
         )
         dt *= policy.retry_factor
     raise SimulationError(
@@ -153,14 +163,18 @@ def frame_extras(state, writer) -> dict | None:
 
 
 class StopSignals:
-    """SIGTERM (schedulers, kill) and SIGINT (Ctrl-C; also when inherited ignored, a run
-    started in the background) raise KeyboardInterrupt once; a later signal, and any signal
-    while a last checkpoint is saved (:meth:`saving`), is deferred (named in ``deferred``), so
-    that save completes. Handlers are installed from the main thread only."""
+    """SIGTERM (schedulers, kill, torchrun passing its own on) and SIGINT (Ctrl-C; also when
+    inherited ignored, a run started in the background) raise KeyboardInterrupt once, or with
+    ``agree`` (distributed: the ranks must stop at the same step) only set ``requested`` for
+    the loop to agree on at the next step boundary; a later signal, and any signal while a
+    last checkpoint is saved (:meth:`saving`), is deferred (named in ``deferred``), so that
+    save completes. Handlers are installed from the main thread only."""
 
-    def __init__(self):
+    def __init__(self, *, agree: bool = False):
         self.previous: dict = {}
         self.stopping = False
+        self.agree = agree
+        self.requested: str | None = None  # agree: the signal that asked to stop
         self.deferred: list[str] = []
 
     def install(self) -> None:
@@ -178,6 +192,9 @@ class StopSignals:
             self.deferred.append(name)
             return
         self.stopping = True
+        if self.agree:
+            self.requested = name
+            return
         raise KeyboardInterrupt(name)
 
     @contextmanager
@@ -260,9 +277,11 @@ class RunLoop:
         self.eps = 1e-12 * max(1.0, abs(t_end) if math.isfinite(t_end) else 1.0)
         self.state = self.last_good = self.good = self.bar = None
         self.t_begin = self.t0 = 0.0
-        self.signals = StopSignals()
+        self.signals = StopSignals(agree=sim.domain is not None)
+        self.agreed = False  # distributed: every rank stops at this step (a signal somewhere)
         self.dt_first = self.dt_stable = 0.0  # [s] the stable dt: the run's first, the latest
         self.saved: tuple[int, float] | None = None  # (step, t) of this call's last checkpoint
+        self.stale: tuple[Path, float] | None = None  # an earlier interrupted checkpoint, its t
 
     def run(self, state, *, progress: bool):
         """(final state, RunInfo)."""
@@ -274,6 +293,10 @@ class RunLoop:
         self.last_good, self.t_begin = self.state, self.state.t
         self.t0 = time.perf_counter()
         self.good = sim.snapshot(self.step0, self.schedule.as_dict())
+        if self.checkpoint_path is not None:
+            stop = Path(self.checkpoint_path).with_suffix(".interrupted.pt")
+            t_stop = checkpoint_time(stop)
+            self.stale = None if t_stop is None else (stop, t_stop)
         self.signals.install()
         try:
             while self.state.t < self.t_end - self.eps and self.step < self.n_max:
@@ -313,7 +336,11 @@ class RunLoop:
         sim, w, eps = self.sim, self.writer, self.eps
         if sim.policy.spray_speed > 0:
             self.state = sim.remove_spray(self.state, self.step)
-        dt = self.dt_stable = sim.stable_dt(self.state)
+        dt, stop = sim.agreed_dt(self.state, stop=self.signals.requested is not None)
+        if stop:  # a signal on some rank: all stop here, at the last completed step
+            self.agreed = True
+            raise KeyboardInterrupt(self.signals.requested or "a signal to another rank")
+        self.dt_stable = dt
         self.dt_first = self.dt_first or dt
         if math.isfinite(self.t_end):
             dt = min(dt, self.t_end - self.state.t)
@@ -372,8 +399,25 @@ class RunLoop:
         """Move the checkpoint time on first: the checkpoint holds the schedule after it."""
         nxt = past(self.schedule.next_checkpoint, self.state.t, self.checkpoint_every, self.eps)
         self.schedule = replace(self.schedule, next_checkpoint=nxt)
-        save(self.checkpoint_path, self._payload())
+        self._save_regular()
         self.saved = (self.step, self.state.t)
+
+    def _save_regular(self) -> Path:
+        """Save ``checkpoint.pt`` (rank 0's gathered state when distributed); one at or past
+        the time of an earlier ``.interrupted.pt`` in its folder removes that stale file."""
+        payload = self._payload()
+        path = save(self.checkpoint_path, payload)
+        if payload is not None and self.stale and self.state.t >= self.stale[1] - self.eps:
+            self.stale[0].unlink(missing_ok=True)
+            LOG.info(
+                "removed %s (t = %.6g s): passed by %s at t = %.6g s",
+                self.stale[0],
+                self.stale[1],
+                path.name,
+                self.state.t,
+            )
+            self.stale = None
+        return path
 
     def _payload(self) -> dict | None:
         return self.sim.checkpoint_payload(
@@ -384,9 +428,9 @@ class RunLoop:
     def _interrupted(self, exc: KeyboardInterrupt) -> RunInterrupted:
         why = f" ({exc.args[0]})" if exc.args else ""
         msg = f"interrupted{why} at step {self.step}, t = {self.state.t:.6g} s"
-        if self.checkpoint_path is not None and self.sim.domain is None:
+        if self.checkpoint_path is not None and (self.sim.domain is None or self.agreed):
             stop = Path(self.checkpoint_path).with_suffix(".interrupted.pt")
-            saved = self._save_last(stop, self._payload())
+            saved = self._save_last(stop, self._payload())  # distributed: gathered on rank 0
             if saved.startswith("last good"):
                 saved = f"state saved to {stop} (restart={stop} continues)"
             msg += f"; {saved}"
@@ -431,7 +475,8 @@ class RunLoop:
         on a full disk, that it is not and which earlier checkpoint is intact."""
         try:
             with self.signals.saving():
-                save_checkpoint(path, payload)
+                if payload is not None:  # None: distributed, not rank 0
+                    save_checkpoint(path, payload)
         except DiskFullError as err:
             ck = Path(self.checkpoint_path)
             at = f" (step {self.saved[0]}, t = {self.saved[1]:.6g} s)" if self.saved else ""
@@ -474,7 +519,7 @@ class RunLoop:
             w.write_series("diagnostics", sim.diagnostics(state, step=self.step, dt=0.0))
         ck = None
         if self.checkpoint_path is not None:
-            ck = save(self.checkpoint_path, self._payload())
+            ck = self._save_regular()
         return RunInfo(
             steps=self.step - self.step0,
             seconds=time.perf_counter() - self.t0,

@@ -7,14 +7,16 @@ list when the state changed.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 
 import torch
 
 from ..errors import SimulationError
+from ..logs import get as get_logger
 from ..state import FLUID, ParticleState
 from .policy import RunPolicy
+
+LOG = get_logger("run")  # removals are run events: logged, not warnings (torchsph.logs)
 
 
 @dataclass(frozen=True)
@@ -68,10 +70,14 @@ def remove_lost(
     if not within_lost_budget(state, removed, lost, policy.max_lost):
         return state, removed
     removed = replace(removed, n_lost=removed.n_lost + lost)
-    warnings.warn(
-        f"step {step}, t = {state.t:.6g} s: removed {lost} fluid particle(s) that left the "
-        f"domain (ids {state.id[out][:5].tolist()}); {removed.n_lost} removed in all",
-        stacklevel=3,
+    LOG.warning(
+        "step %d, t = %.6g s: removed %d fluid particle(s) that left the domain (ids %s); "
+        "%d removed in all",
+        step,
+        state.t,
+        lost,
+        state.id[out][:5].tolist(),
+        removed.n_lost,
     )
     return state.select(~out), removed
 
