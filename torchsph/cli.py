@@ -3,12 +3,16 @@ run, the failures counted); ``torchsph plot|animate|report RUN`` makes pictures 
 ``validate`` compares it with an experiment, ``export`` writes its series as CSV, ``list``
 names the config groups' options; ``--help`` and ``--version`` describe the app.
 
-The run's last line on standard output is ``output: <path of the HDF5 file>``.
+A run prints what it runs at the start (:func:`torchsph.logs.banner`) and where its files
+are at the end (:func:`torchsph.logs.end_message`); the last line on standard output is ``output: <path of the HDF5 file>``.
+Warnings and errors go to standard error as one line each and, with the banner and the end
+message, into ``<run folder>/torchsph.log`` (:mod:`torchsph.logs`).
 """
 
 from __future__ import annotations
 
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -151,16 +155,22 @@ def _refuse_finished_run(run_dir: Path, c: dict) -> None:
     )
 
 
-def run_from_config(cfg, run_dir: Path, overrides=None) -> Path:
+def run_from_config(cfg, run_dir: Path, overrides=None, *, record=None, log=None) -> Path:
     """Run the composed config, writing into ``run_dir``; returns the HDF5 path.
 
     ``overrides``: the command line's Hydra overrides; with ``restart`` the keys they do not
-    name come from the checkpoint's config (None: ``cfg`` as given, checked against it)."""
+    name come from the checkpoint's config (None: ``cfg`` as given, checked against it).
+    ``record``: {relative path: text} written into ``run_dir`` once the run is accepted (the
+    Hydra record ``.hydra/*.yaml``); ``log``: the :class:`~torchsph.logs.RunLog` to attach
+    to the run folder. Nothing is written into ``run_dir`` before the checks (a refused run
+    leaves it as it was); every write there fails on a full disk as DiskFullError (exit 3)."""
     import torch
     from omegaconf import OmegaConf
 
     from .config.validate import validate
     from .distributed import comm
+    from .io.files import write_text_atomic
+    from .logs import banner, end_message, summary_line
     from .run.restart import check_time
     from .simulation import Simulation
 
@@ -174,7 +184,11 @@ def run_from_config(cfg, run_dir: Path, overrides=None) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     resolved = OmegaConf.to_yaml(OmegaConf.create(c))
     if rank0:
-        (run_dir / "config_resolved.yaml").write_text(resolved)
+        for rel, text in (record or {}).items():
+            write_text_atomic(run_dir / rel, text)
+        write_text_atomic(run_dir / "config_resolved.yaml", resolved)
+    if log is not None:
+        log.attach(run_dir)
     sim = Simulation.from_config(c)
     if c["runtime"]["threads"] == 0 and sim.scene.state.n < AUTO_ONE_THREAD_BELOW:
         # small runs: one thread (OpenMP barriers cost more than two threads gain, and far
@@ -182,6 +196,8 @@ def run_from_config(cfg, run_dir: Path, overrides=None) -> Path:
         torch.set_num_threads(1)
     state, step0, schedule = _start(sim, c, payload)
     meta = _metadata(sim, c, state)
+    if rank0:
+        _say(log, banner(c, meta, run_dir, payload))
     writer = _writer(sim, c, state, run_dir, resolved, meta)
     out, ckpt = c["output"], run_dir / "checkpoint.pt"
     try:
@@ -203,19 +219,29 @@ def run_from_config(cfg, run_dir: Path, overrides=None) -> Path:
     path = writer.close(consolidate=True)
     n_total = meta["n_particles"] if sim.domain is None else _global_count(sim, state.n)
     if rank0:
-        print(_summary(sim, c, state, info, n_total, ckpt))
+        files = {"file": path, "ParaView": path.with_suffix(".xdmf")}
+        if path.suffix == ".xdmf":  # per-rank files: their assembling XDMF
+            files = {"ParaView": path}
+        # the picture of the last frame goes here: files["picture"] = <its path>
+        files["checkpoint"] = ckpt
+        ranks = None if sim.domain is None else sim.domain.world
+        _say(log, end_message(summary_line(c, state.t, info, n_total, ranks), files), end=True)
     return path
 
 
-def _summary(sim, c: dict, state, info, n_total: int, ckpt: Path) -> str:
-    """The run's summary line (before ``output: <path>``)."""
-    per = info.seconds / max(info.steps, 1) / max(n_total, 1) * 1e6
-    return (
-        f"{c['scene']['name']}/{c['scheme']['name']}: {n_total} particles, {info.steps} steps "
-        f"to t = {state.t:.6g} s in {info.seconds:.1f} s ({per:.2f} us/particle-step), "
-        f"{info.neighbour_builds} neighbour builds; checkpoint: {ckpt}"
-        + (f"; {sim.domain.world} ranks" if sim.domain is not None else "")
-    )
+def _say(log, text: str, *, end: bool = False) -> None:
+    """Print ``text`` (standard output) and keep it in the run's log file: at the start a
+    full disk stops the run (DiskFullError, exit 3), at the ``end`` it does not (the run's
+    files are written)."""
+    import logging
+
+    print(text, flush=True)
+    if log is None:
+        return
+    if end:
+        log.note(logging.INFO, text, console=False)
+    else:
+        log.logger.info(text, extra={"console": False})
 
 
 def _global_count(sim, n: int) -> int:
@@ -229,7 +255,6 @@ def _global_count(sim, n: int) -> int:
 def _distributed_argv(argv: list[str]) -> list[str]:
     """Under torchrun/mpirun: start the process group before Hydra runs and give every rank
     rank 0's run folder (the config's ``hydra.run.dir`` with rank 0's ``${now:...}``)."""
-    import re
     import time
     from datetime import datetime
 
@@ -248,8 +273,6 @@ def _distributed_argv(argv: list[str]) -> list[str]:
             ts = datetime.fromtimestamp(comm.broadcast_object(time.time()))
             run_dir = re.sub(r"\$\{now:([^}]*)\}", lambda m: ts.strftime(m.group(1)), pattern)
             argv = [*argv, f"hydra.run.dir={run_dir}"]
-    if comm.rank() != 0 and not any(a.startswith("hydra.output_subdir=") for a in argv):
-        argv = [*argv, "hydra.output_subdir=null"]  # rank 0 writes the .hydra/ record
     return argv
 
 
@@ -268,24 +291,11 @@ def compose(overrides=(), *, hydra_config: bool = False):
         return hydra_compose("config", overrides=list(overrides), return_hydra_config=hydra_config)
 
 
-def _with_restart_scene(argv: list[str]) -> list[str]:
-    """``argv`` with ``scene=<the checkpoint's scene>`` for a ``restart=`` that names no scene:
-    the composed defaults and the run folder (``runs/<scene>/...``) are the checkpoint's."""
-    from .run.restart import stored_scene
-
-    restart = [a.split("=", 1)[1] for a in argv if a.lstrip("+").startswith("restart=")]
-    if not restart or any(a.lstrip("+").startswith(("scene=", "experiment=")) for a in argv):
-        return argv
-    name = stored_scene(restart[-1])
-    return argv if name is None else [f"scene={name}", *argv]
-
-
 def _composition_error(argv: list[str]) -> str | None:
     """What Hydra would refuse in ``argv`` (an unknown key without ``+``, a group option that
     does not exist, an override that does not parse), as one line naming the key or option
     and what is allowed; None when the overrides compose (or ``argv`` holds flags such as
     ``-m``, which Hydra handles itself)."""
-    import re
 
     from hydra.errors import HydraException, MissingConfigException
     from omegaconf.errors import OmegaConfBaseException
@@ -353,25 +363,63 @@ def _unknown_key(key: str, argv: list[str]) -> str:
 SWEEP_FAILED_MAX_RC = 125  # a sweep's exit code: the number of failed jobs, at most this
 
 
+# Hydra writes nothing into the run folder itself (a refused run must leave it as it was): no
+# .hydra/ record (the run writes it once accepted, :func:`hydra_record`), no job log (the run's
+# own torchsph.log, :mod:`torchsph.logs`)
+HYDRA_QUIET = ("hydra.output_subdir=null", "hydra/job_logging=none")
+
+
+def _record_subdir(argv: list[str]) -> str | None:
+    """The folder of the Hydra record in the run folder: ``hydra.output_subdir`` as given
+    (``null``: none), else Hydra's default ``.hydra``."""
+    given = [a.split("=", 1)[1] for a in argv if a.lstrip("+").startswith("hydra.output_subdir=")]
+    if not given:
+        return ".hydra"
+    return None if given[-1] in ("null", "None", "") else given[-1].strip("'\"")
+
+
+def hydra_record(cfg, subdir: str | None) -> dict[str, str]:
+    """{path in the run folder: text} of the record Hydra would have written (``config.yaml``,
+    ``hydra.yaml``, ``overrides.yaml`` under ``subdir``), without :data:`HYDRA_QUIET`."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    if subdir is None:
+        return {}
+    full = OmegaConf.to_container(HydraConfig.instance().cfg, resolve=False)  # a plain copy
+    h = full["hydra"]
+    h["output_subdir"] = subdir
+    h["overrides"]["hydra"] = [o for o in h["overrides"]["hydra"] if o not in HYDRA_QUIET]
+    return {
+        f"{subdir}/config.yaml": OmegaConf.to_yaml(cfg),
+        f"{subdir}/hydra.yaml": OmegaConf.to_yaml(full),
+        f"{subdir}/overrides.yaml": OmegaConf.to_yaml(h["overrides"]["task"]),
+    }
+
+
 def _hydra_main(argv: list[str]) -> int:
     import hydra
     from hydra.core.hydra_config import HydraConfig
 
-    argv = _with_restart_scene(argv)
+    from .run.restart import with_restart_scene
+
+    argv = with_restart_scene(argv)
     refused = _composition_error(argv) or _run_dir_error(argv)
     if refused is not None:  # before Hydra, which would print it with exit 1
         print(f"torchsph: error: {refused}", file=sys.stderr)
         return 2
     jobs: list[str | None] = []  # per job: None (done) or its failure line
+    subdir = _record_subdir(argv)
 
     @hydra.main(config_path="pkg://torchsph.conf", config_name="config", version_base="1.3")
     def task(cfg) -> None:
         hc = HydraConfig.get()
-        failure = _run_job(cfg, hc, sweep=hc.mode.name == "MULTIRUN")
+        failure = _run_job(cfg, hc, sweep=hc.mode.name == "MULTIRUN", subdir=subdir)
         jobs.append(failure)
 
     saved = sys.argv
-    sys.argv = [saved[0], *argv]
+    quiet = [a for a in argv if not a.lstrip("+").startswith("hydra.output_subdir=")]
+    sys.argv = [saved[0], *quiet, *HYDRA_QUIET]
     try:
         task()
     except SystemExit as exc:  # Hydra and the task exit through SystemExit: return the code
@@ -389,11 +437,34 @@ def _hydra_main(argv: list[str]) -> int:
     return min(len(failed), SWEEP_FAILED_MAX_RC)
 
 
-def _run_job(cfg, hc, *, sweep: bool) -> str | None:
+def _run_job(cfg, hc, *, sweep: bool, subdir: str | None = ".hydra") -> str | None:
     """Run one (Hydra) job; None when it finished (``output: <path>`` printed), else its
     failure line. A single run exits (2: config, 3: simulation failed, 130: interrupted); a
     sweep job's failure is printed with its overrides and returned, so the sweep goes on
-    (only an interrupt stops it)."""
+    (only an interrupt stops it). Messages: :class:`~torchsph.logs.RunLog` (rank 0)."""
+    import logging
+
+    from .distributed import comm
+    from .logs import RunLog
+
+    with RunLog(rank=comm.rank()) as log:
+        failure = _job(cfg, hc, sweep=sweep, record=hydra_record(cfg, subdir), log=log)
+        if failure is not None:
+            log.note(logging.ERROR, failure[1], console=False)
+            if not sweep:
+                print(f"torchsph: {failure[1]}", file=sys.stderr)
+                raise SystemExit(failure[0])
+    if failure is None:
+        return None
+    line = f"job {hc.job.num} ({' '.join(hc.overrides.task)}): {failure[1]}"
+    print(f"torchsph: {line}", file=sys.stderr)
+    return line
+
+
+def _job(cfg, hc, *, sweep: bool, record: dict, log) -> tuple[int, str] | None:
+    """:func:`run_from_config` for one job: None when it finished, else (exit code, message);
+    exits 130 at once on an interrupt (rank 0 says so)."""
+    import logging
     import traceback
 
     from .distributed import comm
@@ -401,10 +472,13 @@ def _run_job(cfg, hc, *, sweep: bool) -> str | None:
     from .io.checkpoint import CheckpointError
 
     overrides = list(hc.overrides.task)
+    run_dir = Path(hc.runtime.output_dir)
     try:
-        path = run_from_config(cfg, Path(hc.runtime.output_dir), overrides=overrides)
+        path = run_from_config(cfg, run_dir, overrides=overrides, record=record, log=log)
     except RunInterrupted as exc:
-        print(f"torchsph: {exc}", file=sys.stderr)
+        log.note(logging.ERROR, str(exc), console=False)
+        if comm.rank() == 0:
+            print(f"torchsph: {exc}", file=sys.stderr)
         raise SystemExit(130) from None
     except (ConfigError, CheckpointError) as exc:
         message, code = f"error: {exc}", 2
@@ -419,12 +493,7 @@ def _run_job(cfg, hc, *, sweep: bool) -> str | None:
         if comm.rank() == 0:
             print(f"output: {path}", flush=True)
         return None
-    if not sweep:
-        print(f"torchsph: {message}", file=sys.stderr)
-        raise SystemExit(code)
-    line = f"job {hc.job.num} ({' '.join(overrides)}): {message}"
-    print(f"torchsph: {line}", file=sys.stderr)
-    return line
+    return code, message
 
 
 def _run_dir_error(argv: list[str]) -> str | None:
@@ -485,7 +554,9 @@ def main(argv: list[str] | None = None) -> int:
         print(catalog.version_text())
         return 0
     from .distributed.launch import launcher
+    from .run.restart import with_restart_dir
 
+    argv = with_restart_dir(argv)
     if launcher() is None:
         return _hydra_main(argv)
     from .distributed import comm

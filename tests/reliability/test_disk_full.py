@@ -130,3 +130,58 @@ def test_a_real_full_tmpfs_exits_3(tmp_path):
             assert len(f["frames"]) > 1
     finally:
         subprocess.run(["umount", str(disk)], check=False)
+
+
+def test_the_run_folders_small_files_on_a_full_disk_exit_3(tmp_path, monkeypatch, capsys):
+    """The .hydra/ record and config_resolved.yaml go through the same atomic writes: a full
+    disk is one line naming the file, exit 3, no .tmp left (before: Hydra's own writes and
+    ``Path.write_text``, a traceback)."""
+    monkeypatch.setattr(os, "write", Budget(0))
+    rc, run_dir = run_cli(tmp_path, "run", ["output.max_steps=2"])
+    monkeypatch.undo()
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    assert f"no space left on device writing {run_dir / '.hydra' / 'config.yaml'}" in err, err
+    assert "Traceback" not in err and _tmp_files(tmp_path) == []
+
+
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full (Linux)")
+def test_the_log_file_on_a_full_disk_exits_3(tmp_path, capsys):
+    """torchsph.log on a full disk (a link to /dev/full: every write ENOSPC): the start
+    banner's log line stops the run with the full-disk message, exit 3, no logging traceback."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "torchsph.log").symlink_to("/dev/full")
+    rc, _ = run_cli(tmp_path, "run", ["output.max_steps=2"])
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    assert f"no space left on device writing {run_dir / 'torchsph.log'}" in err, err
+    assert "Logging error" not in err and "Traceback" not in err, err
+    assert not (run_dir / "checkpoint.pt").exists()
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "geteuid") or os.geteuid() != 0 or shutil.which("mount") is None,
+    reason="a real tmpfs needs root (mount -t tmpfs)",
+)
+def test_a_full_tmpfs_at_the_first_write_exits_3(tmp_path):
+    """A 4 kB tmpfs: the first files of the run folder do not fit (before: Hydra's traceback,
+    exit 1)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=4k", "tmpfs", str(disk)], capture_output=True
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"mount failed: {mounted.stderr.decode().strip()}")
+    try:
+        cmd = [sys.executable, "-m", "torchsph", *BASE, "output.max_steps=2"]
+        done = subprocess.run(
+            [*cmd, f"hydra.run.dir={disk}/run"], capture_output=True, text=True, timeout=120
+        )
+        assert done.returncode == 3, done.stderr[-3000:]
+        assert "no space left on device writing" in done.stderr
+        assert "Traceback" not in done.stderr, done.stderr[-3000:]
+        assert _tmp_files(disk) == []
+    finally:
+        subprocess.run(["umount", str(disk)], check=False)

@@ -7,6 +7,7 @@ import h5py
 import pytest
 
 from torchsph.cli import main
+from torchsph.io.checkpoint import load_checkpoint, save_checkpoint
 
 TG = ["scene=taylor_green", "scene.dx=0.1", "runtime.threads=1", "output.progress=false"]
 RUN = ["runtime.threads=1", "output.progress=false", "output.max_steps=3"]
@@ -89,9 +90,70 @@ def test_a_checkpoint_from_before_a_new_key_restarts(tmp_path, tg_checkpoint):
 def test_the_restart_folder_is_named_after_the_checkpoints_scene(
     tmp_path, monkeypatch, tg_checkpoint
 ):
+    """A sweep of restarts (no single folder to continue in) goes to runs/<its scene>/."""
     monkeypatch.chdir(tmp_path)
-    assert main([*RUN, f"restart={tg_checkpoint}"]) == 0
+    assert main(["-m", *RUN, f"restart={tg_checkpoint}"]) == 0
     assert [p.name for p in (tmp_path / "runs").iterdir()] == ["taylor_green"]
+
+
+def _times(h5):
+    with h5py.File(h5, "r") as f:
+        frames = [float(f["frames"][k].attrs["t"]) for k in sorted(f["frames"])]
+        return (
+            frames,
+            f["diagnostics"]["t"][()].tolist(),
+            int(f["frames"][sorted(f["frames"])[-1]]["x"].shape[0]),
+        )
+
+
+def test_a_restart_continues_in_its_own_folder_and_file(tmp_path, monkeypatch, tg_checkpoint):
+    """issue 25 item 4: restart=<dir>/checkpoint.pt without hydra.run.dir appends to <dir>'s
+    own HDF5 file; frames the interrupted run wrote past the checkpoint are replaced, so the
+    series is monotone; nothing is written under runs/."""
+    run = tmp_path / "run"
+    assert main([*TG, "output.max_steps=2", f"hydra.run.dir={run}"]) == 0  # step 2 ...
+    ck2 = run / "checkpoint.step2.pt"
+    shutil.copy(run / "checkpoint.pt", ck2)
+    assert main([*TG, "output.max_steps=6", f"restart={ck2}", f"hydra.run.dir={run}"]) == 0
+    before, _, _ = _times(run / "taylor_green.h5")  # ... and frames to step 8
+    t2 = load_checkpoint(ck2)["state"]["t"]
+    monkeypatch.chdir(tmp_path)
+    assert main([*RUN[:2], "output.max_steps=1", f"restart={ck2}"]) == 0  # from step 2 again
+    frames, diag, n = _times(run / "taylor_green.h5")
+    assert not (tmp_path / "runs").exists()
+    assert all(b < c for b, c in zip(frames, frames[1:])) and all(
+        b < c for b, c in zip(diag, diag[1:])
+    )
+    assert frames[0] == 0.0 and [t for t in frames if t <= t2] == [t for t in before if t <= t2]
+    assert frames[-1] == load_checkpoint(run / "checkpoint.pt")["state"]["t"] < before[-1]
+    assert n == load_checkpoint(ck2)["state"]["x"].shape[0]
+
+
+def test_an_explicit_run_folder_still_takes_the_restart(tmp_path, tg_checkpoint):
+    rc = main([*RUN, f"restart={tg_checkpoint}", f"hydra.run.dir={tmp_path / 'other'}"])
+    assert rc == 0
+    frames, _, _ = _times(tmp_path / "other" / "taylor_green.h5")
+    assert frames[0] == load_checkpoint(tg_checkpoint)["state"]["t"]  # the later frames only
+
+
+def test_a_stale_interrupted_checkpoint_goes_once_passed(tmp_path, tg_checkpoint):
+    """A continuation that writes a checkpoint at or past the folder's checkpoint.interrupted.pt
+    removes it (and logs so); one that has not reached it yet keeps it."""
+    run = tmp_path / "run"
+    shutil.copytree(tg_checkpoint.parent, run)
+    stop = run / "checkpoint.interrupted.pt"
+    shutil.copy(run / "checkpoint.pt", stop)  # step 5
+    start = run / "checkpoint.step5.pt"
+    shutil.copy(run / "checkpoint.pt", start)
+    payload = load_checkpoint(stop)
+    payload["state"]["t"] = payload["state"]["t"] + 1.0  # "interrupted" later than reached
+    save_checkpoint(stop, payload)
+    assert main([*RUN, f"restart={start}"]) == 0
+    assert stop.exists()  # not passed yet
+    shutil.copy(start, stop)
+    assert main([*RUN, f"restart={stop}"]) == 0
+    assert not stop.exists()
+    assert "removed " + str(stop) in (run / "torchsph.log").read_text()
 
 
 def test_a_restart_past_t_end_is_refused(tmp_path, capsys, tg_checkpoint):

@@ -31,3 +31,36 @@ def test_overwrite_key_and_own_checkpoint_continue(tmp_path):
     assert rc == 0  # continues that folder's own checkpoint
     rc, _ = run_cli(tmp_path, "run", [*SHORT, "output.overwrite=true"])
     assert rc == 0
+
+
+def _snapshot(folder):
+    """(relative path, size, mtime_ns, bytes) of every file under ``folder``."""
+    return sorted(
+        (str(p.relative_to(folder)), p.stat().st_size, p.stat().st_mtime_ns, p.read_bytes())
+        for p in folder.rglob("*")
+        if p.is_file()
+    )
+
+
+def test_a_refused_run_leaves_the_folder_as_it_was(tmp_path, capsys):
+    """Nothing of the refused run is written into the folder it refuses: not Hydra's .hydra/
+    record, not a log file (issue 24: the refused run must not change the folder)."""
+    rc, run_dir = run_cli(tmp_path, "run", [*SHORT, "output.every=0"])
+    assert rc == 0
+    assert (run_dir / ".hydra" / "overrides.yaml").is_file()
+    assert "output.every=0" in (run_dir / ".hydra" / "overrides.yaml").read_text()
+    before = _snapshot(run_dir)
+    rc, _ = run_cli(tmp_path, "run", ["output.max_steps=1", "scene.t_end=0.5"])
+    assert rc == 2, capsys.readouterr().err
+    assert _snapshot(run_dir) == before
+
+
+def test_the_hydra_record_is_written_once_the_run_is_accepted(tmp_path):
+    rc, run_dir = run_cli(tmp_path, "run", SHORT)
+    assert rc == 0
+    rec = run_dir / ".hydra"
+    assert sorted(p.name for p in rec.iterdir()) == ["config.yaml", "hydra.yaml", "overrides.yaml"]
+    hydra_yaml = (rec / "hydra.yaml").read_text()
+    assert "output_subdir: .hydra" in hydra_yaml and "job_logging=none" not in hydra_yaml
+    rc, other = run_cli(tmp_path, "none", [*SHORT, "hydra.output_subdir=null"])
+    assert rc == 0 and not (other / ".hydra").exists()

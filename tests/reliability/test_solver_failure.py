@@ -22,9 +22,9 @@ FAILING = [
 @pytest.mark.parametrize("policy", ["stop", "retry"])
 def test_solver_failure_names_step_and_time(tmp_path, capsys, policy):
     args = [*FAILING, f"runtime.on_failure={policy}", "runtime.max_retries=1"]
-    with pytest.warns(UserWarning):  # the dam-break tank snapped to dx, the retry
-        rc = main([*args, f"hydra.run.dir={tmp_path}"])
+    rc = main([*args, f"hydra.run.dir={tmp_path}"])
     err = capsys.readouterr().err
+    assert "torchsph: warning: scene dam_break: lengths snapped" in err, err  # one line each
     assert rc == 3, err
     final = err[err.index("simulation failed:") :]
     assert "step 1, t = 0 s" in final and "not converged" in final, final

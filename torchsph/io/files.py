@@ -1,6 +1,6 @@
 """File helpers of the output layer (a leaf of ``torchsph.io``): atomic replace with fsync,
-atomic writes of a finished byte image that fail cleanly on a full disk (:class:`DiskFullError`),
-frame-name order, the package version recorded in every file."""
+atomic writes of a finished byte image or text that fail cleanly on a full disk
+(:class:`DiskFullError`), frame-name order, the package version recorded in every file."""
 
 from __future__ import annotations
 
@@ -90,6 +90,20 @@ def write_bytes_atomic(path: os.PathLike | str, data, *, fsync: bool = True) -> 
     if fsync:
         fsync_dir(path.parent)
     return path
+
+
+def write_text_atomic(path: os.PathLike | str, text: str) -> pathlib.Path:
+    """:func:`write_bytes_atomic` of UTF-8 ``text`` (its folder created): a run folder's small
+    files (``config_resolved.yaml``, the ``.hydra/`` record), :class:`DiskFullError` on a
+    full disk like every other output."""
+    path = pathlib.Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        if exc.errno in FULL_ERRNOS:
+            raise DiskFullError(path, None, free_bytes(path.parent.parent), "mkdir") from exc
+        raise
+    return write_bytes_atomic(path, text.encode("utf-8"))
 
 
 def torchsph_version() -> str:

@@ -8,7 +8,9 @@ output). A key given on the command line on purpose (``scene.nu=0.02``) wins ove
 checkpoint's; a group chosen on the command line (``scene=taylor_green``) keeps the
 checkpoint's keys when it names the checkpoint's own choice. Contradictions of the stored
 state (scene name, dx, dim, particle count) and per-rank failure checkpoints are refused with a
-:class:`~torchsph.errors.ConfigError` (exit 2).
+:class:`~torchsph.errors.ConfigError` (exit 2). On the command line a restart takes the
+checkpoint's scene (:func:`with_restart_scene`) and, unless ``hydra.run.dir`` is given, its
+folder (:func:`with_restart_dir`): the run continues in place, in its own HDF5 file.
 """
 
 from __future__ import annotations
@@ -161,3 +163,32 @@ def check_time(payload: dict, path, *, t_end: float) -> None:
             f"scene.t_end = {t_end:g}: the checkpoint {path} is at t = {t:.6g} s already, "
             "nothing to continue; give a later scene.t_end"
         )
+
+
+# ---------------------------------------------------------------- the command line
+def with_restart_scene(argv: list[str]) -> list[str]:
+    """``argv`` with ``scene=<the checkpoint's scene>`` for a ``restart=`` that names no scene:
+    the composed defaults and the run folder (``runs/<scene>/...``) are the checkpoint's."""
+    restart = [a.split("=", 1)[1] for a in argv if a.lstrip("+").startswith("restart=")]
+    if not restart or any(a.lstrip("+").startswith(("scene=", "experiment=")) for a in argv):
+        return argv
+    name = stored_scene(restart[-1])
+    return argv if name is None else [*argv, f"scene={name}"]  # after any -m flag
+
+
+def with_restart_dir(argv: list[str]) -> list[str]:
+    """``argv`` with ``hydra.run.dir=<the checkpoint's folder>`` for a single run with
+    ``restart=`` and no run folder given: the run continues in place, appending to its own
+    HDF5 file (frames after the checkpoint's time replaced)."""
+    restart = [a.split("=", 1)[1] for a in argv if a.lstrip("+").startswith("restart=")]
+    if (
+        not restart
+        or restart[-1] in ("null", "")
+        or any(a in ("-m", "--multirun") for a in argv)
+        or any(a.lstrip("+").startswith("hydra.run.dir=") for a in argv)
+    ):
+        return argv
+    folder = str(Path(restart[-1].strip("'\"")).parent)
+    if not re.fullmatch(r"[\w./~-]+", folder):  # quoted for Hydra's override parser
+        folder = "'" + folder.replace("\\", "\\\\").replace("'", "\\'") + "'"
+    return [*argv, f"hydra.run.dir={folder}"]
