@@ -418,8 +418,11 @@ def _hydra_main(argv: list[str]) -> int:
         jobs.append(failure)
 
     saved = sys.argv
+    given = {a.lstrip("+").split("=", 1)[0] for a in argv}
     quiet = [a for a in argv if not a.lstrip("+").startswith("hydra.output_subdir=")]
-    sys.argv = [saved[0], *quiet, *HYDRA_QUIET]
+    # a job log asked for on purpose (hydra/job_logging=default) is Hydra's to write
+    quiet += [q for q in HYDRA_QUIET if q.startswith("hydra.") or q.split("=")[0] not in given]
+    sys.argv = [saved[0], *quiet]
     try:
         task()
     except SystemExit as exc:  # Hydra and the task exit through SystemExit: return the code

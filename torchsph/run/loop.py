@@ -9,11 +9,11 @@ its contract only (``scheme.last_solve``); the step itself goes through the simu
 Failures: SIGTERM and SIGINT (Ctrl-C) stop the run, saving the last completed step to
 ``<checkpoint>.interrupted.pt`` (later signals deferred until that save is done,
 :class:`StopSignals`). Distributed, a signal only marks the stop: at the next step boundary
-the ranks agree on it in the stable-dt reduction they do anyway (no extra collective) and rank 0
-saves the gathered state. A checkpoint saved at or past an earlier run's
-``<checkpoint>.interrupted.pt`` in the same folder removes that stale file. Any other error saves the last *checked*
-state with its own step count, schedule and counters to ``<checkpoint>.failed.pt`` (one per
-rank when distributed: no collectives on the failure path), so a restart continues exactly.
+the ranks agree on it in the stable-dt reduction they do anyway (no extra collective) and rank
+0 saves the gathered state. Any other error saves the last *checked* state with its own step
+count, schedule and counters to ``<checkpoint>.failed.pt`` (one per rank when distributed: no
+collectives on the failure path), so a restart continues exactly. A checkpoint saved at or
+past an earlier run's ``<checkpoint>.interrupted.pt`` in its folder removes that stale file.
 """
 
 from __future__ import annotations
