@@ -68,6 +68,41 @@ def _check_frame(frame: dict, s: ParticleState, speed: torch.Tensor) -> None:
 
 # ---------------------------------------------------------------------------------- frames
 @pytest.mark.parametrize("dim", [2, 3])
+def test_vectors_stored_with_three_components_read_back_as_written(tmp_path, dim):
+    """2-D vectors (v, an extra (N, 2) field) are stored (N, 3) with z = 0 and attribute
+    ``components`` = 2 (for ParaView's Glyph); RunFile gives them back (N, 2), bitwise; x, 3-D
+    fields and files without the attribute are as written."""
+    s = _state(40, dim, torch.float64, t=0.5)
+    a = torch.randn(40, dim, dtype=torch.float64)
+    with RunWriter(tmp_path / "case.h5", config_yaml=CONFIG, fsync=False) as w:
+        w.write_frame(s, extra_fields={"a": a, "speed": s.v.norm(dim=1)})
+    with h5py.File(tmp_path / "case.h5", "r") as f:
+        g = f["frames/000000"]
+        assert g["x"].shape == (40, dim) and "components" not in g["x"].attrs
+        for name, want in (("v", s.v), ("a", a)):
+            assert g[name].shape == (40, 3)
+            np.testing.assert_array_equal(g[name][:, :dim], want.numpy())
+            if dim == 2:
+                assert g[name].attrs["components"] == 2 and not g[name][:, 2].any()
+            else:
+                assert "components" not in g[name].attrs
+    with RunFile(tmp_path / "case.h5") as rf:
+        fields, stored = rf.frame_fields(0), rf.frame_fields(0, stored=True)
+        assert fields["v"][0] == fields["a"][0] == fields["x"][0] == (40, dim)
+        assert stored["v"][0] == stored["a"][0] == (40, 3) and stored["x"][0] == (40, dim)
+        fr = rf.frame(0)
+        np.testing.assert_array_equal(fr["v"], s.v.numpy())
+        np.testing.assert_array_equal(fr["a"], a.numpy())
+        assert fr["v"].flags.c_contiguous
+    with h5py.File(tmp_path / "old.h5", "w") as f:  # written before the padding
+        f["frames/000000/x"], f["frames/000000/v"] = s.x.numpy(), s.v.numpy()
+        f["frames/000000"].attrs["t"] = 0.5
+    with RunFile(tmp_path / "old.h5") as rf:
+        np.testing.assert_array_equal(rf.frame(0)["v"], s.v.numpy())
+        assert rf.frame_fields(0, stored=True)["v"][0] == (40, dim)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_frames_round_trip_linked_then_consolidated(tmp_path, monkeypatch, dim, dtype):
     path = tmp_path / "run" / "case.h5"

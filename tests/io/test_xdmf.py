@@ -4,7 +4,8 @@ Always with the ``vtk`` wheel's XDMF reader (``vtkXdmfReader``, the XDMF2 librar
 no XDMF3 reader); with ParaView's ``pvpython`` when it is on PATH: its default readers
 Xdmf3ReaderS / Xdmf3ReaderT (which make 0 cells from a Polyvertex topology without
 connectivity) and its legacy XDMFReader. Serial (2-D, 3-D; the point count changing between
-frames) and per-rank sets.
+frames) and per-rank sets. Every vector field arrives with 3 components (ParaView's Glyph needs
+them), 2-D ones with z = 0.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def _serial(folder, dim: int):
     with RunWriter(folder / f"serial{dim}.h5", config_yaml=CONFIG, fsync=False) as w:
         for k, t in enumerate(TIMES):
             s = _state(counts[k], dim, t, k)
-            w.write_frame(s, extra_fields={"speed": s.v.norm(dim=1)})
+            w.write_frame(s, extra_fields={"speed": s.v.norm(dim=1), "a": -s.v})
     return folder / f"serial{dim}.xdmf", counts
 
 
@@ -102,6 +103,16 @@ VTK_PROBE = """
 import json, sys
 from vtkmodules.vtkCommonExecutionModel import vtkStreamingDemandDrivenPipeline as SDDP
 from vtkmodules.vtkIOXdmf2 import vtkXdmfReader
+def vectors(b):  # vector arrays: name -> [components, sum |x, y values|, max |z|]
+    pd, out = b.GetPointData(), {}
+    for i in range(pd.GetNumberOfArrays()):
+        a = pd.GetArray(i)
+        if a.GetName() in ("v", "a"):
+            vals = [a.GetTuple(j) for j in range(a.GetNumberOfTuples())]
+            out[a.GetName()] = [a.GetNumberOfComponents(),
+                                sum(abs(c) for v in vals for c in v[:2]),
+                                max((abs(v[2]) for v in vals if len(v) > 2), default=-1.0)]
+    return out
 out = []
 for f in sys.argv[1:]:
     r = vtkXdmfReader(); r.SetFileName(f); r.UpdateInformation()
@@ -115,8 +126,7 @@ for f in sys.argv[1:]:
                 blocks.append(it.GetCurrentDataObject()); it.GoToNextItem()
         else:
             blocks = [d]
-        steps.append([t, [[b.GetNumberOfPoints(), b.GetNumberOfCells(),
-                           b.GetPointData().GetArray("v").GetNumberOfComponents()]
+        steps.append([t, [[b.GetNumberOfPoints(), b.GetNumberOfCells(), vectors(b)]
                           for b in blocks]])
     out.append({"file": f, "reader": "vtkXdmfReader", "steps": steps})
 print("PROBE" + json.dumps(out))
@@ -125,14 +135,17 @@ print("PROBE" + json.dumps(out))
 
 def _probe(cmd: list[str]) -> list[dict]:
     """Run a reader probe in its own process (the vtk wheel's HDF5 and h5py's cannot share
-    one) and return its per-file, per-step [points, cells, components of v] blocks."""
+    one) and return its per-file, per-step [points, cells, vectors] blocks."""
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("PROBE")]
     assert lines, f"probe failed (rc {r.returncode}): {r.stderr[-2000:]}"
     return json.loads(lines[0][len("PROBE") :])
 
 
-def _check(results: list[dict], runs: dict, v_components) -> None:
+def _check(results: list[dict], runs: dict) -> None:
+    """Every step of every file: the times written, cells = points > 0 in every block, the
+    points summing to the particles written, and every vector (``v``; ``a`` in serial files)
+    with 3 components, 2-D ones with z = 0 and the x, y data present."""
     assert len(results) % len(runs) == 0 and results
     for res in results:
         dim, counts = runs[res["file"]]
@@ -140,9 +153,12 @@ def _check(results: list[dict], runs: dict, v_components) -> None:
         for (t, blocks), n in zip(res["steps"], counts, strict=True):
             where = (res["reader"], res["file"], t)
             assert sum(b[0] for b in blocks) == n, where
-            for points, cells, components in blocks:
+            for points, cells, vectors in blocks:
                 assert cells == points > 0, where
-                assert components == v_components(res["reader"], dim), where
+                assert set(vectors) == ({"v", "a"} if "serial" in res["file"] else {"v"}), where
+                for components, xy, z in vectors.values():
+                    assert components == 3 and xy > 0, where
+                    assert z == 0.0 if dim == 2 else z > 0, where
 
 
 def test_vtk_xdmf_reader_cells_equal_points_every_frame(tmp_path):
@@ -150,13 +166,22 @@ def test_vtk_xdmf_reader_cells_equal_points_every_frame(tmp_path):
     runs = {str(x.resolve()): (dim, counts) for x, dim, counts in _runs(tmp_path)}
     probe = tmp_path / "vtk_probe.py"
     probe.write_text(VTK_PROBE)
-    results = _probe([sys.executable, str(probe), *runs])
-    _check(results, runs, lambda reader, dim: 3)  # XDMF2 pads 2-D vectors with z = 0
+    _check(_probe([sys.executable, str(probe), *runs]), runs)
 
 
 PROBE = """
 import json, sys
 from paraview import simple, servermanager as sm
+def vectors(b):  # vector arrays: name -> [components, sum |x, y values|, max |z|]
+    pd, out = b.GetPointData(), {}
+    for i in range(pd.GetNumberOfArrays()):
+        a = pd.GetArray(i)
+        if a.GetName() in ("v", "a"):
+            vals = [a.GetTuple(j) for j in range(a.GetNumberOfTuples())]
+            out[a.GetName()] = [a.GetNumberOfComponents(),
+                                sum(abs(c) for v in vals for c in v[:2]),
+                                max((abs(v[2]) for v in vals if len(v) > 2), default=-1.0)]
+    return out
 out = []
 for f in sys.argv[1:]:
     for name in ("Xdmf3ReaderS", "Xdmf3ReaderT", "XDMFReader"):
@@ -174,8 +199,7 @@ for f in sys.argv[1:]:
                     blocks.append(it.GetCurrentDataObject()); it.GoToNextItem()
             else:
                 blocks = [d]
-            steps.append([t, [[b.GetNumberOfPoints(), b.GetNumberOfCells(),
-                               b.GetPointData().GetArray("v").GetNumberOfComponents()]
+            steps.append([t, [[b.GetNumberOfPoints(), b.GetNumberOfCells(), vectors(b)]
                               for b in blocks]])
         out.append({"file": f, "reader": name, "steps": steps})
         simple.Delete(r)
@@ -188,7 +212,4 @@ def test_paraview_readers_cells_equal_points_every_frame(tmp_path):
     runs = {str(x.resolve()): (dim, counts) for x, dim, counts in _runs(tmp_path)}
     probe = tmp_path / "pv_probe.py"
     probe.write_text(PROBE)
-    results = _probe(["pvpython", "--force-offscreen-rendering", str(probe), *runs])
-    # 2-D v: the XDMF3 readers load the (N, 2) dataset as 2 components (the legacy reader
-    # pads z = 0); tools/paraview_open.py pads it for Glyph
-    _check(results, runs, lambda reader, dim: 3 if reader == "XDMFReader" else dim)
+    _check(_probe(["pvpython", "--force-offscreen-rendering", str(probe), *runs]), runs)

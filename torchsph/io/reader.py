@@ -11,6 +11,11 @@ particle id ``id`` (the layout of a gathered run file), series and root attribut
 rank 0's file (the only one that records series). One rank's file opened alone is flagged:
 ``rank`` is that rank and its frames hold that rank's particles only.
 
+Padded vectors: a 2-D run file stores its vector fields (``v``, any (N, 2) field but ``x``) as
+(N, 3) with z = 0 and the dataset attribute ``components`` = 2 (ParaView's Glyph needs three
+components; see :mod:`torchsph.io.xdmf`). Every read here gives the first ``components``
+columns: (N, 2) as written, for files written before the padding too (no attribute).
+
 The open file is a consistent snapshot: a running writer replaces ``<stem>.h5`` atomically, so
 an open ``RunFile`` keeps seeing the version it opened. Frames are read lazily, field by field.
 
@@ -34,8 +39,9 @@ import yaml
 
 from .files import sort_frame_names
 
-__all__ = ["RunFile", "RunFileError", "RunFileNotFoundError", "run_paths"]
+__all__ = ["COMPONENTS", "RunFile", "RunFileError", "RunFileNotFoundError", "run_paths"]
 
+COMPONENTS = "components"  # dataset attribute: the meaningful columns of a padded vector
 _RANK_FILE = re.compile(r"^(?P<stem>.+)\.rank(?P<rank>\d+)\.h5$")
 
 
@@ -251,8 +257,12 @@ class RunFile:
         """Frame times [s], (n_frames,) float64 (NaN for a frame without ``t``)."""
         return np.array([_frame_time(self._groups(n, 1)[0]) for n in self._names], dtype=np.float64)
 
-    def frame_fields(self, k: int | str) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-        """Datasets of frame ``k``, not read: name -> (shape, dtype); rows summed over ranks."""
+    def frame_fields(
+        self, k: int | str, *, stored: bool = False
+    ) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+        """Datasets of frame ``k``, not read: name -> (shape, dtype); rows summed over ranks.
+        Padded vectors have their ``components`` columns, or with ``stored=True`` the
+        columns in the file (3)."""
         groups = self._groups(self._name(k))
         out = {}
         for name, ds in groups[0].items():
@@ -260,12 +270,21 @@ class RunFile:
                 shape = ds.shape
                 if ds.ndim and len(groups) > 1:
                     shape = (sum(g[name].shape[0] for g in groups), *shape[1:])
+                if not stored and ds.ndim == 2 and COMPONENTS in ds.attrs:
+                    shape = (shape[0], int(ds.attrs[COMPONENTS]))
                 out[name] = (shape, ds.dtype)
         return out
 
     def _read(self, name: str, groups: list[h5py.Group], field: str) -> np.ndarray:
+        """Dataset ``field`` of frame ``name``, ranks concatenated, padding dropped."""
         try:
-            parts = [g[field][()] for g in groups]
+            parts = []
+            for g in groups:
+                ds = g[field]
+                if ds.ndim == 2 and COMPONENTS in ds.attrs:
+                    parts.append(np.ascontiguousarray(ds[()][:, : int(ds.attrs[COMPONENTS])]))
+                else:
+                    parts.append(ds[()])
         except (KeyError, OSError) as err:
             raise RunFileError(self.path, f"frame {name}: cannot read {field!r} ({err})") from err
         return parts[0] if len(parts) == 1 else np.concatenate(parts)

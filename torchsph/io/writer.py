@@ -3,8 +3,10 @@
 Stable layout of a run file ``<stem>.h5`` (outside tools rely on it):
 
 - ``/frames/<k>`` with ``k`` zero-padded (``000000``, ...; lexical order = time order): datasets
-  ``x`` (N, dim) [m], ``v`` (N, dim) [m/s], ``p`` (N,) [Pa], ``rho`` (N,) [kg/m^3], ``kind`` (N,)
-  int8 (0 fluid, 1 wall), ``id`` (N,) int64, plus any extra per-frame datasets; attribute ``t`` [s].
+  ``x`` (N, dim) [m], ``v`` (N, 3) [m/s] (2-D: z = 0, attribute ``components`` = 2, read back
+  as (N, 2); :func:`~torchsph.io.xdmf.pad_vectors`), ``p`` (N,) [Pa], ``rho`` (N,) [kg/m^3],
+  ``kind`` (N,) int8 (0 fluid, 1 wall), ``id`` (N,) int64, plus any extra per-frame datasets
+  (2-D (N, 2) ones padded as ``v``); attribute ``t`` [s].
 - attributes of ``/``: ``config`` (resolved config, YAML text), ``torchsph_version``,
   ``torch_version``, ``h5py_version``, ``hdf5_version``, ``device``, ``dtype``, ``scene``, ``dim``
   and everything passed in ``metadata``.
@@ -54,7 +56,7 @@ from .files import (
     torchsph_version,
     write_h5_atomic,
 )
-from .xdmf import write_xdmf
+from .xdmf import pad_vectors, write_xdmf
 
 __all__ = ["RunWriter", "DEFAULT_FIELDS", "atomic_replace", "fsync_dir", "torchsph_version"]
 
@@ -322,8 +324,8 @@ class RunWriter:
         def fill(f: h5py.File) -> None:
             g = f.create_group(_FRAME_GROUP)
             g.attrs["t"] = t
-            for key, arr in data.items():
-                g.create_dataset(key, data=arr, compression=self._compression)
+            for key, (arr, attrs) in pad_vectors(data, int(state.x.shape[1])).items():
+                g.create_dataset(key, data=arr, compression=self._compression).attrs.update(attrs)
 
         write_h5_atomic(dst, fill, fsync=self._fsync)
         self._frames.append(_Frame(name=name, t=t, file=rel, obj=_FRAME_GROUP))

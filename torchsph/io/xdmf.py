@@ -15,9 +15,15 @@ ids as one shared XML item (XDMF3 releases it after the first grid: later frames
 HyperSlab of an XML item or an HDF item shorter than its dataset (XDMF2 corrupts memory), the
 ids inline per grid (works; 7 bytes per particle per frame).
 
-2-D vectors are declared as Vector with Dimensions "N 2" and no padded copy is stored: the XDMF3
-readers load them as 2-component arrays (the legacy reader pads z = 0); an XDMF ``Function``
-padding them is dropped by XDMF3 and a syntax error in XDMF2.
+Vectors have 3 components in 2-D too (ParaView's Glyph needs 3): :func:`pad_vectors` makes the
+writer store a 2-D run's vector fields (every (N, 2) numeric field but ``x``) as (N, 3) with
+z = 0 and the dataset attribute ``components`` = 2, which :class:`~torchsph.io.reader.RunFile`
+drops again on reading. The XDMF declares the stored (N, 3) datasets. Measured alternatives
+that keep (N, 2) in the file and fail in ParaView 5.11's XDMF3 readers (Xdmf3ReaderS/T: the
+attribute dropped, "Skipping unrecognized array type"): any ``ItemType="Function"`` over HDF5
+items (``JOIN($0, $1, $2)`` of column HyperSlabs and a zero array, ``$0 # $1``, even
+``$0 + $1``: XDMF3 evaluates the function before reading the HDF5 data); the XDMF2 readers
+accept ``JOIN``.
 """
 
 from __future__ import annotations
@@ -29,9 +35,31 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from .files import write_bytes_atomic, write_h5_atomic
-from .reader import RunFile, RunFileError
+from .reader import COMPONENTS, RunFile, RunFileError
 
-__all__ = ["point_ids_path", "write_xdmf", "write_xdmf_ranks"]
+__all__ = ["pad_vectors", "point_ids_path", "write_xdmf", "write_xdmf_ranks"]
+
+
+def pad_vectors(data: dict[str, np.ndarray], dim: int) -> dict[str, tuple[np.ndarray, dict]]:
+    """The frame datasets ``data`` (name -> (N, ...) array) as stored: name -> (array,
+    dataset attributes). In 2-D (``dim`` = 2) every numeric (N, 2) field but the positions
+    ``x`` becomes (N, 3) with column 2 = 0 and attribute ``components`` = 2; the rest is
+    unchanged."""
+    out = {}
+    for name, arr in data.items():
+        if (
+            dim == 2
+            and name != "x"
+            and arr.ndim == 2
+            and arr.shape[1] == 2
+            and arr.dtype.kind in "fiu"
+        ):
+            padded = np.zeros((arr.shape[0], 3), dtype=arr.dtype)
+            padded[:, :2] = arr
+            out[name] = (padded, {COMPONENTS: 2})
+        else:
+            out[name] = (arr, {})
+    return out
 
 
 def _number_type(dtype: np.dtype) -> tuple[str, int]:
@@ -178,7 +206,7 @@ def write_xdmf_ranks(paths, out: os.PathLike | str, *, fsync: bool = True) -> pa
         for rf in files[1:]:
             if sorted(rf.frames()) != sorted(names):
                 raise RunFileError(rf.path, f"frames differ from {paths[0]}'s")
-        parts = [[rf.frame_fields(name) for rf in files] for name in names]
+        parts = [[rf.frame_fields(name, stored=True) for rf in files] for name in names]
     finally:
         for rf in files:
             rf.close()
@@ -203,7 +231,10 @@ def write_xdmf(h5_path: os.PathLike | str, *, fsync: bool = True) -> pathlib.Pat
     h5_path = pathlib.Path(h5_path)
     out = h5_path.with_suffix(".xdmf")
     with RunFile(h5_path) as rf:
-        frames = [(name, t, rf.frame_fields(name)) for name, t in zip(rf.frames(), rf.times())]
+        frames = [
+            (name, t, rf.frame_fields(name, stored=True))
+            for name, t in zip(rf.frames(), rf.times(), strict=True)
+        ]
     ids = _ids(out, (fields["x"][0][0] for _, _, fields in frames if "x" in fields), fsync)
     root, series = _new_root()
     for name, t, fields in frames:
