@@ -17,8 +17,12 @@ $(BIN)/torchsph: pyproject.toml
 
 install: $(BIN)/torchsph  ## create .venv and install torchsph with the test tools
 
-run: install  ## run the default scene (the 2D dam break at dx = 0.01 m)
-	$(BIN)/torchsph $(ARGS)
+# the first run: the 2D dam break at dx = 0.02 m to t = 0.7 s (conf/experiment/first_run.yaml);
+# `make run FIRST_RUN=` runs the full default case (dx = 0.01 m, to t = 1 s) instead
+FIRST_RUN ?= experiment=first_run
+
+run: install  ## the first run: the 2D dam break through the wall impact (~1 min with install)
+	$(BIN)/torchsph $(FIRST_RUN) $(ARGS)
 
 test: install  ## the default test run (fast tests; slow/gpu ones are deselected)
 	$(BIN)/python -m pytest -q $(ARGS)

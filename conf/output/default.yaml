@@ -12,3 +12,4 @@ per_rank: false      # > 1 rank: each rank writes <name>.rank<r>.h5 (its own par
 overwrite: false     # true: a run into a hydra.run.dir holding a finished run (<name>.h5 or
                      # checkpoint.pt) replaces it; false: refused (exit 2) unless the run
                      # continues that folder's own checkpoint (restart=<dir>/checkpoint.pt)
+picture: true        # write <name>.png of the last frame at the end of the run

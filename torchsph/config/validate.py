@@ -57,6 +57,7 @@ OUTPUT_KEYS = {
     "probe_every": number(*NONNEG),
     "per_rank": boolean(),
     "overwrite": boolean(),
+    "picture": boolean(),
 }
 
 FRAME_FIELDS = {"x", "v", "p", "rho", "kind", "id", "speed", "m"}
