@@ -1,15 +1,16 @@
 """Open a torchsph run in ParaView with sensible defaults (run with ``pvpython``).
 
     pvpython tools/paraview_open.py RUN.xdmf                 # interactive window
-    xvfb-run -a pvpython tools/paraview_open.py RUN.xdmf --png out.png [--t T]   # headless
+    xvfb-run -a pvpython tools/paraview_open.py RUN.xdmf --png out.png [--t T] [--glyphs]
     pvpython tools/paraview_open.py RUN.xdmf --state out.pvsm  # a state file for the GUI
 
 RUN is a run's ``.xdmf`` (serial, gathered or per-rank). The script opens it with ParaView's
-default XDMF3 reader, adds ``velocity`` = v padded to 3 components (2-D runs store v as (N, 2),
-which Glyph cannot use), colours the fluid (kind = 0) by ``speed`` (|v| [m/s], computed where
-the run file has none), shows the walls (kind = 1) grey (translucent in 3-D), both as points 4 px large (2-D runs in
-the x-y plane, 3-D ones in an oblique side view, z up), and either renders a PNG (``--png``; at time ``--t`` [s], the last
-frame by default), saves a state (``--state``) or opens an interactive view.
+default XDMF3 reader, colours the fluid (kind = 0) by ``speed`` (|v| [m/s], computed where the
+run file has none), shows the walls (kind = 1) grey (translucent in 3-D), both as points 4 px
+large (2-D runs in the x-y plane, 3-D ones in an oblique side view, z up), with ``--glyphs``
+arrows along the velocity ``v`` (3 components in 2-D too: stored with z = 0; files written
+before that are padded here), and either renders a PNG (``--png``; at time ``--t`` [s], the
+last frame by default), saves a state (``--state``) or opens an interactive view.
 """
 
 import argparse
@@ -25,27 +26,45 @@ def _args():
     ap.add_argument("--state", help="save a ParaView state file and exit")
     ap.add_argument("--t", type=float, help="time [s] to show (default: the last frame)")
     ap.add_argument("--point-size", type=float, default=4.0)
+    ap.add_argument("--glyphs", action="store_true", help="arrows along v on the fluid")
     return ap.parse_args()
 
 
 def _pipeline(path):
-    """Reader -> merged blocks -> velocity (3 components) and speed -> fluid / wall parts."""
+    """Reader -> merged blocks -> speed (and v padded to 3 components for old 2-D files) ->
+    fluid / wall parts."""
     reader = simple.Xdmf3ReaderS(FileName=[os.path.abspath(path)])  # absolute: Xdmf3 resolves
     reader.UpdatePipelineInformation()  # the HDF5 paths against the folder of the name given
     merged = simple.MergeBlocks(Input=reader)
     merged.UpdatePipeline(max(reader.TimestepValues or [0.0]))
     info = merged.PointData
-    dim3 = info["v"].GetNumberOfComponents() == 3
-    velocity = simple.Calculator(Input=merged, ResultArrayName="velocity")
-    velocity.Function = "v" if dim3 else "v_X*iHat + v_Y*jHat"
+    bounds = merged.GetDataInformation().GetBounds()
+    dim3 = bounds[5] > bounds[4]  # z extent: 2-D runs lie in z = 0
+    velocity = merged
+    if info["v"].GetNumberOfComponents() == 2:  # a 2-D file written before v had 3 components
+        velocity = simple.Calculator(Input=merged, ResultArrayName="v")
+        velocity.Function = "v_X*iHat + v_Y*jHat"
     speed = velocity
     if "speed" not in info.keys():
-        speed = simple.Calculator(Input=velocity, ResultArrayName="speed", Function="mag(velocity)")
+        speed = simple.Calculator(Input=velocity, ResultArrayName="speed", Function="mag(v)")
     fluid = simple.Threshold(Input=speed, Scalars=["POINTS", "kind"])
     fluid.LowerThreshold, fluid.UpperThreshold = 0, 0
     walls = simple.Threshold(Input=speed, Scalars=["POINTS", "kind"])
     walls.LowerThreshold, walls.UpperThreshold = 1, 1
     return reader, fluid, walls, dim3
+
+
+def _glyphs(fluid, view) -> None:
+    """Arrows along ``v`` on every fluid particle, scaled by |v|, coloured by speed."""
+    arrows = simple.Glyph(Input=fluid, GlyphType="Arrow")
+    arrows.OrientationArray = ["POINTS", "v"]
+    arrows.ScaleArray = ["POINTS", "speed"]
+    arrows.GlyphMode = "All Points"
+    x0, x1, y0, y1, _, _ = fluid.GetDataInformation().GetBounds()
+    vmax = max(fluid.PointData["speed"].GetRange()[1], 1e-12)
+    arrows.ScaleFactor = 0.08 * max(x1 - x0, y1 - y0) / vmax  # the fastest: 8 % of the fluid
+    shown = simple.Show(arrows, view)
+    simple.ColorBy(shown, ("POINTS", "speed"))
 
 
 def _show(fluid, walls, view, point_size: float, dim3: bool) -> None:
@@ -74,6 +93,8 @@ def main() -> None:
     view.ViewTime = t
     simple.GetAnimationScene().AnimationTime = t
     _show(fluid, walls, view, a.point_size, dim3)
+    if a.glyphs:
+        _glyphs(fluid, view)
     if dim3:  # oblique side view, z up
         x0, x1, y0, y1, z0, z1 = walls.GetDataInformation().GetBounds()
         c, size = [(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2], max(x1 - x0, y1 - y0, z1 - z0)
