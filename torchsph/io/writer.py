@@ -3,10 +3,9 @@
 Stable layout of a run file ``<stem>.h5`` (outside tools rely on it):
 
 - ``/frames/<k>`` with ``k`` zero-padded (``000000``, ...; lexical order = time order): datasets
-  ``x`` (N, dim) [m], ``v`` (N, 3) [m/s] (2-D: z = 0, attribute ``components`` = 2, read back
-  as (N, 2); :func:`~torchsph.io.xdmf.pad_vectors`), ``p`` (N,) [Pa], ``rho`` (N,) [kg/m^3],
-  ``kind`` (N,) int8 (0 fluid, 1 wall), ``id`` (N,) int64, plus any extra per-frame datasets
-  (2-D (N, 2) ones padded as ``v``); attribute ``t`` [s].
+  ``x`` (N, dim) [m], ``v`` (N, 3) [m/s] (2-D: z = 0, read back (N, 2); ``xdmf.pad_vectors``),
+  ``p`` (N,) [Pa], ``rho`` (N,) [kg/m^3], ``kind`` (N,) int8 (0 fluid, 1 wall), ``id`` (N,)
+  int64, plus any extra per-frame datasets (2-D (N, 2) ones padded too); attribute ``t`` [s].
 - attributes of ``/``: ``config`` (resolved config, YAML text), ``torchsph_version``,
   ``torch_version``, ``h5py_version``, ``hdf5_version``, ``device``, ``dtype``, ``scene``, ``dim``
   and everything passed in ``metadata``.
@@ -181,9 +180,8 @@ class RunWriter:
             override the values inferred from the first frame). Non-scalar objects become JSON.
         fields: state fields written per frame: names of ``ParticleState`` tensors (``x``, ``v``,
             ``p``, ``rho``, ``m``, ``kind``, ``id``) or ``extra.<name>`` for ``state.extra``.
-        derived_fields: fields the run loop derives from the state and passes to
-            :meth:`write_frame` as ``extra_fields`` (``speed`` = |v| [m/s], ``m`` [kg]); the
-            writer only declares them (``output.fields`` beyond the state fields).
+        derived_fields: ``output.fields`` beyond the state's, which the run loop derives and passes
+            to :meth:`write_frame` as ``extra_fields`` (``speed`` = |v| [m/s], ``m`` [kg]).
         resume: append to an existing run file (linked or consolidated; a missing file starts a
             new run). Frames and series rows with ``t > t_restart`` are dropped; the first frame
             written then replaces resumed frames with ``t >= state.t``.
