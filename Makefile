@@ -17,12 +17,14 @@ $(BIN)/torchsph: pyproject.toml
 
 install: $(BIN)/torchsph  ## create .venv and install torchsph with the test tools
 
-# the first run: the 2D dam break at dx = 0.02 m to t = 0.7 s (conf/experiment/first_run.yaml);
-# `make run FIRST_RUN=` runs the full default case (dx = 0.01 m, to t = 1 s) instead
-FIRST_RUN ?= experiment=first_run
+# `make run`: the first run, the 2D dam break at dx = 0.02 m to t = 0.7 s through the wall
+# impact (conf/experiment/first_run.yaml); `make run ARGS='...'` runs `torchsph ...` instead
+# (the config's defaults with those overrides: ARGS='experiment=first_run ...' keeps the first
+# run's settings)
+FIRST_RUN := experiment=first_run
 
 run: install  ## the first run: the 2D dam break through the wall impact (~1 min with install)
-	$(BIN)/torchsph $(FIRST_RUN) $(ARGS)
+	$(BIN)/torchsph $(if $(strip $(ARGS)),$(ARGS),$(FIRST_RUN))
 
 test: install  ## the default test run (fast tests; slow/gpu ones are deselected)
 	$(BIN)/python -m pytest -q $(ARGS)
