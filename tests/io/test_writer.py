@@ -94,6 +94,17 @@ def test_vectors_stored_with_three_components_read_back_as_written(tmp_path, dim
         np.testing.assert_array_equal(fr["v"], s.v.numpy())
         np.testing.assert_array_equal(fr["a"], a.numpy())
         assert fr["v"].flags.c_contiguous
+    ranks = tmp_path / "ranks"  # a per-rank set, assembled in id order
+    for r in range(2):
+        part = s.select(torch.arange(s.n) % 2 == r)
+        meta = {"rank": r, "ranks": 2}
+        with RunWriter(
+            ranks / f"case.rank{r}.h5", config_yaml=CONFIG, metadata=meta, fsync=False
+        ) as w:
+            w.write_frame(part)
+    with RunFile(ranks) as rf:
+        assert rf.frame_fields(0)["v"][0] == (40, dim)
+        np.testing.assert_array_equal(rf.frame(0)["v"], s.v.numpy())
     with h5py.File(tmp_path / "old.h5", "w") as f:  # written before the padding
         f["frames/000000/x"], f["frames/000000/v"] = s.x.numpy(), s.v.numpy()
         f["frames/000000"].attrs["t"] = 0.5
