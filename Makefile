@@ -23,7 +23,7 @@ install: $(BIN)/torchsph  ## create .venv and install torchsph with the test too
 # run's settings)
 FIRST_RUN := experiment=first_run
 
-run: install  ## the first run: the 2D dam break through the wall impact (~1 min with install)
+run: install  ## the first run: the 2D dam break through the wall impact (~80 s CPU with install)
 	$(BIN)/torchsph $(if $(strip $(ARGS)),$(ARGS),$(FIRST_RUN))
 
 test: install  ## the default test run (fast tests; slow/gpu ones are deselected)
