@@ -3,8 +3,9 @@
 Stable layout of a run file ``<stem>.h5`` (outside tools rely on it):
 
 - ``/frames/<k>`` with ``k`` zero-padded (``000000``, ...; lexical order = time order): datasets
-  ``x`` (N, dim) [m], ``v`` (N, dim) [m/s], ``p`` (N,) [Pa], ``rho`` (N,) [kg/m^3], ``kind`` (N,)
-  int8 (0 fluid, 1 wall), ``id`` (N,) int64, plus any extra per-frame datasets; attribute ``t`` [s].
+  ``x`` (N, dim) [m], ``v`` (N, 3) [m/s] (2-D: z = 0, read back (N, 2); ``xdmf.pad_vectors``),
+  ``p`` (N,) [Pa], ``rho`` (N,) [kg/m^3], ``kind`` (N,) int8 (0 fluid, 1 wall), ``id`` (N,)
+  int64, plus any extra per-frame datasets (2-D (N, 2) ones padded too); attribute ``t`` [s].
 - attributes of ``/``: ``config`` (resolved config, YAML text), ``torchsph_version``,
   ``torch_version``, ``h5py_version``, ``hdf5_version``, ``device``, ``dtype``, ``scene``, ``dim``
   and everything passed in ``metadata``.
@@ -54,7 +55,7 @@ from .files import (
     torchsph_version,
     write_h5_atomic,
 )
-from .xdmf import write_xdmf
+from .xdmf import pad_vectors, write_xdmf
 
 __all__ = ["RunWriter", "DEFAULT_FIELDS", "atomic_replace", "fsync_dir", "torchsph_version"]
 
@@ -179,9 +180,8 @@ class RunWriter:
             override the values inferred from the first frame). Non-scalar objects become JSON.
         fields: state fields written per frame: names of ``ParticleState`` tensors (``x``, ``v``,
             ``p``, ``rho``, ``m``, ``kind``, ``id``) or ``extra.<name>`` for ``state.extra``.
-        derived_fields: fields the run loop derives from the state and passes to
-            :meth:`write_frame` as ``extra_fields`` (``speed`` = |v| [m/s], ``m`` [kg]); the
-            writer only declares them (``output.fields`` beyond the state fields).
+        derived_fields: ``output.fields`` beyond the state's, which the run loop derives and passes
+            to :meth:`write_frame` as ``extra_fields`` (``speed`` = |v| [m/s], ``m`` [kg]).
         resume: append to an existing run file (linked or consolidated; a missing file starts a
             new run). Frames and series rows with ``t > t_restart`` are dropped; the first frame
             written then replaces resumed frames with ``t >= state.t``.
@@ -322,8 +322,8 @@ class RunWriter:
         def fill(f: h5py.File) -> None:
             g = f.create_group(_FRAME_GROUP)
             g.attrs["t"] = t
-            for key, arr in data.items():
-                g.create_dataset(key, data=arr, compression=self._compression)
+            for key, (arr, attrs) in pad_vectors(data, int(state.x.shape[1])).items():
+                g.create_dataset(key, data=arr, compression=self._compression).attrs.update(attrs)
 
         write_h5_atomic(dst, fill, fsync=self._fsync)
         self._frames.append(_Frame(name=name, t=t, file=rel, obj=_FRAME_GROUP))
