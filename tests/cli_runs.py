@@ -10,6 +10,7 @@ BASE = [
     "scene.W=0.3",
     "runtime.threads=1",
     "output.progress=false",
+    "output.picture=false",  # the end-of-run PNG: tests/cli/test_picture.py
 ]
 
 

@@ -36,7 +36,9 @@ def test_console_script_writes_frames(tmp_path):
         assert np.all(np.diff(t) > 0.005)
         fr = f["frames"][keys[-1]]
         n = fr["x"].shape[0]
-        assert fr["x"].shape == (n, 2) and fr["v"].shape == (n, 2)
+        # 2D vectors stored with a zero z component (ParaView's Glyph), read back (n, 2)
+        assert fr["x"].shape == (n, 2) and fr["v"].shape == (n, 3)
+        assert fr["v"].attrs["components"] == 2 and not fr["v"][:, 2].any()
         for k in ("p", "rho", "kind", "id"):
             assert fr[k].shape == (n,)
         assert set(np.unique(fr["kind"][()])) == {0, 1}

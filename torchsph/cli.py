@@ -222,11 +222,29 @@ def run_from_config(cfg, run_dir: Path, overrides=None, *, record=None, log=None
         files = {"file": path, "ParaView": path.with_suffix(".xdmf")}
         if path.suffix == ".xdmf":  # per-rank files: their assembling XDMF
             files = {"ParaView": path}
-        # the picture of the last frame goes here: files["picture"] = <its path>
+        if out["picture"]:
+            files["picture"] = _picture(path)
         files["checkpoint"] = ckpt
         ranks = None if sim.domain is None else sim.domain.world
         _say(log, end_message(summary_line(c, state.t, info, n_total, ranks), files), end=True)
     return path
+
+
+def _picture(path: Path) -> Path:
+    """The PNG of the run's last frame beside its file (``output.picture``); a picture that
+    cannot be drawn is a warning, never a failed run (its files are written)."""
+    import logging
+
+    from .io.reader import RunFileError
+    from .viz.last_frame import write_last_frame
+    from .viz.source import VizError
+
+    png = Path(path).with_suffix(".png")
+    try:
+        return write_last_frame(path, png)
+    except (VizError, RunFileError, OSError) as exc:
+        logging.getLogger("torchsph").warning("no picture of the last frame: %s", exc)
+        return png
 
 
 def _say(log, text: str, *, end: bool = False) -> None:
