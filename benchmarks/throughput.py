@@ -1,13 +1,20 @@
-"""WCSPH throughput on the 2D Lobovsky et al. (2014) dam break at three sizes and two dtypes.
+"""WCSPH throughput on a 2D dam break, eager and fused side by side, at several sizes.
 
-For each case: build the scene at the spacing that gives about the asked particle count, take
-``--warmup`` steps, then time ``--steps`` steps (neighbour rebuilds included, as in a run).
-Writes runs/bench/throughput.json (a list of records with keys scheme, dim, n_particles, dtype,
-device, steps, seconds, us_per_particle_step, neighbour_seconds, bytes_per_particle, plus
-n_pairs, pairs_per_particle, neighbour_builds, threads, torch), a PNG plot, and prints a table.
+Geometry ``--geometry``: ``lobovsky`` (Lobovsky et al. 2014: 0.6 x 0.3 m column, 1.61 x 0.6 m
+tank, the scene's default) or ``pysph`` (PySPH's dam_break_2d: 2 x 1 m column (H = 2 m) in a
+4 x 4 m tank). For each size: build the scene at the spacing that gives about the asked
+particle count; per variant (eager: scheme.compile=false; fused: scheme.compile=true, with
+``--compile``) take ``--warmup`` steps (the fused compile included; timed as
+``first_seconds``), then time ``--steps`` steps (neighbour rebuilds included, as in a run); the
+variants of one size run one after the other in one process. Writes runs/bench/throughput.json
+(a list of records with keys scheme, compiled, dim, n_particles, dtype, device, steps, seconds,
+us_per_particle_step, dt, c0, seconds_per_simulated_second (at the timed steps' dt),
+first_seconds, neighbour_seconds, bytes_per_particle, plus n_pairs, pairs_per_particle,
+neighbour_builds, threads, torch), a PNG plot, and prints a table.
 
     .venv/bin/python benchmarks/throughput.py [--sizes 1e4 4e4 1.6e5] [--dtypes float32 float64]
-        [--steps 40] [--device cpu|cuda] [--threads 0]
+        [--steps 40] [--device cpu|cuda] [--threads 0] [--compile] [--geometry pysph]
+        [--set scheme.c0_rule=density_variation ...]
 """
 
 from __future__ import annotations
@@ -29,13 +36,21 @@ from torchsph.cli import compose  # noqa: E402
 from torchsph.simulation import Simulation  # noqa: E402
 
 OUT_DIR = ROOT / "runs" / "bench"
-# fluid 0.6 m x 0.3 m plus three wall layers around a 1.61 m x 0.6 m tank (walls to 0.6 m)
-FLUID_AREA, WALL_LENGTH = 0.6 * 0.3, 1.61 + 2 * 0.6
+# per geometry: scene overrides, fluid area [m^2] and wall length [m] (floor and side walls)
+GEOMETRIES = {
+    "lobovsky": ([], 0.6 * 0.3, 1.61 + 2 * 0.6),
+    "pysph": (
+        ["scene.H=2.0", "scene.L=1.0", "scene.tank_length=4.0", "scene.tank_height=4.0"],
+        2.0 * 1.0,
+        4.0 + 2 * 4.0,
+    ),
+}
 
 
-def spacing_for(n: float, layers: int = 3) -> float:
+def spacing_for(n: float, layers: int = 3, geometry: str = "lobovsky") -> float:
     """dx with about n particles: n = A/dx^2 + layers * Lw / dx (a quadratic in 1/dx)."""
-    a, b = FLUID_AREA, layers * WALL_LENGTH
+    _, area, wall = GEOMETRIES[geometry]
+    a, b = area, layers * wall
     inv = (-b + math.sqrt(b * b + 4 * a * n)) / (2 * a)
     return 1.0 / inv
 
@@ -78,30 +93,39 @@ def held_bytes(*objs) -> int:
     return total
 
 
-def run_case(n: float, dtype: str, device: str, steps: int, warmup: int, compile=False) -> dict:
-    dx = spacing_for(n)
+def run_case(
+    n: float, dtype: str, device: str, steps: int, warmup: int, compile=False, *,
+    geometry: str = "lobovsky", extra=(),
+) -> dict:  # fmt: skip
+    dx = spacing_for(n, geometry=geometry)
     cfg = compose(
         [
             "scene=dam_break",
+            *GEOMETRIES[geometry][0],
             f"scene.dx={dx:.6g}",
             f"runtime.dtype={dtype}",
             f"runtime.device={device}",
             f"scheme.compile={'true' if compile else 'false'}",
+            *extra,
         ]
     )
+    t_first = time.perf_counter()
     sim = Simulation.from_config(cfg)
     state = sim.initial_state()
     for _ in range(warmup):
         state = sim(state, sim.stable_dt(state))
     dev = state.device
     sync(dev)
+    first = time.perf_counter() - t_first
     nb = sim.neighbours
     b0, s0 = nb.n_builds, nb.build_seconds
+    t_start = state.t
     t0 = time.perf_counter()
     for _ in range(steps):
         state = sim(state, sim.stable_dt(state))
     sync(dev)
     seconds = time.perf_counter() - t0
+    dt = (state.t - t_start) / steps
     builds = nb.n_builds - b0
     build_s = nb.build_seconds - s0
     # what the step keeps alive, before the timed build below adds a pair geometry
@@ -123,6 +147,15 @@ def run_case(n: float, dtype: str, device: str, steps: int, warmup: int, compile
         "steps": steps,
         "seconds": seconds,
         "us_per_particle_step": seconds / steps / state.n * 1e6,
+        "geometry": geometry,
+        "overrides": list(extra),
+        "c0": sim.scheme.c0,
+        "dt": dt,
+        # wall seconds per simulated second at the timed steps' dt (the flow from rest: dt
+        # shrinks as the flow speeds up, see c0 + |v|max in the CFL rule)
+        "seconds_per_simulated_second": seconds / (steps * dt),
+        # scene build, initial rates and the warmup steps (with the fused compile)
+        "first_seconds": first,
         "neighbour_seconds": build_s,
         "neighbour_builds": builds,
         "neighbour_us_per_particle_build": build_s / max(builds, 1) / state.n * 1e6,
@@ -158,7 +191,7 @@ def plot(records, path):
     ax.set_xscale("log")
     ax.set_xlabel("particles")
     ax.set_ylabel("us per particle-step")
-    ax.set_title(f"WCSPH 2D dam break, {records[0]['device']}")
+    ax.set_title(f"WCSPH 2D dam break ({records[0]['geometry']}), {records[0]['device']}")
     ax.grid(True, alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -178,25 +211,33 @@ def main(argv=None):
     ap.add_argument(
         "--compile", action="store_true", help="also time scheme.compile=true (inductor)"
     )
+    ap.add_argument("--geometry", choices=sorted(GEOMETRIES), default="lobovsky")
+    ap.add_argument("--set", nargs="*", default=[], help="extra config overrides")
     a = ap.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
     records = []
     print(
         f"{'particles':>10} {'dtype':>8} {'steps':>5} {'s':>7} {'us/p-step':>9} "
-        f"{'nbr s':>6} {'builds':>6} {'pairs/p':>7} {'list B/p':>8} {'held B/p':>8}"
+        f"{'nbr s':>6} {'builds':>6} {'pairs/p':>7} {'list B/p':>8} {'held B/p':>8} "
+        f"{'dt us':>6} {'s/sim s':>7} {'first s':>7}"
     )
     for n in a.sizes:
         for dt, comp in [
             (d, c) for d in a.dtypes for c in ([False, True] if a.compile else [False])
         ]:
-            r = run_case(n, dt, a.device, a.steps, a.warmup, compile=comp)
+            r = run_case(
+                n, dt, a.device, a.steps, a.warmup, compile=comp, geometry=a.geometry,
+                extra=a.set,
+            )  # fmt: skip
             records.append(r)
             print(
                 f"{r['n_particles']:>10d} {dt + ('+c' if comp else ''):>8} {r['steps']:>5d} {r['seconds']:>7.2f} "
                 f"{r['us_per_particle_step']:>9.2f} {r['neighbour_seconds']:>6.2f} "
                 f"{r['neighbour_builds']:>6d} {r['pairs_per_particle']:>7.1f} "
-                f"{r['bytes_per_particle']:>8.0f} {r['held_bytes_per_particle']:>8.0f}",
+                f"{r['bytes_per_particle']:>8.0f} {r['held_bytes_per_particle']:>8.0f} "
+                f"{r['dt'] * 1e6:>6.1f} {r['seconds_per_simulated_second']:>7.1f} "
+                f"{r['first_seconds']:>7.1f}",
                 flush=True,
             )
     a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,7 @@ REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "tests" / "data" / "regression"
 
 SCHEMES = {
-    "wcsph": ["scheme=wcsph"],
+    "wcsph": ["scheme=wcsph", "scheme.compile=false"],
     "wcsph_fused": ["scheme=wcsph", "scheme.compile=true"],
     "isph": ["scheme=isph"],
     "vms": ["scheme=vms"],

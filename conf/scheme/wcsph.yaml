@@ -1,6 +1,11 @@
 # Explicit weakly compressible SPH: delta-SPH, Tait EOS, kick-drift-kick.
 name: wcsph          # scheme name (fixed for this file)
-c0_factor: 10.0      # artificial sound speed c0 = c0_factor * scene velocity scale
+c0_rule: factor      # artificial sound speed c0: factor (c0 = c0_factor * scene velocity scale
+                     # u_ref) | density_variation (c0^2 = max(U^2, nu U / L, |g| L) / delta,
+                     # U = u_ref, L the scene length, delta = density_variation: Monaghan 1994,
+                     # Morris, Fox & Zhu 1997)
+c0_factor: 10.0      # c0 / u_ref with c0_rule = factor
+density_variation: 0.01  # allowed |rho/rho0 - 1| (delta) with c0_rule = density_variation
 eos: tait            # tait | linear
 gamma: 7.0           # Tait exponent
 delta: 0.1           # delta-SPH density diffusion coefficient (0 = off)
@@ -12,9 +17,12 @@ no_slip: true        # true: no-slip walls; false: free slip
 density: continuity  # continuity (with delta-SPH; free surfaces) | summation (no free surface)
 shifting: null       # particle shifting coefficient A (0 = off); null = 2 without a free surface, else 0
 p_background: 0.0    # background pressure [Pa] in the momentum equation (no free surface only)
-compile: false       # fused per-pair kernels on a padded neighbour table (torchsph.fused),
-                     # compiled by torch.compile: 4x faster steps on CPU (1.6e5 particles),
-                     # after a one-off compile of 20-40 s; needs operators=standard and
-                     # density=continuity
+compile: auto        # fused per-pair kernels on a padded neighbour table (torchsph.fused),
+                     # compiled by torch.compile: 3-9x faster steps on CPU, after a one-off
+                     # compile (20-40 s cold, ~10 s from inductor's disk cache); they need
+                     # operators=standard and density=continuity. auto: fused where they apply
+                     # and particles x estimated steps (t_end / dt0) >= 1e7 (>= 1000
+                     # particles), else eager (logged once) | true (fused; error where they
+                     # do not apply) | false (eager)
 operators: standard  # standard (conservative symmetric pressure gradient, Morris viscosity) |
                      # corrected (L_i gradient, Fatehi-Manzari Laplacian) | second_order (FI)

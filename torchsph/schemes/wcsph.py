@@ -18,6 +18,7 @@ carried in ``state.extra`` so a restart continues bit for bit.
 
 from __future__ import annotations
 
+import logging
 import math
 
 import torch
@@ -26,6 +27,7 @@ from ..config.keys import (
     NONNEG,
     POS,
     ConfigError,
+    Key,
     boolean,
     check_group,
     has_free_surface,
@@ -52,6 +54,13 @@ from .base import Contract, Scheme
 
 # what scheme.compile = true (the fused kernels of torchsph.fused) supports
 FUSED_NEEDS = {"operators": "standard", "density": "continuity"}
+# scheme.compile = auto compiles when the run's estimated particle-steps N x (t_end / dt0)
+# reach this (the warm-cache compile, ~10 s, then costs a third of what the fused kernels save
+# at ~3 us per particle-step) and the scene has at least AUTO_FUSED_MIN_PARTICLES particles
+AUTO_FUSED_PARTICLE_STEPS = 1.0e7
+AUTO_FUSED_MIN_PARTICLES = 1_000
+
+log = logging.getLogger(__name__)
 
 
 class EquationOfState:
@@ -440,7 +449,9 @@ RENAMED_KEYS = {"alpha": "artificial_viscosity"}  # old spelling -> the key it b
 
 CONFIG_KEYS = {
     "name": string({"wcsph"}),
+    "c0_rule": string({"factor", "density_variation"}),
     "c0_factor": number(lambda v: v >= 1, "a number >= 1 (c0 / velocity scale)"),
+    "density_variation": number(lambda v: 0 < v < 1, "a number in (0, 1) (|rho/rho0 - 1|)"),
     "eos": string({"tait", "linear"}),
     "gamma": number(lambda v: v >= 1, "a number >= 1"),
     "delta": number(*NONNEG),
@@ -456,7 +467,7 @@ CONFIG_KEYS = {
         nullable=True,
     ),
     "p_background": number(*NONNEG),
-    "compile": boolean(),
+    "compile": Key((bool, str), lambda v: v in (True, False, "auto"), "true, false or auto"),
     "operators": string(set(OPERATOR_SETS)),
 }
 
@@ -469,7 +480,7 @@ def cross_check(cfg: dict) -> None:
             f"scheme.density = summation: not allowed with a free surface (scene {sc['name']}); "
             "use continuity"
         )
-    if sk["compile"]:
+    if sk["compile"] is True:
         for key, need in FUSED_NEEDS.items():
             if sk[key] != need:
                 raise ConfigError(
@@ -483,12 +494,89 @@ def cross_check(cfg: dict) -> None:
         )
 
 
+def sound_speed(
+    rule: str, *, c0_factor: float, density_variation: float, u_ref: float, length: float,
+    nu: float, force: float,
+) -> float:  # fmt: skip
+    """Artificial sound speed c0 [m/s] of scheme.c0_rule.
+
+    ``factor``: c0 = c0_factor u_ref. ``density_variation``: the smallest c0 that keeps the
+    density variation |rho/rho0 - 1| ~ delta = ``density_variation`` (Monaghan 1994:
+    delta ~ U^2 / c0^2; Morris, Fox & Zhu 1997 add the viscous and body-force balances):
+
+        c0^2 = max(U^2, nu U / L, F L) / delta,
+
+    U = u_ref the scene's velocity scale [m/s], L its reference length [m], nu [m^2/s], F the
+    body force per unit mass [m/s^2] (|g|).
+    """
+    if rule == "factor":
+        return float(c0_factor * u_ref)
+    c2 = max(u_ref * u_ref, nu * u_ref / length if length > 0 else 0.0, force * length)
+    return math.sqrt(c2 / density_variation)
+
+
+def estimated_steps(*, t_end: float, h: float, c0: float, nu: float, force: float, dt) -> float:
+    """Steps to ``t_end`` [s] at the scheme's largest step before the flow moves: the fixed
+    ``dt`` or dt0 = min(cfl h / c0 (cfl 0.25), 0.125 h^2 / nu, 0.25 sqrt(h / F)) [s] (the
+    velocity terms of :meth:`WCSPH.stable_dt` left out: an upper bound of dt, so fewer steps)."""
+    if dt is not None:
+        return t_end / dt
+    dt0 = 0.25 * h / c0
+    if nu > 0:
+        dt0 = min(dt0, 0.125 * h * h / nu)
+    if force > 0:
+        dt0 = min(dt0, 0.25 * math.sqrt(h / force))
+    return t_end / dt0
+
+
+def fused_choice(setting, *, operators: str, density: str, n: int, steps: float):
+    """(fused?, reason) for scheme.compile = ``setting`` (True, False or 'auto') with ``n``
+    particles and about ``steps`` steps: 'auto' takes the fused kernels where they apply
+    (``FUSED_NEEDS``) and the run is large enough for their one-off compile to pay."""
+    if setting is not True and setting != "auto":
+        return False, "scheme.compile = false: eager operators"
+    if setting is True:
+        return True, "scheme.compile = true: fused kernels (torch.compile)"
+    given = {"operators": operators, "density": density}
+    off = ", ".join(f"{k} = {given[k]}" for k, need in FUSED_NEEDS.items() if given[k] != need)
+    if off:
+        need = ", ".join(f"{k} = {v}" for k, v in FUSED_NEEDS.items())
+        return False, f"scheme.compile = auto: eager (the fused kernels need {need}; {off})"
+    work = n * steps
+    if n >= AUTO_FUSED_MIN_PARTICLES and work >= AUTO_FUSED_PARTICLE_STEPS:
+        return True, (
+            f"scheme.compile = auto: fused kernels (torch.compile; {n} particles x ~{steps:.3g} "
+            f"steps = {work:.2g} >= {AUTO_FUSED_PARTICLE_STEPS:.2g} particle-steps)"
+        )
+    return False, (
+        f"scheme.compile = auto: eager ({n} particles x ~{steps:.3g} steps = {work:.2g} "
+        f"particle-steps: below {AUTO_FUSED_PARTICLE_STEPS:.2g} or {AUTO_FUSED_MIN_PARTICLES} "
+        "particles, the one-off compile would not pay)"
+    )
+
+
 def from_config(cfg: dict, *, neighbours, scene, solver=None) -> WCSPH:
     """WCSPH from the validated scheme group (without ``name``)."""
     kw = dict(cfg)
-    c0 = kw.pop("c0_factor") * scene.u_ref
+    force = math.sqrt(sum(g * g for g in scene.gravity))
+    c0 = sound_speed(
+        kw.pop("c0_rule"),
+        c0_factor=kw.pop("c0_factor"),
+        density_variation=kw.pop("density_variation"),
+        u_ref=scene.u_ref,
+        length=scene.length,
+        nu=scene.nu,
+        force=force,
+    )
     if kw.get("shifting") is None:
         kw["shifting"] = 0.0 if scene.free_surface else 2.0
+    h = neighbours.kernel.h
+    steps = estimated_steps(t_end=scene.t_end, h=h, c0=c0, nu=scene.nu, force=force, dt=kw["dt"])
+    fused, reason = fused_choice(
+        kw.pop("compile"), operators=kw["operators"], density=kw["density"],
+        n=int(scene.state.n), steps=steps,
+    )  # fmt: skip
+    log.info("wcsph: c0 = %.4g m/s; %s", c0, reason)
     return WCSPH(
         neighbours=neighbours,
         rho0=scene.rho0,
@@ -497,5 +585,6 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> WCSPH:
         nu=scene.nu,
         u_ref=scene.u_ref,
         dx=scene.dx,
+        compile=fused,
         **kw,
     )
