@@ -21,7 +21,7 @@ compile: auto        # fused per-pair kernels on a padded neighbour table (torch
                      # compiled by torch.compile: 3-9x faster steps on CPU, after a one-off
                      # compile (20-40 s cold, ~10 s from inductor's disk cache); they need
                      # operators=standard and density=continuity. auto: fused where they apply
-                     # and particles x estimated steps (t_end / dt0) >= 1e7 (>= 1000
+                     # and particles x estimated steps (t_end / dt0) >= 1e7 (>= 2000
                      # particles), else eager (logged once) | true (fused; error where they
                      # do not apply) | false (eager)
 operators: standard  # standard (conservative symmetric pressure gradient, Morris viscosity) |

@@ -57,8 +57,9 @@ FUSED_NEEDS = {"operators": "standard", "density": "continuity"}
 # scheme.compile = auto compiles when the run's estimated particle-steps N x (t_end / dt0)
 # reach this (the warm-cache compile, ~10 s, then costs a third of what the fused kernels save
 # at ~3 us per particle-step) and the scene has at least AUTO_FUSED_MIN_PARTICLES particles
+# (the small validation scenes of the test suite, up to ~1,800 particles, stay eager)
 AUTO_FUSED_PARTICLE_STEPS = 1.0e7
-AUTO_FUSED_MIN_PARTICLES = 1_000
+AUTO_FUSED_MIN_PARTICLES = 2_000
 
 log = logging.getLogger(__name__)
 
