@@ -106,6 +106,8 @@ class WCSPH(Scheme):
         u_ref: velocity scale [m/s] of the shifting law.
         p_background: background pressure [Pa] added in the momentum equation only (against
             the tensile instability of flows without a free surface; 0 with a free surface).
+        compile: the fused, compiled rates (``torchsph.fused``); ``from_config`` resolves
+            scheme.compile = auto to True or False (:func:`fused_choice`).
     """
 
     name = "wcsph"
