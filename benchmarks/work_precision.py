@@ -71,6 +71,8 @@ def run_case(
     case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_cap=None, extra=(), label=""
 ):
     over = [f"scene={case}", f"scene.dx={dx}", f"scheme={scheme}", f"runtime.dtype={dtype}"]
+    if scheme == "wcsph" and not any(o.startswith("scheme.compile=") for o in extra):
+        over.append("scheme.compile=false")  # eager unless asked (the default auto may fuse)
     over += list(extra)
     if ops != "standard":
         over.append(f"scheme.operators={ops}")
