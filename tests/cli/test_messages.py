@@ -1,5 +1,5 @@
 """What a run says: the start block (scene, scheme, dim, particles, dx, t_end, run folder), the
-end block (the HDF5 file, the XDMF, the checkpoint), warnings as one line each without their
+end block (the HDF5 file, the XDMF, the picture, the checkpoint), warnings as one line each without their
 source line, all of it in the run folder's torchsph.log (issue 25 items 2 and 6)."""
 
 import h5py
@@ -40,10 +40,11 @@ def test_warnings_are_one_line_each_and_in_the_log_file(tmp_path, capsys):
     assert "lengths snapped" in lines[0] and "stability limit" in lines[1], err
     assert "warnings.warn(" not in err and ".py:" not in err, err  # no source line
     log = (tmp_path / "torchsph.log").read_text().splitlines()
-    assert len(log) == 4, log
-    assert [ln.split()[1] for ln in log] == ["WARNING", "INFO", "WARNING", "INFO"], log
+    assert len(log) == 5, log
+    assert [ln.split()[1] for ln in log] == ["WARNING", "INFO", "INFO", "WARNING", "INFO"], log
     assert log[0].endswith(lines[0][len("torchsph: warning: ") :])
+    assert "wcsph: c0 = " in log[1] and "scheme.compile = auto: eager" in log[1], log  # once
     assert (
-        "INFO torchsph: dam_break / wcsph, 2D, " in log[1] and f"run folder: {tmp_path}" in log[1]
+        "INFO torchsph: dam_break / wcsph, 2D, " in log[2] and f"run folder: {tmp_path}" in log[2]
     )
-    assert "3 steps" in log[3] and f"checkpoint: {tmp_path / 'checkpoint.pt'}" in log[3], log
+    assert "3 steps" in log[4] and f"checkpoint: {tmp_path / 'checkpoint.pt'}" in log[4], log

@@ -160,7 +160,7 @@ class Simulation(nn.Module):
                 neighbours=neighbours,
                 scene=scene,
                 solver=c.get("solver"),
-                **{**sk, "dt": None},
+                **{**sk, "dt": None, **({"compile": False} if "compile" in sk else {})},
             ).stable_dt
         return cls(
             scene=scene,

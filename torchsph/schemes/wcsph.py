@@ -575,11 +575,15 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> WCSPH:
         kw["shifting"] = 0.0 if scene.free_surface else 2.0
     h = neighbours.kernel.h
     steps = estimated_steps(t_end=scene.t_end, h=h, c0=c0, nu=scene.nu, force=force, dt=kw["dt"])
+    setting = kw.pop("compile")
     fused, reason = fused_choice(
-        kw.pop("compile"), operators=kw["operators"], density=kw["density"],
+        setting, operators=kw["operators"], density=kw["density"],
         n=int(scene.state.n), steps=steps,
     )  # fmt: skip
-    log.info("wcsph: c0 = %.4g m/s; %s", c0, reason)
+    # said once per run: an explicit false (e.g. the fixed-dt run's stability rule) is no choice
+    log.log(
+        logging.DEBUG if setting is False else logging.INFO, "wcsph: c0 = %.4g m/s; %s", c0, reason
+    )
     return WCSPH(
         neighbours=neighbours,
         rho0=scene.rho0,
