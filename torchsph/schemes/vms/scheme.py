@@ -34,6 +34,7 @@ from ...physics.shifting import fluid_speed_max, shift_displacement
 from ...physics.walls import no_penetration_guard
 from ...state import FLUID, ParticleState
 from ..base import Scheme, SolveRecord, implicit_contract
+from .fused import BlockKernels
 from .preconditioner import BlockPreconditioner
 from .settings import (
     Discretisation,
@@ -65,7 +66,9 @@ class VMS(Scheme):
         stabilisation, time_step, discretisation, wall_model, surface, shifting: the settings
             groups (:mod:`torchsph.schemes.vms.settings`; None: the group's defaults);
             ``wall_model.walls`` None is resolved here. solver: :class:`SolverSettings` (None:
-            the solver defaults).
+            the solver defaults). kernels: the :class:`~.fused.BlockKernels` of the block
+            operator's table pass (None: compiled ones when ``solver.compile``, else the eager
+            pair pass; the tests pass eager ones).
 
     :meth:`from_keywords` builds the groups from the flat ``scheme`` config keys.
     """
@@ -91,6 +94,7 @@ class VMS(Scheme):
         surface: FreeSurfaceSettings | None = None,
         shifting: ShiftingSettings | None = None,
         solver: SolverSettings | None = None,
+        kernels: BlockKernels | None = None,
     ):
         super().__init__()
         self.neighbours = neighbours
@@ -104,6 +108,10 @@ class VMS(Scheme):
         self.surface = surface or FreeSurfaceSettings()
         self.shifting = shifting or ShiftingSettings()
         self.solver = solver if solver is not None else SolverSettings.from_solver(None)
+        # scheme.compile: the block operator's pair pass compiled once (dynamic shapes)
+        if kernels is None and self.solver.compile:
+            kernels = BlockKernels(compiled=True)
+        self.kernels = kernels
         self._a_shift = 0.0  # mean shifting speed |dr|/dt of the last step (|a| in tau)
         self._S_ref = None  # reference kernel sum of the density relaxation (first step)
         self.last_stats: dict = {}
@@ -329,6 +337,7 @@ class VMS(Scheme):
             discretisation=self.discretisation,
             wall_model=self.wall_model,
             domain=self.domain,
+            kernels=self.kernels,
         )
 
     def preconditioner(self, sysm: BlockSystem, pairs: Pairs, state: ParticleState):

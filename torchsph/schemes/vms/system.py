@@ -25,6 +25,7 @@ from ...pairs import Pairs, WallPairs, dot, scatter_sum
 from ...physics.free_surface import air_ghost_flux, kernel_sum_gradient
 from ...physics.walls import mirrored_pressure_difference, wall_sum
 from ...state import FLUID, WALL
+from .fused import BlockKernels, block_table
 from .settings import Discretisation, WallModel
 
 __all__ = [
@@ -124,6 +125,8 @@ class BlockSystem:
             wall closure and slip condition.
         domain: the :class:`~torchsph.distributed.domain.Domain` of a distributed run (rows
             of owned and ghost fluid particles; the gauge mean is taken over owned rows).
+        kernels: :class:`~.fused.BlockKernels` (``scheme.compile``): the linear operator's
+            pair pass on a padded table (standard operators only), or None (eager pairs).
     """
 
     def __init__(
@@ -137,6 +140,7 @@ class BlockSystem:
         discretisation: Discretisation,
         wall_model: WallModel,
         domain=None,
+        kernels: BlockKernels | None = None,
     ):
         c, bc = constants, conditions
         self.N, self.d = pairs.n, pairs.dim
@@ -166,6 +170,8 @@ class BlockSystem:
         self._mirror_walls(pairs, bc.a_wall)
         self._wall_closures(pairs, bc.wall_pairs, bc.p_prev, wall_model.dry_walls)
         self._scaled_coefficients(pairs, bc.grad_p_air)
+        self.kernels = kernels if self.ops is None else None
+        self.table = self._table() if self.kernels is not None else None
 
     # ------------------------------------------------------------------ set-up steps
     def _rows_and_dirichlet(self, kind: torch.Tensor, bc: Conditions) -> None:
@@ -280,6 +286,17 @@ class BlockSystem:
             self.air = air_ghost_flux(grad_p_air, moment)[self.fidx]
         self.diag_Lv = scatter_sum(-self.a_v, self.row, self.nf)
 
+    def _table(self):
+        """The fluid-row pairs as a :class:`~.fused.BlockTable` (V_j folded into the
+        gradients; mirrored walls: k_j = 0 on wall j)."""
+        Vj = self.Vj[:, None]
+        gj = None if self.pairing == "consistent" else Vj * self.gj
+        keep = None if self.dp_wall is None else (~self.wall).to(self.V.dtype)
+        return block_table(
+            self.row, self.j, self.fidx, self.nf, a=self.a, a_v=self.a_v, gi=Vj * self.gi,
+            gj=gj, keep=keep,
+        )  # fmt: skip
+
     # ------------------------------------------------------------------ closures
     def extrapolate(self, f: torch.Tensor) -> torch.Tensor:
         """Shepard extrapolation onto wall rows: sum_f f_f W_wf / sum_f W_wf, (N, ...)
@@ -316,6 +333,8 @@ class BlockSystem:
     def terms(self, U: torch.Tensor, P: torch.Tensor, const: bool):
         """Per fluid row: L_v u (n_f, d), G p (n_f, d), D u (n_f,), L_p p (n_f,) (physical)."""
         Uv, Ud, Pf = self._full(U, P, const)
+        if self.table is not None and not const:  # the linear operator: one table pass
+            return self.kernels.terms(self.table, Uv, Ud, Pf)
         i, j = self.i, self.j
         d = self.d
         dp = self._dp(Pf, const)
@@ -391,6 +410,8 @@ class BlockSystem:
         Pf = P.new_zeros(self.N).index_copy_(0, self.fidx, P * self.unk_f)
         if self.has_walls and self.walls == "adami":
             Pf = torch.where(self.wall, self.extrapolate(Pf), Pf)
+        if self.table is not None:
+            return (self.dt / self.rho) * self.kernels.gradient(self.table, Pf)
         grad = self._grad_pairs(Pf, self._dp(Pf, const=False))
         return (self.dt / self.rho) * scatter_sum(grad, self.row, self.nf)
 

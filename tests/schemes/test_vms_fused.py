@@ -1,0 +1,126 @@
+"""The VMS block operator on a padded table (torchsph/schemes/vms/fused.py, ``scheme.compile``)
+against the eager pair pass: operator values to round-off, iteration counts per step, and the
+compiled variant once."""
+
+import pytest
+import torch
+
+from torchsph.cli import compose
+from torchsph.config import ConfigError
+from torchsph.schemes.vms import VMS
+from torchsph.schemes.vms.fused import BlockKernels
+from torchsph.simulation import Simulation
+
+
+def make(overrides):
+    return Simulation.from_config(compose(["scheme=vms", "solver=mg_fgmres", *overrides]))
+
+
+def twin(scheme: VMS, kernels: BlockKernels | None) -> VMS:
+    """The same VMS settings and step-to-step scalars with other block kernels."""
+    s = scheme
+    out = VMS(
+        neighbours=s.neighbours,
+        rho0=s.rho0,
+        nu=s.nu,
+        gravity=s.gravity,
+        free_surface=s.free_surface,
+        stabilisation=s.stabilisation,
+        time_step=s.time_step,
+        discretisation=s.discretisation,
+        wall_model=s.wall_model,
+        surface=s.surface,
+        shifting=s.shifting,
+        solver=s.solver,
+        kernels=kernels,
+    )
+    out.restored(s.checkpoint_state())
+    return out
+
+
+CASES = {
+    "dam_break": ["scene=dam_break", "scene.dx=0.02"],
+    "adjoint_adami": ["scene=dam_break", "scene.dx=0.02", "scheme.pairing=adjoint"],
+    "free_slip": ["scene=dam_break", "scene.dx=0.02", "scheme.no_slip=false"],
+    "tank_3d": ["scene=dam_break", "scene.dim=3", "scene.dx=0.04", "scene.width=0.12"],
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_table_operator_matches_eager_pairs(case):
+    """apply, the four terms and the preconditioner's A12 q of the eager-run table functions
+    equal the eager pair pass in float64 to 1e-12 relative (a moving dam break after 3 steps,
+    and a 3D tank)."""
+    torch.manual_seed(0)
+    sim = make(CASES[case])
+    s = sim.initial_state()
+    for _ in range(3):
+        s = sim(s, sim.stable_dt(s))
+    s, pairs = sim.neighbours.update(s)
+    dt = sim.stable_dt(s)
+    eager = sim.scheme.system(s, pairs, dt)
+    table = twin(sim.scheme, BlockKernels(compiled=False)).system(s, pairs, dt)
+    assert eager.table is None and table.table is not None
+    assert table.table.J.shape[0] == eager.nf
+    X = torch.randn(eager.nf, eager.d + 1, dtype=torch.float64)
+    U, P = X[:, : eager.d], eager.p_scale * X[:, eager.d]
+    pairs_out = [*eager.terms(U, P, False), eager.apply(X), eager.gradient_q(X[:, -1])]
+    table_out = [*table.terms(U, P, False), table.apply(X), table.gradient_q(X[:, -1])]
+    for a, b in zip(pairs_out, table_out, strict=True):
+        assert torch.allclose(a, b, rtol=0, atol=1e-12 * float(a.abs().max()))
+    # the constant part (right-hand side) stays on the eager pass
+    assert torch.equal(eager.rhs(s.v), table.rhs(s.v))
+
+
+def step_twins(sim, other: VMS, steps: int):
+    """Step the simulation's scheme and ``other`` (its own neighbourhood) side by side from
+    the same state; per-step iteration counts and the final states."""
+    s = a = b = sim.initial_state()
+    a = sim.scheme.initialise(a)
+    b = other.initialise(b)
+    its_a, its_b = [], []
+    for _ in range(steps):
+        dt = sim.scheme.stable_dt(a)
+        a = sim.scheme.step(a, dt)
+        b = other.step(b, dt)
+        its_a.append(sim.scheme.last_stats["iterations"])
+        its_b.append(other.last_stats["iterations"])
+    del s
+    return a, b, its_a, its_b
+
+
+def test_table_iterations_and_states_unchanged():
+    """Ten dam-break steps with the table operator: FGMRES iterations per step equal, the
+    states equal to round-off growth (1e-9 m)."""
+    sim = make(CASES["dam_break"])
+    other_sim = make(CASES["dam_break"])
+    other = twin(other_sim.scheme, BlockKernels(compiled=False))
+    a, b, its_a, its_b = step_twins(sim, other, 10)
+    assert its_a == its_b
+    assert float((a.x - b.x).abs().max()) < 1e-9
+    assert float((a.p - b.p).abs().max()) < 1e-6 * float(a.p.abs().max())
+
+
+def test_compiled_block_operator_steps_like_eager():
+    """scheme.compile=true (torch.compile of the table functions, one compile): five 3D-tank
+    steps with the same iteration counts and states to round-off growth."""
+    case = CASES["tank_3d"]
+    sim = make(case)
+    comp = make([*case, "scheme.compile=true"])
+    assert comp.scheme.kernels is not None and comp.scheme.kernels.compiled
+    a, b, its_a, its_b = step_twins(sim, comp.scheme, 5)
+    assert its_a == its_b
+    assert float((a.x - b.x).abs().max()) < 1e-9
+    assert float((a.v - b.v).abs().max()) < 1e-8
+
+
+def test_compile_needs_standard_operators():
+    with pytest.raises(ConfigError, match="scheme.compile"):
+        make(
+            [
+                "scene=taylor_green",
+                "scene.dx=0.1",
+                "scheme.compile=true",
+                "scheme.operators=corrected",
+            ]
+        )

@@ -1,0 +1,134 @@
+"""The VMS block operator's pair pass on a padded neighbour table (``scheme.compile``).
+
+The eager :meth:`~.system.BlockSystem.terms` gathers the fields onto the P fluid-row pairs,
+writes the per-pair terms (P, 2d + 2) to memory and sums them by ``index_add_``, once per
+FGMRES iteration. Here the step's pair coefficients are laid out once per step in an ELL
+table over the fluid rows, (n_f, K) per component (K the longest row, rows padded with the
+row's own particle and zero coefficients), and each application is one pure function of the
+full fields and the table, which ``torch.compile`` (inductor, ``dynamic=True``: n_f, N and K
+change every step) fuses into one loop: gather, per-pair expression and row sum, no atomics,
+no per-pair temporaries. Padding entries j = i contribute exactly 0 (u_i - u_i = 0,
+p_i - p_i = 0, zero coefficients). The same functions run eagerly as written (the oracle of
+``tests/schemes/test_vms_fused.py``); :class:`BlockKernels` holds the compiled versions.
+
+Per fluid row i, with the coefficients of :mod:`.system` (a, a_v the Morris weights
+[1/m^2], g^i = V_j L_i gradW_ij, g^j = V_j L_j gradW_ij [1/m], k_j = 0 on a mirrored wall j,
+else 1):
+
+    (L_v u)_i = sum_j a_v,ij (u_i - u_j)                           (n_f, d), Uv with ghosts
+    (G p)_i   = sum_j k_j (p_j - p_i) g^i_ij                       consistent pairing
+              = sum_j (p_i g^i_ij + p_j g^j_ij)                    adjoint pairing
+    (D u)_i   = sum_j (u_j - u_i) . g^i_ij                         Ud (walls: their velocity)
+    (L_p p)_i = -sum_j a_ij k_j (p_j - p_i)
+
+The terms are those of the eager pass to round-off (only the summation order and the
+product V_j (p_j - p_i) g = (p_j - p_i) (V_j g) differ).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["BlockKernels", "BlockTable", "block_table", "block_terms", "gradient_terms"]
+
+
+@dataclass(frozen=True, eq=False)
+class BlockTable:
+    """The step's fluid-row pair coefficients as an ELL table.
+
+    J (n_f, K) int64 neighbour ids (padding: the row's own particle); fi (n_f,) the rows'
+    particle ids; a, a_v (n_f, K) the pressure and viscous Morris weights; gi, gj tuples of
+    d (n_f, K) tensors V_j L_i gradW_ij and V_j L_j gradW_ij (gj None for the consistent
+    pairing); keep (N,) 1.0 where p_j - p_i enters G and L_p (0 on mirrored walls) or None.
+    Padding coefficients are 0.
+    """
+
+    J: torch.Tensor
+    fi: torch.Tensor
+    a: torch.Tensor
+    a_v: torch.Tensor
+    gi: tuple
+    gj: tuple | None
+    keep: torch.Tensor | None
+
+
+def block_table(row, j, fi, nf: int, *, a, a_v, gi, gj=None, keep=None) -> BlockTable:
+    """:class:`BlockTable` of the fluid-row pairs: row (P,) fluid row of each pair, sorted
+    (pairs sorted by i), j (P,) neighbour ids, fi (n_f,) row particle ids; a, a_v (P,),
+    gi, gj (P, d) V_j-weighted corrected gradients (gj None: consistent pairing), keep (N,)
+    or None. One host sync (K)."""
+    P, dev = row.numel(), row.device
+    count = torch.bincount(row, minlength=nf)
+    K = max(int(count.max()) if nf else 0, 1)
+    ptr = torch.cumsum(count, 0) - count
+    slot = torch.arange(P, device=dev) - ptr[row]
+    J = fi.unsqueeze(1).repeat(1, K)
+    J[row, slot] = j
+
+    def table(q):
+        out = q.new_zeros((nf, K))
+        out[row, slot] = q
+        return out
+
+    ta = table(a)
+    tav = ta if a_v is a else table(a_v)
+    tgi = tuple(table(gi[:, k]) for k in range(gi.shape[1]))
+    tgj = None if gj is None else tuple(table(gj[:, k]) for k in range(gj.shape[1]))
+    return BlockTable(J=J, fi=fi, a=ta, a_v=tav, gi=tgi, gj=tgj, keep=keep)
+
+
+def _pressure_difference(Pf, fi, J, keep):
+    """k_j (p_j - p_i) (n_f, K)."""
+    dp = Pf[J] - Pf[fi].unsqueeze(1)
+    return dp if keep is None else dp * keep[J]
+
+
+def block_terms(Uv, Ud, Pf, fi, J, a, a_v, gi, gj=None, keep=None):
+    """L_v u (n_f, d), G p (n_f, d), D u (n_f,), L_p p (n_f,) of the module doc.
+
+    Uv (N, d) velocities with the viscous wall ghosts, Ud (N, d) with the wall velocities,
+    Pf (N,) pressures [Pa] (walls closed); the table's fi, J, a, a_v, gi, gj, keep."""
+    d = Uv.shape[1]
+    dp = _pressure_difference(Pf, fi, J, keep)
+    lap_u, grad, div = [], [], None
+    for k in range(d):
+        uv, ud = Uv[:, k], Ud[:, k]
+        lap_u.append((a_v * (uv[fi].unsqueeze(1) - uv[J])).sum(1))
+        if gj is None:
+            grad.append((dp * gi[k]).sum(1))
+        else:
+            grad.append((Pf[fi].unsqueeze(1) * gi[k] + Pf[J] * gj[k]).sum(1))
+        du = (ud[J] - ud[fi].unsqueeze(1)) * gi[k]
+        div = du if div is None else div + du
+    lap_p = -(a * dp).sum(1)
+    return torch.stack(lap_u, 1), torch.stack(grad, 1), div.sum(1), lap_p
+
+
+def gradient_terms(Pf, fi, J, gi, gj=None, keep=None):
+    """G p (n_f, d) alone (the preconditioner's A12 z_q), as in :func:`block_terms`."""
+    if gj is None:
+        dp = _pressure_difference(Pf, fi, J, keep)
+        return torch.stack([(dp * g).sum(1) for g in gi], 1)
+    pi, pj = Pf[fi].unsqueeze(1), Pf[J]
+    return torch.stack([(pi * g + pj * h).sum(1) for g, h in zip(gi, gj, strict=True)], 1)
+
+
+class BlockKernels:
+    """:func:`block_terms` and :func:`gradient_terms`, compiled by ``torch.compile``
+    (``dynamic=True``) when ``compiled``, else eager. Holds no particle data."""
+
+    def __init__(self, *, compiled: bool = True):
+        self.compiled = bool(compiled)
+        wrap = (lambda f: torch.compile(f, dynamic=True)) if self.compiled else (lambda f: f)
+        self.block_terms = wrap(block_terms)
+        self.gradient_terms = wrap(gradient_terms)
+
+    def terms(self, t: BlockTable, Uv, Ud, Pf):
+        """The four terms of the table ``t`` (see :func:`block_terms`)."""
+        return self.block_terms(Uv, Ud, Pf, t.fi, t.J, t.a, t.a_v, t.gi, t.gj, t.keep)
+
+    def gradient(self, t: BlockTable, Pf):
+        """G p (n_f, d) of the table ``t``."""
+        return self.gradient_terms(Pf, t.fi, t.J, t.gi, t.gj, t.keep)
