@@ -16,8 +16,8 @@ Phase table: cumulative seconds of the step's functions over ``--steps`` steps a
 warm-up steps (cProfile), per step and as a share of the profiled wall time. ``--compare``:
 (1) one step's block system at the checkpoint, ``apply`` timed ``--applies`` times for the
 eager pair pass, the table functions run eagerly and compiled (round-robin, ``--rounds``);
-(2) s per step over ``--steps`` steps from the checkpoint, eager and ``scheme.compile=true``
-alternating for ``--rounds`` rounds (each round restarts from the checkpoint, so both run
+(2) s per step over ``--steps`` steps from the checkpoint, eager, ``scheme.block_table=true``
+and ``scheme.compile=true`` in turn for ``--rounds`` rounds (each round restarts from the checkpoint, so both run
 the same steps), with the FGMRES iterations per step. Writes ``runs/bench/vms_profile.json``.
 """
 
@@ -206,9 +206,10 @@ def compare_apply(sim, payload, a):
 
 
 def compare_steps(a):
-    """s per step, eager and scheme.compile=true, interleaved rounds from the checkpoint."""
+    """s per step, eager, block_table and compile, interleaved rounds from the checkpoint."""
     sims = {
         "eager": build(a.restart, a.dx, a.set),
+        "table": build(a.restart, a.dx, [*a.set, "scheme.block_table=true"]),
         "compiled": build(a.restart, a.dx, [*a.set, "scheme.compile=true"]),
     }
     rec = {k: dict(s_per_step=[], iterations=None) for k in sims}
@@ -225,8 +226,11 @@ def compare_steps(a):
                 rec[k]["s_per_step"].append(sec)
             rec[k]["iterations"] = its
             print(f"  round {r} {k:8s} {sec:.4f} s/step, iterations {its}", flush=True)
-    e, c = min(rec["eager"]["s_per_step"]), min(rec["compiled"]["s_per_step"])
-    print(f"s per step (best of {a.rounds}): eager {e:.4f}, compiled {c:.4f}, ratio x{e / c:.2f}")
+    e, t, c = (min(rec[k]["s_per_step"]) for k in ("eager", "table", "compiled"))
+    print(
+        f"s per step (best of {a.rounds}): eager {e:.4f}, block_table {t:.4f} (x{e / t:.2f}), "
+        f"compile {c:.4f} (x{e / c:.2f})"
+    )
     return rec
 
 

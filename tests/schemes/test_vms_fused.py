@@ -64,12 +64,18 @@ def test_table_operator_matches_eager_pairs(case):
     assert table.table.J.shape[0] == eager.nf
     X = torch.randn(eager.nf, eager.d + 1, dtype=torch.float64)
     U, P = X[:, : eager.d], eager.p_scale * X[:, eager.d]
-    pairs_out = [*eager.terms(U, P, False), eager.apply(X), eager.gradient_q(X[:, -1])]
-    table_out = [*table.terms(U, P, False), table.apply(X), table.gradient_q(X[:, -1])]
-    for a, b in zip(pairs_out, table_out, strict=True):
+
+    def outputs(sy):  # the linear terms, the constant ones (mirrored walls, air), A x, A12 q
+        return [
+            *sy.terms(U, P, False),
+            *sy.terms(U, P, True),
+            sy.apply(X),
+            sy.gradient_q(X[:, -1]),
+            sy.rhs(s.v),
+        ]
+
+    for a, b in zip(outputs(eager), outputs(table), strict=True):
         assert torch.allclose(a, b, rtol=0, atol=1e-12 * float(a.abs().max()))
-    # the constant part (right-hand side) stays on the eager pass
-    assert torch.equal(eager.rhs(s.v), table.rhs(s.v))
 
 
 def step_twins(sim, other: VMS, steps: int):
@@ -90,11 +96,11 @@ def step_twins(sim, other: VMS, steps: int):
 
 
 def test_table_iterations_and_states_unchanged():
-    """Ten dam-break steps with the table operator: FGMRES iterations per step equal, the
-    states equal to round-off growth (1e-9 m)."""
+    """Ten dam-break steps with scheme.block_table=true: FGMRES iterations per step equal,
+    the states equal to round-off growth (1e-9 m)."""
     sim = make(CASES["dam_break"])
-    other_sim = make(CASES["dam_break"])
-    other = twin(other_sim.scheme, BlockKernels(compiled=False))
+    other = make([*CASES["dam_break"], "scheme.block_table=true"]).scheme
+    assert other.kernels is not None and not other.kernels.compiled
     a, b, its_a, its_b = step_twins(sim, other, 10)
     assert its_a == its_b
     assert float((a.x - b.x).abs().max()) < 1e-9
@@ -114,13 +120,14 @@ def test_compiled_block_operator_steps_like_eager():
     assert float((a.v - b.v).abs().max()) < 1e-8
 
 
-def test_compile_needs_standard_operators():
-    with pytest.raises(ConfigError, match="scheme.compile"):
+@pytest.mark.parametrize("key", ["compile", "block_table"])
+def test_table_needs_standard_operators(key):
+    with pytest.raises(ConfigError, match=f"scheme.{key}"):
         make(
             [
                 "scene=taylor_green",
                 "scene.dx=0.1",
-                "scheme.compile=true",
+                f"scheme.{key}=true",
                 "scheme.operators=corrected",
             ]
         )

@@ -27,11 +27,12 @@ def cross_check(cfg: dict) -> None:
             "Laplacian needs the no-slip ghost velocities; use operators=standard"
         )
     sch = cfg["scheme"]
-    if sch.get("compile") and ops != "standard":
-        raise ConfigError(
-            f"scheme.compile = true with scheme.operators = {ops}: the compiled block operator "
-            "covers the standard operators only"
-        )
+    for key in ("compile", "block_table"):
+        if sch.get(key) and ops != "standard":
+            raise ConfigError(
+                f"scheme.{key} = true with scheme.operators = {ops}: the block operator on the "
+                "padded table covers the standard operators only"
+            )
     try:
         resolve_walls(sch.get("walls"), sch.get("pairing", "consistent"), ops)
     except ValueError as exc:

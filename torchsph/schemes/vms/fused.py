@@ -1,4 +1,5 @@
-"""The VMS block operator's pair pass on a padded neighbour table (``scheme.compile``).
+"""The VMS block operator's pair pass on a padded neighbour table (``scheme.block_table``,
+``scheme.compile``).
 
 The eager :meth:`~.system.BlockSystem.terms` gathers the fields onto the P fluid-row pairs,
 writes the per-pair terms (P, 2d + 2) to memory and sums them by ``index_add_``, once per
@@ -8,8 +9,10 @@ row's own particle and zero coefficients), and each application is one pure func
 full fields and the table, which ``torch.compile`` (inductor, ``dynamic=True``: n_f, N and K
 change every step) fuses into one loop: gather, per-pair expression and row sum, no atomics,
 no per-pair temporaries. Padding entries j = i contribute exactly 0 (u_i - u_i = 0,
-p_i - p_i = 0, zero coefficients). The same functions run eagerly as written (the oracle of
-``tests/schemes/test_vms_fused.py``); :class:`BlockKernels` holds the compiled versions.
+p_i - p_i = 0, zero coefficients). The same functions run eagerly as written (``block_table``:
+already faster than the pair list, the row sums read contiguous rows instead of an
+``index_add_`` scatter; the oracle of ``tests/schemes/test_vms_fused.py`` compares them with the
+pair-list pass); :class:`BlockKernels` holds the compiled versions.
 
 Per fluid row i, with the coefficients of :mod:`.system` (a, a_v the Morris weights
 [1/m^2], g^i = V_j L_i gradW_ij, g^j = V_j L_j gradW_ij [1/m], k_j = 0 on a mirrored wall j,
@@ -52,13 +55,14 @@ class BlockTable:
     gi: tuple
     gj: tuple | None
     keep: torch.Tensor | None
+    dp_wall: torch.Tensor | None = None
 
 
-def block_table(row, j, fi, nf: int, *, a, a_v, gi, gj=None, keep=None) -> BlockTable:
+def block_table(row, j, fi, nf: int, *, a, a_v, gi, gj=None, keep=None, dp_wall=None) -> BlockTable:
     """:class:`BlockTable` of the fluid-row pairs: row (P,) fluid row of each pair, sorted
     (pairs sorted by i), j (P,) neighbour ids, fi (n_f,) row particle ids; a, a_v (P,),
     gi, gj (P, d) V_j-weighted corrected gradients (gj None: consistent pairing), keep (N,)
-    or None. One host sync (K)."""
+    or None, dp_wall (P,) the mirrored walls' p_w - p_i [Pa] or None. One host sync (K)."""
     P, dev = row.numel(), row.device
     count = torch.bincount(row, minlength=nf)
     K = max(int(count.max()) if nf else 0, 1)
@@ -76,22 +80,26 @@ def block_table(row, j, fi, nf: int, *, a, a_v, gi, gj=None, keep=None) -> Block
     tav = ta if a_v is a else table(a_v)
     tgi = tuple(table(gi[:, k]) for k in range(gi.shape[1]))
     tgj = None if gj is None else tuple(table(gj[:, k]) for k in range(gj.shape[1]))
-    return BlockTable(J=J, fi=fi, a=ta, a_v=tav, gi=tgi, gj=tgj, keep=keep)
+    tdp = None if dp_wall is None else table(dp_wall)
+    return BlockTable(J=J, fi=fi, a=ta, a_v=tav, gi=tgi, gj=tgj, keep=keep, dp_wall=tdp)
 
 
-def _pressure_difference(Pf, fi, J, keep):
-    """k_j (p_j - p_i) (n_f, K)."""
+def _pressure_difference(Pf, fi, J, keep, dp_wall=None):
+    """k_j (p_j - p_i) (+ dp_wall) (n_f, K)."""
     dp = Pf[J] - Pf[fi].unsqueeze(1)
-    return dp if keep is None else dp * keep[J]
+    dp = dp if keep is None else dp * keep[J]
+    return dp if dp_wall is None else dp + dp_wall
 
 
-def block_terms(Uv, Ud, Pf, fi, J, a, a_v, gi, gj=None, keep=None):
+def block_terms(Uv, Ud, Pf, fi, J, a, a_v, gi, gj=None, keep=None, dp_wall=None):
     """L_v u (n_f, d), G p (n_f, d), D u (n_f,), L_p p (n_f,) of the module doc.
 
     Uv (N, d) velocities with the viscous wall ghosts, Ud (N, d) with the wall velocities,
-    Pf (N,) pressures [Pa] (walls closed); the table's fi, J, a, a_v, gi, gj, keep."""
+    Pf (N,) pressures [Pa] (walls closed); the table's fi, J, a, a_v, gi, gj, keep; dp_wall
+    (n_f, K) [Pa] the mirrored walls' known p_w - p_i (0 off the walls; the constant part of
+    the right-hand side) or None."""
     d = Uv.shape[1]
-    dp = _pressure_difference(Pf, fi, J, keep)
+    dp = _pressure_difference(Pf, fi, J, keep, dp_wall)
     lap_u, grad, div = [], [], None
     for k in range(d):
         uv, ud = Uv[:, k], Ud[:, k]
@@ -117,7 +125,9 @@ def gradient_terms(Pf, fi, J, gi, gj=None, keep=None):
 
 class BlockKernels:
     """:func:`block_terms` and :func:`gradient_terms`, compiled by ``torch.compile``
-    (``dynamic=True``) when ``compiled``, else eager. Holds no particle data."""
+    (``dynamic=True``) when ``compiled``, else eager. Holds no particle data. The constant
+    part (``const``: the right-hand side, twice a step) runs eagerly either way (one
+    compiled graph, not two)."""
 
     def __init__(self, *, compiled: bool = True):
         self.compiled = bool(compiled)
@@ -125,8 +135,11 @@ class BlockKernels:
         self.block_terms = wrap(block_terms)
         self.gradient_terms = wrap(gradient_terms)
 
-    def terms(self, t: BlockTable, Uv, Ud, Pf):
-        """The four terms of the table ``t`` (see :func:`block_terms`)."""
+    def terms(self, t: BlockTable, Uv, Ud, Pf, const: bool = False):
+        """The four terms of the table ``t`` (see :func:`block_terms`); ``const``: with the
+        mirrored walls' known pressure differences."""
+        if const:
+            return block_terms(Uv, Ud, Pf, t.fi, t.J, t.a, t.a_v, t.gi, t.gj, t.keep, t.dp_wall)
         return self.block_terms(Uv, Ud, Pf, t.fi, t.J, t.a, t.a_v, t.gi, t.gj, t.keep)
 
     def gradient(self, t: BlockTable, Pf):

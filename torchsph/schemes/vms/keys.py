@@ -48,6 +48,7 @@ CONFIG_KEYS = {
     ),
     "velocity_block": string({"auto", "multigrid", "jacobi"}),
     "cahouet_chabard": boolean(),
+    "block_table": boolean(),
     "compile": boolean(),
     "walls": string({"adami", "mirror"}, nullable=True),
     "surface_extrapolation": string({"gravity", "lagged"}),

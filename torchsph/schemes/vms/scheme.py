@@ -67,8 +67,8 @@ class VMS(Scheme):
             groups (:mod:`torchsph.schemes.vms.settings`; None: the group's defaults);
             ``wall_model.walls`` None is resolved here. solver: :class:`SolverSettings` (None:
             the solver defaults). kernels: the :class:`~.fused.BlockKernels` of the block
-            operator's table pass (None: compiled ones when ``solver.compile``, else the eager
-            pair pass; the tests pass eager ones).
+            operator's table pass (None: compiled ones when ``solver.compile``, eager ones when
+            ``solver.block_table``, else the eager pass over the pair list).
 
     :meth:`from_keywords` builds the groups from the flat ``scheme`` config keys.
     """
@@ -108,9 +108,10 @@ class VMS(Scheme):
         self.surface = surface or FreeSurfaceSettings()
         self.shifting = shifting or ShiftingSettings()
         self.solver = solver if solver is not None else SolverSettings.from_solver(None)
-        # scheme.compile: the block operator's pair pass compiled once (dynamic shapes)
-        if kernels is None and self.solver.compile:
-            kernels = BlockKernels(compiled=True)
+        # scheme.block_table / compile: the block operator on a padded table (compiled once,
+        # dynamic shapes)
+        if kernels is None and (self.solver.compile or self.solver.block_table):
+            kernels = BlockKernels(compiled=self.solver.compile)
         self.kernels = kernels
         self._a_shift = 0.0  # mean shifting speed |dr|/dt of the last step (|a| in tau)
         self._S_ref = None  # reference kernel sum of the density relaxation (first step)

@@ -162,12 +162,14 @@ class ShiftingSettings:
 class SolverSettings:
     """The block solve: the validated ``solver`` group as a :class:`~torchsph.linalg.spec.
     SolveSpec` (method cg runs as gmres: the block system is not symmetric), the scheme's
-    velocity-block choice ('auto' | 'multigrid' | 'jacobi'), the Cahouet-Chabard term and
-    ``compile``: the block operator's pair pass compiled on a padded table (:mod:`.fused`)."""
+    velocity-block choice ('auto' | 'multigrid' | 'jacobi'), the Cahouet-Chabard term, and the
+    block operator's pair pass on a padded table (:mod:`.fused`): ``block_table`` eager,
+    ``compile`` compiled (implies the table)."""
 
     spec: SolveSpec = SolveSpec(method="gmres")
     velocity_block: str = "auto"
     cahouet_chabard: bool = True
+    block_table: bool = False
     compile: bool = False
 
     def __post_init__(self):
@@ -180,7 +182,7 @@ class SolverSettings:
     @classmethod
     def from_solver(cls, solver: dict | None, **scheme_keys) -> SolverSettings:
         """From the ``solver`` group (None: the solver defaults) and ``velocity_block``,
-        ``cahouet_chabard``, ``compile``."""
+        ``cahouet_chabard``, ``block_table``, ``compile``."""
         cfg = dict(solver or {k: v for k, v in DEFAULTS.items() if k != "name"})
         return cls(spec=SolveSpec.from_config(cfg), **scheme_keys)
 
@@ -204,15 +206,17 @@ def settings_from_keywords(keys: Mapping, solver: dict | None = None) -> dict:
     for name, cls in GROUPS.items():
         own = {f.name for f in fields(cls)}
         out[name] = cls(**{k: rest.pop(k) for k in list(rest) if k in own})
-    block = {k: rest.pop(k) for k in ("velocity_block", "cahouet_chabard", "compile") if k in rest}
+    own = ("velocity_block", "cahouet_chabard", "block_table", "compile")
+    block = {k: rest.pop(k) for k in own if k in rest}
     if rest:
         renamed = {k: RENAMED_KEYS[k] for k in rest if k in RENAMED_KEYS}
         hint = f" (renamed: {renamed})" if renamed else ""
         raise TypeError(f"VMS: unknown settings {sorted(rest)}{hint}")
     out["solver"] = SolverSettings.from_solver(solver, **block)
-    if out["solver"].compile and out["discretisation"].operators != "standard":
+    sol = out["solver"]
+    if (sol.compile or sol.block_table) and out["discretisation"].operators != "standard":
         raise ValueError(
-            f"scheme.compile = true needs scheme.operators = standard, got "
+            f"scheme.compile / scheme.block_table = true need scheme.operators = standard, got "
             f"{out['discretisation'].operators!r} (the consistent sets run their own operators)"
         )
     out["wall_model"] = out["wall_model"].resolved(out["discretisation"])

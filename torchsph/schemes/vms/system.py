@@ -125,8 +125,9 @@ class BlockSystem:
             wall closure and slip condition.
         domain: the :class:`~torchsph.distributed.domain.Domain` of a distributed run (rows
             of owned and ghost fluid particles; the gauge mean is taken over owned rows).
-        kernels: :class:`~.fused.BlockKernels` (``scheme.compile``): the linear operator's
-            pair pass on a padded table (standard operators only), or None (eager pairs).
+        kernels: :class:`~.fused.BlockKernels` (``scheme.block_table``, ``scheme.compile``):
+            the operator's pair pass on a padded table (standard operators only), or None
+            (the eager pass over the pair list).
     """
 
     def __init__(
@@ -294,7 +295,7 @@ class BlockSystem:
         keep = None if self.dp_wall is None else (~self.wall).to(self.V.dtype)
         return block_table(
             self.row, self.j, self.fidx, self.nf, a=self.a, a_v=self.a_v, gi=Vj * self.gi,
-            gj=gj, keep=keep,
+            gj=gj, keep=keep, dp_wall=self.dp_wall,
         )  # fmt: skip
 
     # ------------------------------------------------------------------ closures
@@ -333,8 +334,11 @@ class BlockSystem:
     def terms(self, U: torch.Tensor, P: torch.Tensor, const: bool):
         """Per fluid row: L_v u (n_f, d), G p (n_f, d), D u (n_f,), L_p p (n_f,) (physical)."""
         Uv, Ud, Pf = self._full(U, P, const)
-        if self.table is not None and not const:  # the linear operator: one table pass
-            return self.kernels.terms(self.table, Uv, Ud, Pf)
+        if self.table is not None:  # one pass over the padded table
+            lap_u, grad, div, lp = self.kernels.terms(self.table, Uv, Ud, Pf, const)
+            if const and self.air is not None:
+                lp = lp + self.air
+            return lap_u, grad, div, lp
         i, j = self.i, self.j
         d = self.d
         dp = self._dp(Pf, const)
