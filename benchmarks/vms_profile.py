@@ -2,7 +2,7 @@
 forms (``scheme.compile``), side by side in one process.
 
     .venv/bin/python benchmarks/vms_profile.py --restart CKPT [--steps 10] [--threads 1]
-        [--set scheme.compile=true ...]            # phase table (cProfile, cumulative s)
+        [--variants eager table compiled] [--set ...]   # phase tables (cProfile, cumulative s)
     .venv/bin/python benchmarks/vms_profile.py --restart CKPT --compare [--rounds 3]
         [--steps 5] [--applies 20]                 # eager vs table vs compiled, interleaved
 
@@ -12,8 +12,10 @@ scene.t_end=0.45 scheme.cfl=0.5 output.every=0 output.checkpoint_every=0
 hydra.run.dir=runs/vms_ckpt_0.005`` (its ``checkpoint.pt``; the run's own config is used,
 with ``solver=mg_fgmres`` and ``--set``).
 
-Phase table: cumulative seconds of the step's functions over ``--steps`` steps after two
-warm-up steps (cProfile), per step and as a share of the profiled wall time. ``--compare``:
+Phase table: cumulative seconds of the step's functions (cProfile) per step and as a share of
+the profiled wall time, for each variant (eager pair list, ``scheme.block_table``,
+``scheme.compile``), their steps interleaved in ``--rounds`` rounds of ``--steps / --rounds``
+steps, each round from the start state after two warm-up steps. ``--compare``:
 (1) one step's block system at the checkpoint, ``apply`` timed ``--applies`` times for the
 eager pair pass, the table functions run eagerly and compiled (round-robin, ``--rounds``);
 (2) s per step over ``--steps`` steps from the checkpoint, eager, ``scheme.block_table=true``
@@ -103,43 +105,75 @@ def start(sim, payload):
     return sim.restore(payload)[0]
 
 
-def profile(a):
-    sim, payload = build(a.restart, a.dx, a.set)
-    s = start(sim, payload)
-    for _ in range(2):
-        s = sim(s, sim.stable_dt(s))
-    prof = cProfile.Profile()
-    its = []
-    t0 = time.perf_counter()
-    prof.enable()
-    for _ in range(a.steps):
-        s = sim(s, sim.stable_dt(s))
-        its.append(sim.scheme.last_stats["iterations"])
-    prof.disable()
-    total = time.perf_counter() - t0
-    st = pstats.Stats(prof)
-    cum, calls = {}, {}
-    for key, (_cc, nc, _tt, ct, _callers) in st.stats.items():
+VARIANTS = {  # name: overrides
+    "eager": [],
+    "table": ["scheme.block_table=true"],
+    "compiled": ["scheme.compile=true"],
+}
+
+
+def _phase_seconds(prof):
+    """{phase: (cumulative s, calls)} of one profiler."""
+    cum = {}
+    for key, (_cc, nc, _tt, ct, _callers) in pstats.Stats(prof).stats.items():
         for phase, fn in PHASES.items():
             code = fn.__code__
             if key == (code.co_filename, code.co_firstlineno, code.co_name):
-                cum[phase] = cum.get(phase, 0.0) + ct
-                calls[phase] = calls.get(phase, 0) + nc
-    n = s.n
+                c, n = cum.get(phase, (0.0, 0))
+                cum[phase] = (c + ct, n + nc)
+    return cum
+
+
+def profile(a):
+    """Phase tables of the variants ``--variants``, their steps interleaved in rounds (each
+    round restarts every variant from the same state)."""
+    runs = {}
+    for name in a.variants:
+        sim, payload = build(a.restart, a.dx, [*a.set, *VARIANTS[name]])
+        s = start(sim, payload)
+        for _ in range(2):  # warm-up (and compile)
+            s = sim(s, sim.stable_dt(s))
+        runs[name] = dict(sim=sim, payload=payload, prof=cProfile.Profile(), wall=0.0, its=[])
+    per_round = max(a.steps // a.rounds, 1)
+    for _ in range(a.rounds):
+        for r in runs.values():
+            sim = r["sim"]
+            s = start(sim, r["payload"])
+            for _ in range(2):  # the same steps as the warm-up: a checkpoint's own state
+                s = sim(s, sim.stable_dt(s))
+            t0 = time.perf_counter()
+            r["prof"].enable()
+            for _ in range(per_round):
+                s = sim(s, sim.stable_dt(s))
+                r["its"].append(sim.scheme.last_stats["iterations"])
+            r["prof"].disable()
+            r["wall"] += time.perf_counter() - t0
+    steps = per_round * a.rounds
     print(
-        f"{n} particles ({int((s.kind == 0).sum())} fluid), {s.dtype}, {a.threads} thread(s), "
-        f"{a.steps} steps to t = {s.t:.4f} s, FGMRES iterations {its}, "
-        f"compile={sim.scheme.kernels is not None}"
+        f"{s.n} particles ({int((s.kind == 0).sum())} fluid), {s.dtype}, {a.threads} thread(s), "
+        f"{a.rounds} rounds of {per_round} steps to t = {s.t:.4f} s"
     )
-    print(f"{'phase':44s} {'s/step':>8s} {'calls/step':>10s} {'share':>6s}")
+    for name, r in runs.items():
+        print(f"  {name}: FGMRES iterations {r['its']}")
+    cums = {name: _phase_seconds(r["prof"]) for name, r in runs.items()}
+    head = "".join(f" {name + ' s/step':>18s} {'share':>6s}" for name in runs)
+    print(f"{'phase':44s} {'calls/step':>10s}{head}")
     rows = {}
     for phase in PHASES:
-        v = cum.get(phase, 0.0)
-        c = calls.get(phase, 0) / a.steps
-        rows[phase] = dict(s_per_step=v / a.steps, calls_per_step=c, share=v / total)
-        print(f"{phase:44s} {v / a.steps:8.4f} {c:10.1f} {v / total:6.1%}")
-    print(f"{'step (wall, profiled)':44s} {total / a.steps:8.4f}")
-    return dict(mode="profile", n=n, steps=a.steps, iterations=its, phases=rows, set=a.set)
+        c = cums[a.variants[0]].get(phase, (0.0, 0))[1] / steps
+        line = f"{phase:44s} {c:10.1f}"
+        for name, r in runs.items():
+            v = cums[name].get(phase, (0.0, 0))[0]
+            rows.setdefault(name, {})[phase] = dict(s_per_step=v / steps, share=v / r["wall"])
+            line += f" {v / steps:18.4f} {v / r['wall']:6.1%}"
+        print(line)
+    line = f"{'step (wall, profiled)':44s} {'':10s}"
+    for r in runs.values():
+        line += f" {r['wall'] / steps:18.4f} {'':6s}"
+    print(line)
+    walls = {k: r["wall"] / steps for k, r in runs.items()}
+    its = {k: r["its"] for k, r in runs.items()}
+    return dict(mode="profile", n=s.n, steps=steps, iterations=its, phases=rows, wall=walls)
 
 
 def twin(scheme: VMS, kernels) -> VMS:
@@ -244,6 +278,7 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--applies", type=int, default=20)
     ap.add_argument("--set", nargs="*", default=[], help="extra config overrides")
+    ap.add_argument("--variants", nargs="+", default=["eager"], choices=list(VARIANTS))
     ap.add_argument("--out", default="vms_profile", help="file stem under runs/bench")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
