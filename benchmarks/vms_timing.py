@@ -3,11 +3,12 @@ geometry), from rest, each scheme at its own adaptive step; also the VMS/ISPH fr
 and kinetic energy at the end (they should agree: beta ~ 1 for water).
 
     .venv/bin/python benchmarks/vms_timing.py --dx 0.02 --t-end 0.1 [--schemes vms isph wcsph
-        wcsph+compile]
+        wcsph+compile vms+table vms+compile]
 
 Also the ratios the performance issue asks for: time per step and mean time step of each
 implicit scheme over WCSPH (eager, and ``wcsph+compile`` = the fused kernels) at the same
-particle count.
+particle count. ``vms+table`` / ``vms+compile``: VMS with ``scheme.block_table=true`` /
+``scheme.compile=true`` (its block operator on the padded table, eager / compiled).
 
 Writes ``runs/bench/vms_timing.json`` (one record per scheme) and a bar plot of the time
 per step and the wall time to t_end, ``runs/bench/vms_timing.png``.
@@ -30,13 +31,15 @@ def run(scheme, dx, t_end, extra=()):
     name = scheme
     if scheme.endswith("+compile"):
         scheme, extra = scheme.split("+")[0], (*extra, "scheme.compile=true")
+    elif scheme == "vms+table":  # the block operator on the padded table, eager
+        scheme, extra = "vms", (*extra, "scheme.block_table=true")
     ov = ["scene=dam_break", f"scheme={scheme}", f"scene.dx={dx}", *extra]
     if scheme == "vms":
         ov.append("solver=mg_fgmres")
     sim = Simulation.from_config(compose(ov))
     s = sim.initial_state()
     s = sim(s, sim.stable_dt(s))  # warm-up step (neighbour build, first solve)
-    if scheme == "wcsph" and "scheme.compile=true" in extra:
+    if "scheme.compile=true" in extra:
         for _ in range(3):  # compile outside the timed window
             s = sim(s, sim.stable_dt(s))
     steps, t0, t_start = 0, time.perf_counter(), s.t
@@ -80,7 +83,7 @@ def main():
     print("scheme | particles | steps | mean dt [s] | s/step | wall s | front [m] | KE [J/m] | its")
     rows = []
     for scheme in a.schemes:
-        extra = a.implicit_set if scheme in ("isph", "vms") else ()
+        extra = a.implicit_set if scheme.split("+")[0] in ("isph", "vms") else ()
         r = run(scheme, a.dx, a.t_end, extra)
         rows.append(r)
         print(
@@ -91,7 +94,7 @@ def main():
         )
     by = {r["scheme"]: r for r in rows}
     for base in ("wcsph", "wcsph+compile"):
-        for imp in ("isph", "vms"):
+        for imp in ("isph", "vms", "vms+table", "vms+compile"):
             if base in by and imp in by:
                 b, r = by[base], by[imp]
                 print(
