@@ -40,20 +40,27 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from torchsph.cli import compose  # noqa: E402
+from torchsph.distributed.solve import unanchored_roots  # noqa: E402
 from torchsph.io.checkpoint import load_checkpoint  # noqa: E402
 from torchsph.linalg.krylov import gmres  # noqa: E402
 from torchsph.linalg.multigrid import BackgroundCellMultigrid  # noqa: E402
 from torchsph.neighbourhood import Neighbourhood  # noqa: E402
 from torchsph.neighbours import NeighbourSearch  # noqa: E402
+from torchsph.operators import correction_matrix  # noqa: E402
+from torchsph.physics.free_surface import detect  # noqa: E402
 from torchsph.schemes.vms import VMS, BlockPreconditioner, BlockSystem  # noqa: E402
-from torchsph.schemes.vms.fused import BlockKernels  # noqa: E402
+from torchsph.schemes.vms.fused import BlockKernels, block_table  # noqa: E402
 from torchsph.simulation import Simulation  # noqa: E402
 
 PHASES = {  # phase: the function whose cumulative time it is
     "neighbour update (list + pair geometry)": Neighbourhood.update,
     "  of which list build": NeighbourSearch.build,
     "boundary data (free surface, pins)": VMS.conditions,
+    "  of which surface detection": detect,
+    "  of which droplet anchoring": unanchored_roots,
     "block system set-up": BlockSystem.__init__,
+    "  of which correction matrices": correction_matrix,
+    "  of which padded table": block_table,
     "preconditioner set-up": BlockPreconditioner.__init__,
     "  of which multigrid hierarchies": BackgroundCellMultigrid.__init__,
     "right-hand side": VMS._right_hand_side,
