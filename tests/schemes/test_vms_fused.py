@@ -48,9 +48,9 @@ CASES = {
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_table_operator_matches_eager_pairs(case):
-    """apply, the four terms and the preconditioner's A12 q of the eager-run table functions
-    equal the eager pair pass in float64 to 1e-12 relative (a moving dam break after 3 steps,
-    and a 3D tank)."""
+    """apply, the four terms (linear and constant), A12 q and the right-hand side on the
+    table: summed in pair order the same bits as the pair-list pass, summed by rows equal to
+    1e-12 relative in float64 (a moving dam break after 3 steps, and a 3D tank)."""
     torch.manual_seed(0)
     sim = make(CASES[case])
     s = sim.initial_state()
@@ -59,6 +59,7 @@ def test_table_operator_matches_eager_pairs(case):
     s, pairs = sim.neighbours.update(s)
     dt = sim.stable_dt(s)
     eager = sim.scheme.system(s, pairs, dt)
+    ordered = twin(sim.scheme, BlockKernels(compiled=False, ordered=True)).system(s, pairs, dt)
     table = twin(sim.scheme, BlockKernels(compiled=False)).system(s, pairs, dt)
     assert eager.table is None and table.table is not None
     assert table.table.J.shape[0] == eager.nf
@@ -74,8 +75,9 @@ def test_table_operator_matches_eager_pairs(case):
             sy.rhs(s.v),
         ]
 
-    for a, b in zip(outputs(eager), outputs(table), strict=True):
-        assert torch.allclose(a, b, rtol=0, atol=1e-12 * float(a.abs().max()))
+    for a, b, c in zip(outputs(eager), outputs(ordered), outputs(table), strict=True):
+        assert torch.equal(a, b)
+        assert torch.allclose(a, c, rtol=0, atol=1e-12 * float(a.abs().max()))
 
 
 def step_twins(sim, other: VMS, steps: int):

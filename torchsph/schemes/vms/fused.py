@@ -10,9 +10,10 @@ full fields and the table, which ``torch.compile`` (inductor, ``dynamic=True``: 
 change every step) fuses into one loop: gather, per-pair expression and row sum, no atomics,
 no per-pair temporaries. Padding entries j = i contribute exactly 0 (u_i - u_i = 0,
 p_i - p_i = 0, zero coefficients). The same functions run eagerly as written (``block_table``:
-already faster than the pair list, the row sums read contiguous rows instead of an
-``index_add_`` scatter; the oracle of ``tests/schemes/test_vms_fused.py`` compares them with the
-pair-list pass); :class:`BlockKernels` holds the compiled versions.
+faster than the pair list already, the row sums read contiguous rows instead of an
+``index_add_`` scatter); summed slot by slot in pair order they give the pair-list pass's
+bits (the oracle of ``tests/schemes/test_vms_fused.py``). :class:`BlockKernels` holds the
+compiled versions.
 
 Per fluid row i, with the coefficients of :mod:`.system` (a, a_v the Morris weights
 [1/m^2], g^i = V_j L_i gradW_ij, g^j = V_j L_j gradW_ij [1/m], k_j = 0 on a mirrored wall j,
@@ -42,9 +43,10 @@ class BlockTable:
     """The step's fluid-row pair coefficients as an ELL table.
 
     J (n_f, K) int64 neighbour ids (padding: the row's own particle); fi (n_f,) the rows'
-    particle ids; a, a_v (n_f, K) the pressure and viscous Morris weights; gi, gj tuples of
-    d (n_f, K) tensors V_j L_i gradW_ij and V_j L_j gradW_ij (gj None for the consistent
-    pairing); keep (N,) 1.0 where p_j - p_i enters G and L_p (0 on mirrored walls) or None.
+    particle ids; a, a_v (n_f, K) the pressure and viscous Morris weights; Vj (n_f, K) the
+    neighbour volumes; gi, gj tuples of d (n_f, K) tensors L_i gradW_ij and L_j gradW_ij (gj
+    None for the consistent pairing); mirror (N,) bool: the mirrored walls, whose p_j - p_i
+    is 0 in the operator and dp_wall (n_f, K) [Pa] in its constant part; None without them.
     Padding coefficients are 0.
     """
 
@@ -52,17 +54,20 @@ class BlockTable:
     fi: torch.Tensor
     a: torch.Tensor
     a_v: torch.Tensor
+    Vj: torch.Tensor
     gi: tuple
     gj: tuple | None
-    keep: torch.Tensor | None
+    mirror: torch.Tensor | None = None
     dp_wall: torch.Tensor | None = None
 
 
-def block_table(row, j, fi, nf: int, *, a, a_v, gi, gj=None, keep=None, dp_wall=None) -> BlockTable:
+def block_table(
+    row, j, fi, nf: int, *, a, a_v, Vj, gi, gj=None, mirror=None, dp_wall=None
+) -> BlockTable:
     """:class:`BlockTable` of the fluid-row pairs: row (P,) fluid row of each pair, sorted
-    (pairs sorted by i), j (P,) neighbour ids, fi (n_f,) row particle ids; a, a_v (P,),
-    gi, gj (P, d) V_j-weighted corrected gradients (gj None: consistent pairing), keep (N,)
-    or None, dp_wall (P,) the mirrored walls' p_w - p_i [Pa] or None. One host sync (K)."""
+    (pairs sorted by i; the slots keep the pair order), j (P,) neighbour ids, fi (n_f,) row
+    particle ids; a, a_v, Vj (P,), gi, gj (P, d) corrected gradients (gj None: consistent
+    pairing), mirror (N,) bool or None, dp_wall (P,) [Pa] or None. One host sync (K)."""
     P, dev = row.numel(), row.device
     count = torch.bincount(row, minlength=nf)
     K = max(int(count.max()) if nf else 0, 1)
@@ -81,56 +86,79 @@ def block_table(row, j, fi, nf: int, *, a, a_v, gi, gj=None, keep=None, dp_wall=
     tgi = tuple(table(gi[:, k]) for k in range(gi.shape[1]))
     tgj = None if gj is None else tuple(table(gj[:, k]) for k in range(gj.shape[1]))
     tdp = None if dp_wall is None else table(dp_wall)
-    return BlockTable(J=J, fi=fi, a=ta, a_v=tav, gi=tgi, gj=tgj, keep=keep, dp_wall=tdp)
+    return BlockTable(
+        J=J, fi=fi, a=ta, a_v=tav, Vj=table(Vj), gi=tgi, gj=tgj, mirror=mirror, dp_wall=tdp
+    )
 
 
-def _pressure_difference(Pf, fi, J, keep, dp_wall=None):
-    """k_j (p_j - p_i) (+ dp_wall) (n_f, K)."""
+def _row_sums(per: list, ordered: bool):
+    """sum_k t[:, k] for each t (n_f, K) of ``per``, as (n_f, len(per)): ``ordered`` adds
+    the slots one by one in pair order, as ``index_add_`` does on the CPU (the same bits as
+    the pair-list pass; one loop over the K slots of the stacked terms); else ``sum(1)``."""
+    if not ordered:
+        return torch.stack([t.sum(1) for t in per], 1)
+    T = torch.stack(per, 2)  # (n_f, K, C)
+    acc = T[:, 0]
+    for k in range(1, T.shape[1]):
+        acc = acc + T[:, k]
+    return acc
+
+
+def _pressure_difference(Pf, fi, J, mirror, dp_wall=None):
+    """p_j - p_i (n_f, K); on mirrored walls 0, or dp_wall when given."""
     dp = Pf[J] - Pf[fi].unsqueeze(1)
-    dp = dp if keep is None else dp * keep[J]
-    return dp if dp_wall is None else dp + dp_wall
+    if mirror is None:
+        return dp
+    on = mirror[J]
+    return torch.where(on, torch.zeros_like(dp) if dp_wall is None else dp_wall, dp)
 
 
-def block_terms(Uv, Ud, Pf, fi, J, a, a_v, gi, gj=None, keep=None, dp_wall=None):
+def block_terms(Uv, Ud, Pf, fi, J, a, a_v, Vj, gi, gj=None, mirror=None, dp_wall=None, *,
+                ordered: bool = False):  # fmt: skip
     """L_v u (n_f, d), G p (n_f, d), D u (n_f,), L_p p (n_f,) of the module doc.
 
     Uv (N, d) velocities with the viscous wall ghosts, Ud (N, d) with the wall velocities,
-    Pf (N,) pressures [Pa] (walls closed); the table's fi, J, a, a_v, gi, gj, keep; dp_wall
-    (n_f, K) [Pa] the mirrored walls' known p_w - p_i (0 off the walls; the constant part of
-    the right-hand side) or None."""
+    Pf (N,) pressures [Pa] (walls closed); the table's fi, J, a, a_v, Vj, gi, gj, mirror;
+    dp_wall (n_f, K) [Pa] the mirrored walls' known p_w - p_i (the constant part of the
+    right-hand side) or None. The per-pair products are those of the pair-list pass, factor
+    for factor; ``ordered``: its summation order too (:func:`_row_sums`)."""
     d = Uv.shape[1]
-    dp = _pressure_difference(Pf, fi, J, keep, dp_wall)
+    dp = _pressure_difference(Pf, fi, J, mirror, dp_wall)
+    pi = Pf[fi].unsqueeze(1)
     lap_u, grad, div = [], [], None
     for k in range(d):
         uv, ud = Uv[:, k], Ud[:, k]
-        lap_u.append((a_v * (uv[fi].unsqueeze(1) - uv[J])).sum(1))
+        lap_u.append(a_v * (uv[fi].unsqueeze(1) - uv[J]))
         if gj is None:
-            grad.append((dp * gi[k]).sum(1))
+            grad.append((Vj * dp) * gi[k])
         else:
-            grad.append((Pf[fi].unsqueeze(1) * gi[k] + Pf[J] * gj[k]).sum(1))
+            grad.append(Vj * (pi * gi[k] + Pf[J] * gj[k]))
         du = (ud[J] - ud[fi].unsqueeze(1)) * gi[k]
         div = du if div is None else div + du
-    lap_p = -(a * dp).sum(1)
-    return torch.stack(lap_u, 1), torch.stack(grad, 1), div.sum(1), lap_p
+    out = _row_sums([*lap_u, *grad, Vj * div, -a * dp], ordered)
+    return out[:, :d], out[:, d : 2 * d], out[:, 2 * d], out[:, 2 * d + 1]
 
 
-def gradient_terms(Pf, fi, J, gi, gj=None, keep=None):
+def gradient_terms(Pf, fi, J, Vj, gi, gj=None, mirror=None, *, ordered: bool = False):
     """G p (n_f, d) alone (the preconditioner's A12 z_q), as in :func:`block_terms`."""
     if gj is None:
-        dp = _pressure_difference(Pf, fi, J, keep)
-        return torch.stack([(dp * g).sum(1) for g in gi], 1)
+        w = Vj * _pressure_difference(Pf, fi, J, mirror)
+        return _row_sums([w * g for g in gi], ordered)
     pi, pj = Pf[fi].unsqueeze(1), Pf[J]
-    return torch.stack([(pi * g + pj * h).sum(1) for g, h in zip(gi, gj, strict=True)], 1)
+    return _row_sums([Vj * (pi * g + pj * h) for g, h in zip(gi, gj, strict=True)], ordered)
 
 
 class BlockKernels:
-    """:func:`block_terms` and :func:`gradient_terms`, compiled by ``torch.compile``
-    (``dynamic=True``) when ``compiled``, else eager. Holds no particle data. The constant
-    part (``const``: the right-hand side, twice a step) runs eagerly either way (one
-    compiled graph, not two)."""
+    """:func:`block_terms` and :func:`gradient_terms` on a :class:`BlockTable`: compiled by
+    ``torch.compile`` (``dynamic=True``) when ``compiled``, else eager; ``ordered`` (eager
+    only): sums in the pair-list order, the same bits as the pair-list pass on the CPU (the
+    oracle; no faster than it), else ``sum(1)`` (round-off reordered). The constant part
+    (``const``: the right-hand side, twice a step) runs eagerly either way (one compiled
+    graph, not two). Holds no particle data."""
 
-    def __init__(self, *, compiled: bool = True):
+    def __init__(self, *, compiled: bool = True, ordered: bool = False):
         self.compiled = bool(compiled)
+        self.ordered = bool(ordered) and not self.compiled
         wrap = (lambda f: torch.compile(f, dynamic=True)) if self.compiled else (lambda f: f)
         self.block_terms = wrap(block_terms)
         self.gradient_terms = wrap(gradient_terms)
@@ -138,10 +166,11 @@ class BlockKernels:
     def terms(self, t: BlockTable, Uv, Ud, Pf, const: bool = False):
         """The four terms of the table ``t`` (see :func:`block_terms`); ``const``: with the
         mirrored walls' known pressure differences."""
+        args = (Uv, Ud, Pf, t.fi, t.J, t.a, t.a_v, t.Vj, t.gi, t.gj, t.mirror)
         if const:
-            return block_terms(Uv, Ud, Pf, t.fi, t.J, t.a, t.a_v, t.gi, t.gj, t.keep, t.dp_wall)
-        return self.block_terms(Uv, Ud, Pf, t.fi, t.J, t.a, t.a_v, t.gi, t.gj, t.keep)
+            return block_terms(*args, t.dp_wall, ordered=self.ordered)
+        return self.block_terms(*args, ordered=self.ordered)
 
     def gradient(self, t: BlockTable, Pf):
         """G p (n_f, d) of the table ``t``."""
-        return self.gradient_terms(Pf, t.fi, t.J, t.gi, t.gj, t.keep)
+        return self.gradient_terms(Pf, t.fi, t.J, t.Vj, t.gi, t.gj, t.mirror, ordered=self.ordered)

@@ -288,14 +288,12 @@ class BlockSystem:
         self.diag_Lv = scatter_sum(-self.a_v, self.row, self.nf)
 
     def _table(self):
-        """The fluid-row pairs as a :class:`~.fused.BlockTable` (V_j folded into the
-        gradients; mirrored walls: k_j = 0 on wall j)."""
-        Vj = self.Vj[:, None]
-        gj = None if self.pairing == "consistent" else Vj * self.gj
-        keep = None if self.dp_wall is None else (~self.wall).to(self.V.dtype)
+        """The fluid-row pairs as a :class:`~.fused.BlockTable` (slots in pair order)."""
+        gj = None if self.pairing == "consistent" else self.gj
+        mirror = None if self.dp_wall is None else self.wall
         return block_table(
-            self.row, self.j, self.fidx, self.nf, a=self.a, a_v=self.a_v, gi=Vj * self.gi,
-            gj=gj, keep=keep, dp_wall=self.dp_wall,
+            self.row, self.j, self.fidx, self.nf, a=self.a, a_v=self.a_v, Vj=self.Vj,
+            gi=self.gi, gj=gj, mirror=mirror, dp_wall=self.dp_wall,
         )  # fmt: skip
 
     # ------------------------------------------------------------------ closures
