@@ -112,9 +112,9 @@ def start(sim, payload):
     return sim.restore(payload)[0]
 
 
-VARIANTS = {  # name: overrides
-    "eager": [],
-    "table": ["scheme.block_table=true"],
+VARIANTS = {  # name: overrides (explicit: a checkpoint's config may hold either key)
+    "eager": ["scheme.block_table=false", "scheme.compile=false"],
+    "table": ["scheme.block_table=true", "scheme.compile=false"],
     "compiled": ["scheme.compile=true"],
 }
 
@@ -248,11 +248,7 @@ def compare_apply(sim, payload, a):
 
 def compare_steps(a):
     """s per step, eager, block_table and compile, interleaved rounds from the checkpoint."""
-    sims = {
-        "eager": build(a.restart, a.dx, a.set),
-        "table": build(a.restart, a.dx, [*a.set, "scheme.block_table=true"]),
-        "compiled": build(a.restart, a.dx, [*a.set, "scheme.compile=true"]),
-    }
+    sims = {k: build(a.restart, a.dx, [*a.set, *VARIANTS[k]]) for k in VARIANTS}
     rec = {k: dict(s_per_step=[], iterations=None) for k in sims}
     for r in range(a.rounds + 1):  # round 0 warms up (compiles)
         for k, (sim, payload) in sims.items():
@@ -291,7 +287,7 @@ def main(argv=None):
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     if a.compare:
-        sim, payload = build(a.restart, a.dx, a.set)
+        sim, payload = build(a.restart, a.dx, [*a.set, *VARIANTS["eager"]])
         res = dict(mode="compare", apply=compare_apply(sim, payload, a), steps=compare_steps(a))
     else:
         res = profile(a)
