@@ -236,7 +236,9 @@ def compare_apply(sim, payload, a):
     out = {}
     base = min(times["eager pairs"])
     K = systems["table, eager"].table.J.shape[1]
-    print(f"block operator apply, n_f = {systems['eager pairs'].nf}, K = {K}:")
+    print(
+        f"{s.n} particles, t = {s.t:.4f} s; block operator apply, n_f = {systems['eager pairs'].nf}, K = {K}:"
+    )
     for k, t in times.items():
         out[k] = dict(ms_apply=1e3 * min(t), system_setup_s=t_set[k])
         print(
