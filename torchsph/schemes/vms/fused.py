@@ -125,12 +125,13 @@ def block_terms(Uv, Ud, Pf, fi, J, a, a_v, Vj, gi, gj=None, mirror=None, dp_wall
     d = Uv.shape[1]
     dp = _pressure_difference(Pf, fi, J, mirror, dp_wall)
     pi = Pf[fi].unsqueeze(1)
+    w = Vj * dp if gj is None else None
     lap_u, grad, div = [], [], None
     for k in range(d):
         uv, ud = Uv[:, k], Ud[:, k]
         lap_u.append(a_v * (uv[fi].unsqueeze(1) - uv[J]))
         if gj is None:
-            grad.append((Vj * dp) * gi[k])
+            grad.append(w * gi[k])
         else:
             grad.append(Vj * (pi * gi[k] + Pf[J] * gj[k]))
         du = (ud[J] - ud[fi].unsqueeze(1)) * gi[k]
