@@ -17,7 +17,7 @@ compiled versions.
 
 Per fluid row i, with the coefficients of :mod:`.system` (a, a_v the Morris weights
 [1/m^2], g^i = V_j L_i gradW_ij, g^j = V_j L_j gradW_ij [1/m], k_j = 0 on a mirrored wall j,
-else 1):
+else 1; shapes (n_f, K) per component):
 
     (L_v u)_i = sum_j a_v,ij (u_i - u_j)                           (n_f, d), Uv with ghosts
     (G p)_i   = sum_j k_j (p_j - p_i) g^i_ij                       consistent pairing
@@ -25,8 +25,8 @@ else 1):
     (D u)_i   = sum_j (u_j - u_i) . g^i_ij                         Ud (walls: their velocity)
     (L_p p)_i = -sum_j a_ij k_j (p_j - p_i)
 
-The terms are those of the eager pass to round-off (only the summation order and the
-product V_j (p_j - p_i) g = (p_j - p_i) (V_j g) differ).
+(V_j is stored apart and multiplied in as the pair-list pass does, so the per-pair products
+are the same bits; only the row sums' order differs, unless ``ordered``.)
 """
 
 from __future__ import annotations
