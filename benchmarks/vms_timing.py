@@ -36,6 +36,8 @@ def run(scheme, dx, t_end, extra=()):
     ov = ["scene=dam_break", f"scheme={scheme}", f"scene.dx={dx}", *extra]
     if scheme == "vms":
         ov.append("solver=mg_fgmres")
+    if scheme == "wcsph" and "scheme.compile=true" not in extra:
+        ov.append("scheme.compile=false")  # eager unless asked (the default auto may fuse)
     sim = Simulation.from_config(compose(ov))
     s = sim.initial_state()
     s = sim(s, sim.stable_dt(s))  # warm-up step (neighbour build, first solve)
