@@ -7,6 +7,8 @@ median iterations and solve seconds before and after the impact on the downstrea
 (t* = t sqrt(g/H) = 2.44, NUMERICS §7: S1 rises at t* = 2.444).
 
     .venv/bin/python benchmarks/isph_dambreak_iterations.py --dx 0.01 --t-end 1.0
+    .venv/bin/python benchmarks/isph_dambreak_iterations.py --solvers mgcg --start both  # warm
+                                                              # start against p = 0
 
 A run that fails (SimulationError, non-finite fields) keeps the records up to the failure and
 says so in the JSON (``failed``).
@@ -21,10 +23,14 @@ import statistics
 import time
 from pathlib import Path
 
+import torch
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_one(solver: str, dx: float, t_end: float, extra: list[str]) -> dict:
+def run_one(solver: str, dx: float, t_end: float, extra: list[str], cold: bool = False) -> dict:
+    """One run; ``cold``: every pressure solve starts from p = 0 instead of the previous
+    step's pressure (the scheme's warm start reads ``state.p`` only)."""
     from torchsph.cli import compose
     from torchsph.simulation import Simulation
 
@@ -40,6 +46,8 @@ def run_one(solver: str, dx: float, t_end: float, extra: list[str]) -> dict:
     t0 = time.perf_counter()
     try:
         while state.t < t_end - 1e-12:
+            if cold:
+                state = state.replace(p=torch.zeros_like(state.p))
             state = sim(state, min(sim.stable_dt(state), t_end - state.t))
             st = sim.scheme.last_stats
             recs.append(
@@ -61,7 +69,7 @@ def run_one(solver: str, dx: float, t_end: float, extra: list[str]) -> dict:
     except Exception as exc:  # keep what we have
         failed = f"{type(exc).__name__}: {exc}"[:500]
     return {
-        "solver": solver,
+        "solver": solver + (" cold" if cold else ""),
         "records": recs,
         "failed": failed,
         "wall_seconds": time.perf_counter() - t0,
@@ -88,10 +96,17 @@ def main(argv=None):
     ap.add_argument("--dx", type=float, default=0.01)
     ap.add_argument("--t-end", type=float, default=1.0)
     ap.add_argument("--solvers", nargs="+", default=["mgcg", "jacobi_cg"])
+    ap.add_argument(
+        "--start",
+        choices=["warm", "cold", "both"],
+        default="warm",
+        help="initial guess of each solve: the previous pressure (warm, the scheme's) or 0",
+    )
     ap.add_argument("--out", default=str(ROOT / "runs" / "bench" / "isph_dambreak_iterations.json"))
     ap.add_argument("overrides", nargs="*", help="extra Hydra overrides, e.g. scheme.cfl=0.1")
     a = ap.parse_args(argv)
-    results = [run_one(s, a.dx, a.t_end, a.overrides) for s in a.solvers]
+    colds = {"warm": [False], "cold": [True], "both": [False, True]}[a.start]
+    results = [run_one(s, a.dx, a.t_end, a.overrides, c) for s in a.solvers for c in colds]
     H = results[0]["H"]
     t_imp = 2.44 * math.sqrt(H / 9.81)
     summary = {r["solver"]: medians(r["records"], t_imp) for r in results}
@@ -121,14 +136,14 @@ def main(argv=None):
         )
     )
     print(f"dam break dx = {a.dx} m, impact at t = {t_imp:.3f} s (t* = 2.44); {out}")
-    print(f"{'solver':<12}{'phase':<8}{'steps':>7}{'median its':>12}{'median s':>12}{'conv':>6}")
+    print(f"{'solver':<16}{'phase':<8}{'steps':>7}{'median its':>12}{'median s':>12}{'conv':>6}")
     for r in results:
         for ph in ("before", "after"):
             m = summary[r["solver"]][ph]
             mi = "-" if m["median_iterations"] is None else f"{m['median_iterations']:.0f}"
             ms = "-" if m["median_seconds"] is None else f"{m['median_seconds']:.4f}"
             print(
-                f"{r['solver']:<12}{ph:<8}{m['steps']:>7}{mi:>12}{ms:>12}{str(m['all_converged']):>6}"
+                f"{r['solver']:<16}{ph:<8}{m['steps']:>7}{mi:>12}{ms:>12}{str(m['all_converged']):>6}"
             )
         if r["failed"]:
             print(f"  {r['solver']} stopped at t = {r['t_reached']:.4f} s: {r['failed'][:200]}")

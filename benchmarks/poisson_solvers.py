@@ -33,6 +33,7 @@ iterations, seconds, setup_seconds, converged`` (+ extra keys) to
     .venv/bin/python benchmarks/poisson_solvers.py            # all sizes
     .venv/bin/python benchmarks/poisson_solvers.py --quick    # two smallest 2D sizes, small 3D
                                                               # and fragmented
+    .venv/bin/python benchmarks/poisson_solvers.py --only 2d --mixed  # + float32 V-cycle
 """
 
 from __future__ import annotations
@@ -261,7 +262,9 @@ def _time_op(fn, v, reps=5):
     return (time.perf_counter() - t0) / reps
 
 
-def run_problem(prob, *, rtol=1e-8, constant=False, jacobi_maxiter=50000, repeat=1, log=print):
+def run_problem(
+    prob, *, rtol=1e-8, constant=False, jacobi_maxiter=50000, repeat=1, mixed=False, log=print
+):
     t0 = time.perf_counter()
     A = ParticleLaplacian.from_pairs(
         prob["pairs"], prob["V"], dirichlet=prob["dirichlet"], active=prob["active"]
@@ -291,6 +294,7 @@ def run_problem(prob, *, rtol=1e-8, constant=False, jacobi_maxiter=50000, repeat
         f"{1e3 * t_pairs:.2f} ms"
     )
     precs = ["jacobi", "multigrid"] + (["multigrid_constant"] if constant else [])
+    precs += ["multigrid_f32"] if mixed else []
     out = []
     for name in precs:
         best = None
@@ -300,7 +304,10 @@ def run_problem(prob, *, rtol=1e-8, constant=False, jacobi_maxiter=50000, repeat
                 maxiter = jacobi_maxiter
             else:
                 kind = "constant" if name.endswith("constant") else "bilinear"
-                M = BackgroundCellMultigrid(A, prob["nl"].grid, prob["x"], prolongation=kind)
+                cdt = torch.float32 if name.endswith("f32") else None
+                M = BackgroundCellMultigrid(
+                    A, prob["nl"].grid, prob["x"], prolongation=kind, cycle_dtype=cdt
+                )
                 maxiter = 2000
             res = cg(A, b, M=M, rtol=rtol, maxiter=maxiter)
             if best is None or res.seconds < best[1].seconds:
@@ -370,6 +377,9 @@ def main(argv=None):
     ap.add_argument("--disorder", type=float, default=0.0, help="also run 2D with this jitter")
     ap.add_argument("--repeat", type=int, default=1, help="solves per case (best kept)")
     ap.add_argument("--no-constant", action="store_true", help="skip piecewise-constant MG")
+    ap.add_argument(
+        "--mixed", action="store_true", help="also a float32 V-cycle inside the float64 CG"
+    )
     ap.add_argument("--only", choices=["2d", "3d", "fragmented", "snapshot"], default=None)
     ap.add_argument(
         "--snapshot",
@@ -389,7 +399,10 @@ def main(argv=None):
     if args.only in (None, "2d"):
         for n in sizes2:
             records += run_problem(
-                manufactured(n, 2), constant=not args.no_constant, repeat=args.repeat
+                manufactured(n, 2),
+                constant=not args.no_constant,
+                repeat=args.repeat,
+                mixed=args.mixed,
             )
             if args.disorder > 0:
                 records += run_problem(

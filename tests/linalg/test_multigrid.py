@@ -112,6 +112,37 @@ def test_transfer_operators(prob2d):
     assert M.levels[1].n == cells.numel()
 
 
+def test_hat_prolongation_interpolates_linear_fields():
+    """Bilinear P from cell centres reproduces a linear field at every fine point whose
+    corners are all kept (interior), to round-off; on a periodic axis the wrapped corners
+    are the cells across the seam, and every row sums to 1."""
+    from torchsph.linalg.transfer import ell_to_csr, hat_ell
+
+    g = torch.Generator().manual_seed(3)
+    shape, n = (7, 5), 400
+    u = torch.rand(n, 2, generator=g, dtype=torch.float64) * torch.tensor([7.0, 5.0])
+    coords = u.floor().to(torch.int64)
+    offset = u - coords - 0.5
+    dof = torch.arange(35)
+    centres = torch.stack([(dof % 7) + 0.5, (dof // 7) + 0.5], 1).to(torch.float64)
+    f = 0.3 + 1.7 * centres[:, 0] - 0.9 * centres[:, 1]
+    for periodic in ((False, False), (True, False)):
+        col, w, corner = hat_ell(coords, offset, shape, periodic, dof)
+        P = ell_to_csr(col, w, 35).to_dense()
+        assert torch.allclose(P.sum(1), torch.ones(n, dtype=torch.float64), atol=1e-15)
+        lo, hi = torch.tensor([0.5, 0.5]), torch.tensor([6.5, 4.5])
+        interior = ((u > lo) & (u < hi)).all(1)
+        exact = 0.3 + 1.7 * u[:, 0] - 0.9 * u[:, 1]
+        err = (P @ f - exact)[interior].abs().max()
+        assert float(err) < 1e-13
+        assert bool(((corner >= -1) & (corner <= 1)).all())
+    # periodic in x: a point near x = 0 takes weight from the last column of cells
+    edge = (u[:, 0] < 0.5) & (u[:, 1] > 0.5) & (u[:, 1] < 4.5)
+    assert bool(edge.any())
+    last = (dof % 7) == 6
+    assert bool((P[edge][:, last].sum(1) > 0).all())
+
+
 # ---------------------------------------------------------------------------- MG-PCG
 def test_mgpcg_manufactured_error_and_iteration_growth():
     its_mg, its_j, errs = [], [], []
@@ -149,6 +180,27 @@ def test_mgpcg_3d():
     assert res.converged and res.iterations <= 12
     err = float((A.scatter(res.x, pex) - pex)[A.index].abs().max())
     assert err < 0.25  # coarse 3D lattice (14 per side)
+
+
+def test_float32_cycle_inside_float64_cg(prob2d):
+    """A float32 V-cycle (cycle_dtype) preconditioning float64 CG: the hierarchy is stored in
+    float32, z comes back in float64, CG reaches rtol 1e-10 (float64 residuals) in the
+    iterations of the float64 cycle (+1), and the cycle differs from the float64 one by
+    float32 round-off only."""
+    A, b, nl, x, _ = prob2d
+    M64 = BackgroundCellMultigrid(A, nl.grid, x)
+    M32 = BackgroundCellMultigrid(A, nl.grid, x, cycle_dtype=torch.float32)
+    assert M32.levels[1].A.values().dtype == torch.float32
+    assert M32.levels[0].P.values().dtype == torch.float32
+    r = torch.randn(A.n, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    z64, z32 = M64(r), M32(r)
+    assert z32.dtype == torch.float64
+    assert float((z32 - z64).norm() / z64.norm()) < 1e-5
+    r64 = cg(A, b, M=M64, rtol=1e-10)
+    r32 = cg(A, b, M=M32, rtol=1e-10)
+    assert r32.converged and r32.iterations <= r64.iterations + 1
+    true = float(torch.linalg.vector_norm(b - A.apply(r32.x)) / torch.linalg.vector_norm(b))
+    assert true < 2e-10
 
 
 def test_float32_path():

@@ -39,136 +39,31 @@ interpolation corners. Device and dtype follow the fine operator.
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
-import warnings
 from dataclasses import dataclass
 
 import torch
 
 from .preconditioners import Preconditioner
+from .sparse import (  # noqa: F401  (re-exported: the helpers' former home)
+    col_vector,
+    csr_diagonal,
+    csr_from_coo,
+    csr_matmul,
+    csr_rows,
+    csr_transpose,
+    make_csr,
+    spmv,
+)
+from .transfer import ell_to_csr, hat_ell
 
 PROLONGATIONS = ("bilinear", "constant")
 COARSE_SOLVERS = ("cholesky", "jacobi")
 CYCLES = ("V", "W")
 
 
-# ---------------------------------------------------------------------------- sparse helpers
-def make_csr(crow, col, val, shape, index_dtype=torch.int32) -> torch.Tensor:
-    if index_dtype == torch.int32 and max(shape) < 2**31 and val.numel() < 2**31:
-        crow, col = crow.to(torch.int32), col.to(torch.int32)
-    else:
-        crow, col = crow.to(torch.int64), col.to(torch.int64)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return torch.sparse_csr_tensor(crow, col, val, shape, check_invariants=False)
-
-
-def csr_from_coo(row, col, val, shape, *, index_dtype=torch.int32, coalesce=False):
-    """CSR matrix from COO triplets (sorted by row, then column; duplicates summed if
-    ``coalesce``)."""
-    n_rows, n_cols = shape
-    key = row.to(torch.int64) * n_cols + col.to(torch.int64)
-    key, perm = torch.sort(key)
-    val = val[perm]
-    if coalesce and key.numel():
-        uniq, inv = torch.unique_consecutive(key, return_inverse=True)
-        val = torch.zeros(uniq.numel(), device=val.device, dtype=val.dtype).index_add_(0, inv, val)
-        key = uniq
-    r = torch.div(key, n_cols, rounding_mode="floor")
-    c = key - r * n_cols
-    crow = torch.zeros(n_rows + 1, device=val.device, dtype=torch.int64)
-    crow[1:] = torch.cumsum(torch.bincount(r, minlength=n_rows), 0)
-    return make_csr(crow, c, val, shape, index_dtype)
-
-
-def csr_rows(A: torch.Tensor) -> torch.Tensor:
-    """Row index of every stored entry of a CSR matrix (int64)."""
-    crow = A.crow_indices().to(torch.int64)
-    counts = crow[1:] - crow[:-1]
-    return torch.repeat_interleave(torch.arange(A.shape[0], device=crow.device), counts)
-
-
-def csr_diagonal(A: torch.Tensor) -> torch.Tensor:
-    """Diagonal of a square CSR matrix (n,)."""
-    rows = csr_rows(A)
-    cols = A.col_indices().to(torch.int64)
-    vals = A.values()
-    on = rows == cols
-    d = torch.zeros(A.shape[0], device=vals.device, dtype=vals.dtype)
-    return d.index_add_(0, rows[on], vals[on])
-
-
-def csr_transpose(A: torch.Tensor, *, index_dtype=torch.int32) -> torch.Tensor:
-    """Transpose of a CSR matrix, as CSR."""
-    rows = csr_rows(A)
-    cols = A.col_indices().to(torch.int64)
-    return csr_from_coo(cols, rows, A.values(), (A.shape[1], A.shape[0]), index_dtype=index_dtype)
-
-
-def csr_matmul(A: torch.Tensor, B: torch.Tensor, *, index_dtype=torch.int32) -> torch.Tensor:
-    """Sparse product A @ B (CSR x CSR -> CSR), computed in COO by ``torch.sparse.mm``.
-
-    The direct CSR @ CSR product leaks memory on the CPU build (torch 2.13: about 85 MB per
-    product at 2e4 rows, never freed; a dx = 0.0025 m ISPH dam break was OOM-killed at 19 GB
-    after 3500 multigrid set-ups); the COO product does not (tests/linalg/test_multigrid.py)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        if A.layout == torch.sparse_csr and A.device.type == "cpu":
-            C = torch.sparse.mm(A.to_sparse_coo(), B.to_sparse_coo()).coalesce()
-        else:
-            C = A @ B
-    if C.layout != torch.sparse_csr:
-        C = C.to_sparse_csr()
-    return make_csr(C.crow_indices(), C.col_indices(), C.values(), tuple(C.shape), index_dtype)
-
-
-def _col(v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Broadcast a per-row vector v (n,) against x (n,) or (n, k)."""
-    return v if x.dim() == 1 else v.reshape(-1, *([1] * (x.dim() - 1)))
-
-
-def spmv(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """A @ x for a CSR matrix and x of shape (n,) or (n, k)."""
-    if x.dim() <= 2:
-        return A @ x
-    return (A @ x.reshape(x.shape[0], -1)).reshape(A.shape[0], *x.shape[1:])
-
-
 # ---------------------------------------------------------------------------- prolongation
-def _hat_corners(coords, offset, shp, st, periodic, dof_of_cell):
-    """Coarse unknowns and unnormalised multilinear hat weights of the 2^d coarse cells around
-    each fine point: ``w = prod_k (|t_k| if the corner steps along k else 1 - |t_k|)``, with
-    ``t = clamp(offset, -0.5, 0.5)`` and the step towards the side of ``t``; periodic axes wrap,
-    corners outside the grid or on dropped cells get unknown -1 and weight 0.
-
-    Args: coords, offset (n, d) as in :func:`hat_prolongation`; shp, st (d,) int64 coarse
-    grid shape and linear strides. Returns col (n, 2^d) int64, w (n, 2^d).
-    """
-    d = coords.shape[1]
-    dev = coords.device
-    t = offset.clamp(-0.5, 0.5)
-    step = torch.where(t >= 0, 1, -1).to(torch.int64)  # neighbour side per axis
-    w_nb = t.abs()
-    w_own = 1.0 - w_nb
-    per = torch.tensor(periodic, device=dev)
-    corners = list(itertools.product((0, 1), repeat=d))
-    cols, wts = [], []
-    for corner in corners:
-        sel = torch.tensor(corner, device=dev, dtype=torch.int64)
-        c = coords + sel * step
-        c = torch.where(per, torch.remainder(c, shp), c)
-        valid = ((c >= 0) & (c < shp)).all(-1)
-        lin = (c.clamp(min=0) * st).sum(-1).clamp(max=dof_of_cell.numel() - 1)
-        dof = torch.where(valid, dof_of_cell[lin], torch.full_like(lin, -1))
-        w = torch.where(sel.bool(), w_nb, w_own).prod(-1)
-        w = torch.where(dof >= 0, w, torch.zeros_like(w))
-        cols.append(dof)
-        wts.append(w)
-    return torch.stack(cols, 1), torch.stack(wts, 1)
-
-
 def hat_prolongation(
     coords: torch.Tensor,
     offset: torch.Tensor,
@@ -191,49 +86,10 @@ def hat_prolongation(
         n_coarse: number of coarse unknowns.
         kind: "bilinear" (multilinear hat weights, 2^d corners) or "constant".
     """
-    n = coords.shape[0]
-    dev = coords.device
-    dtype = offset.dtype
-    shp = torch.tensor(shape, device=dev, dtype=torch.int64)
-    strides = [1]
-    for s in shape[:-1]:
-        strides.append(strides[-1] * s)
-    st = torch.tensor(strides, device=dev, dtype=torch.int64)
-    if kind == "constant":
-        lin = (coords * st).sum(-1)
-        dof = dof_of_cell[lin]
-        if bool((dof < 0).any()):
-            raise RuntimeError("constant prolongation: a fine point's own cell was dropped")
-        crow = torch.arange(n + 1, device=dev, dtype=torch.int64)
-        return make_csr(
-            crow, dof, torch.ones(n, device=dev, dtype=dtype), (n, n_coarse), index_dtype
-        )
-    if kind != "bilinear":
+    if kind not in PROLONGATIONS:
         raise ValueError(f"prolongation must be one of {PROLONGATIONS}, got {kind!r}")
-    col, w = _hat_corners(coords, offset, shp, st, periodic, dof_of_cell)
-    s = w.sum(1, keepdim=True)
-    if bool((s <= 0).any()):
-        raise RuntimeError("bilinear prolongation: a fine point has no kept coarse cell")
-    w = w / s
-    # sort each row's corners by column (dropped ones last), no global sort
-    col = torch.where(w > 0, col, torch.full_like(col, n_coarse))
-    col, perm = torch.sort(col, dim=1)
-    w = torch.gather(w, 1, perm)
-    valid = col < n_coarse
-    if bool(((col[:, 1:] == col[:, :-1]) & valid[:, 1:]).any()):
-        # corners of one point on the same (periodic) cell: sum them
-        row = torch.arange(n, device=dev).unsqueeze(1).expand_as(col)
-        return csr_from_coo(
-            row[valid],
-            col[valid],
-            w[valid],
-            (n, n_coarse),
-            index_dtype=index_dtype,
-            coalesce=True,
-        )
-    crow = torch.zeros(n + 1, device=dev, dtype=torch.int64)
-    crow[1:] = torch.cumsum(valid.sum(1), 0)
-    return make_csr(crow, col[valid], w[valid], (n, n_coarse), index_dtype)
+    col, w, _ = hat_ell(coords, offset, tuple(shape), tuple(periodic), dof_of_cell, kind)
+    return ell_to_csr(col, w, n_coarse, index_dtype)
 
 
 def _coarsen_shape(shape):
@@ -305,6 +161,11 @@ class BackgroundCellMultigrid(Preconditioner):
             "jacobi" (``coarse_sweeps`` sweeps from zero).
         coarse_sweeps: Jacobi sweeps on the coarsest level when it is not factorised.
         max_dense: largest coarsest level factorised densely.
+        cycle_dtype: dtype of the cycle (None: the operator's). ``torch.float32`` under a
+            float64 Krylov method: the hierarchy is built in the operator's dtype, then its
+            matrices, smoother and coarse factor are stored in float32; each application
+            rounds r to float32 and returns z in r's dtype (the Krylov residuals stay in
+            float64; the cycle is then symmetric only to float32 round-off).
 
     Attributes:
         levels: list of :class:`Level`, 0 = particles.
@@ -329,6 +190,7 @@ class BackgroundCellMultigrid(Preconditioner):
         coarse_solver: str = "cholesky",
         coarse_sweeps: int = 50,
         max_dense: int = 5000,
+        cycle_dtype: torch.dtype | None = None,
     ):
         t0 = time.perf_counter()
         _check_options(
@@ -366,6 +228,9 @@ class BackgroundCellMultigrid(Preconditioner):
             self._coarsen(levels, grid, x, index, max_levels, coarse_size)
         self.levels = levels
         self._factor_coarsest(coarse_solver, max_dense)
+        self.cycle_dtype = cycle_dtype
+        if cycle_dtype is not None and cycle_dtype != A0.values().dtype:
+            self._cast(cycle_dtype)
         self.setup_seconds = time.perf_counter() - t0
 
     def _coarsen(self, levels, grid, x, index, max_levels: int, coarse_size: int) -> None:
@@ -386,11 +251,13 @@ class BackgroundCellMultigrid(Preconditioner):
                 break
             dof = torch.full((math.prod(shape),), -1, device=dev, dtype=torch.int64)
             dof[kept] = torch.arange(n_c, device=dev)
-            P = hat_prolongation(coords, offset, shape, periodic, dof, n_c, kind=self.prolongation)
+            col, w, _ = hat_ell(coords, offset, shape, periodic, dof, self.prolongation)
+            P = ell_to_csr(col, w, n_c)
             R = csr_transpose(P)
             Ac = csr_matmul(R, csr_matmul(levels[-1].A, P))
+            diag = csr_diagonal(Ac)
             levels[-1].P, levels[-1].R = P, R
-            levels.append(Level(A=Ac, dinv=self._dinv(csr_diagonal(Ac)), n=n_c, shape=shape))
+            levels.append(Level(A=Ac, dinv=self._dinv(diag), n=n_c, shape=shape))
             # ---- next: this level's kept cells become the fine points
             cells = torch.nonzero(kept).flatten()
             coords = self._coords(cells, shape)
@@ -427,6 +294,17 @@ class BackgroundCellMultigrid(Preconditioner):
         elif coarse_solver == "cholesky":
             self.coarse_solver = "jacobi"
 
+    def _cast(self, dtype: torch.dtype) -> None:
+        """Store the hierarchy (operators, transfers, smoother, coarse factor) in ``dtype``."""
+        for lev in self.levels:
+            lev.A, lev.dinv = lev.A.to(dtype), lev.dinv.to(dtype)
+            if lev.P is not None:
+                lev.P, lev.R = lev.P.to(dtype), lev.R.to(dtype)
+        if self._chol is not None:
+            self._chol = self._chol.to(dtype)
+        if self.coarse_solver == "pinv":
+            self._pinv = self._pinv.to(dtype)
+
     # ------------------------------------------------------------------ helpers
     @staticmethod
     def _dinv(diag):
@@ -452,7 +330,7 @@ class BackgroundCellMultigrid(Preconditioner):
     # ------------------------------------------------------------------ cycle
     def _smooth(self, lev: Level, b, x, sweeps):
         w = self.omega
-        dinv = _col(lev.dinv, b)
+        dinv = col_vector(lev.dinv, b)
         for _ in range(sweeps):
             if x is None:
                 x = w * dinv * b
@@ -485,7 +363,10 @@ class BackgroundCellMultigrid(Preconditioner):
         """One cycle from a zero initial guess: z = B r (r: (n,) or (n, k))."""
         if self.levels[0].n == 0:
             return torch.zeros_like(r)
-        return self._cycle(0, r)
+        dt = self.cycle_dtype
+        if dt is None or dt == r.dtype:
+            return self._cycle(0, r)
+        return self._cycle(0, r.to(dt)).to(r.dtype)
 
     # ------------------------------------------------------------------ stats
     def info(self) -> dict:
