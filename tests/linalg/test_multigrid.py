@@ -189,7 +189,7 @@ def test_float32_cycle_inside_float64_cg(prob2d):
     float32 round-off only."""
     A, b, nl, x, _ = prob2d
     M64 = BackgroundCellMultigrid(A, nl.grid, x)
-    M32 = BackgroundCellMultigrid(A, nl.grid, x, cycle_dtype=torch.float32)
+    M32 = BackgroundCellMultigrid(A, nl.grid, x, cycle_dtype="float32")
     assert M32.levels[1].A.values().dtype == torch.float32
     assert M32.levels[0].P.values().dtype == torch.float32
     r = torch.randn(A.n, dtype=torch.float64, generator=torch.Generator().manual_seed(1))

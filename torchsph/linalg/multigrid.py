@@ -61,6 +61,7 @@ from .transfer import ell_to_csr, hat_ell
 PROLONGATIONS = ("bilinear", "constant")
 COARSE_SOLVERS = ("cholesky", "jacobi")
 CYCLES = ("V", "W")
+CYCLE_DTYPES = {"same": None, "float32": torch.float32, "float64": torch.float64}
 
 
 # ---------------------------------------------------------------------------- prolongation
@@ -161,7 +162,8 @@ class BackgroundCellMultigrid(Preconditioner):
             "jacobi" (``coarse_sweeps`` sweeps from zero).
         coarse_sweeps: Jacobi sweeps on the coarsest level when it is not factorised.
         max_dense: largest coarsest level factorised densely.
-        cycle_dtype: dtype of the cycle (None: the operator's). ``torch.float32`` under a
+        cycle_dtype: dtype of the cycle (None or "same": the operator's; a torch dtype or
+            "float32" / "float64"). ``torch.float32`` under a
             float64 Krylov method: the hierarchy is built in the operator's dtype, then its
             matrices, smoother and coarse factor are stored in float32; each application
             rounds r to float32 and returns z in r's dtype (the Krylov residuals stay in
@@ -190,7 +192,7 @@ class BackgroundCellMultigrid(Preconditioner):
         coarse_solver: str = "cholesky",
         coarse_sweeps: int = 50,
         max_dense: int = 5000,
-        cycle_dtype: torch.dtype | None = None,
+        cycle_dtype: torch.dtype | str | None = None,
     ):
         t0 = time.perf_counter()
         _check_options(
@@ -228,6 +230,7 @@ class BackgroundCellMultigrid(Preconditioner):
             self._coarsen(levels, grid, x, index, max_levels, coarse_size)
         self.levels = levels
         self._factor_coarsest(coarse_solver, max_dense)
+        cycle_dtype = CYCLE_DTYPES[cycle_dtype] if isinstance(cycle_dtype, str) else cycle_dtype
         self.cycle_dtype = cycle_dtype
         if cycle_dtype is not None and cycle_dtype != A0.values().dtype:
             self._cast(cycle_dtype)
