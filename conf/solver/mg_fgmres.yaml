@@ -23,6 +23,8 @@ prolongation: bilinear  # bilinear | constant
 coarse_solver: cholesky # cholesky | jacobi
 coarse_sweeps: 50       # Jacobi sweeps on the coarsest level when not factorised
 max_dense: 5000         # largest coarsest level factorised densely
+cycle_precision: same   # float32: the V-cycle in float32 inside float64 Krylov (residuals and
+                        # iterates float64; same: the operator\'s dtype)
 distributed_overlap: 2  # > 1 rank: pair layers of ghost unknowns in each rank's Schwarz block
                         # (0: block Jacobi with Dirichlet cuts; at most 2, the halo's depth)
 distributed_coarse: 0   # > 1 rank: most cell aggregates of a replicated global coarse correction

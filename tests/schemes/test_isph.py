@@ -194,3 +194,24 @@ def test_fixed_dt_above_the_viscous_limit_warns():
     sim = make("poiseuille", ["scheme.dt=0.01"])
     with pytest.warns(UserWarning, match="explicit viscous limit"):
         assert sim.stable_dt(sim.initial_state()) == 0.01
+
+
+def test_float32_cycle_keeps_iterations_and_pressure():
+    """``solver.cycle_precision=float32``: the V-cycle in float32 inside float64 CG gives the
+    same pressure to the solver's tolerance and at most one more iteration per solve."""
+    runs = {}
+    for prec in ("same", "float32"):
+        sim = make(
+            "dam_break",
+            ["runtime.dtype=float64", f"solver.cycle_precision={prec}"],
+            dx=0.04,
+        )
+        s, its = sim.initial_state(), []
+        for _ in range(5):
+            s = sim(s, 2e-3)
+            its.append(sim.scheme.last_solve.iterations)
+        runs[prec] = (s, its)
+    (a, ia), (b, ib) = runs["same"], runs["float32"]
+    assert all(j <= i + 1 for i, j in zip(ia, ib)), (ia, ib)
+    scale = float(a.p.abs().max())
+    assert float((a.p - b.p).abs().max()) <= 1e-5 * scale

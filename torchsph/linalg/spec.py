@@ -32,6 +32,7 @@ MULTIGRID_KEYS = {
     "coarse_solver": "coarse_solver",
     "coarse_sweeps": "coarse_sweeps",
     "max_dense": "max_dense",
+    "cycle_precision": "cycle_dtype",
 }
 
 
@@ -67,6 +68,7 @@ SOLVER_KEYS: dict[str, tuple] = {
     "coarse_solver": ("cholesky", _choice(COARSE_SOLVERS)),
     "coarse_sweeps": (50, _int_at_least(1)),
     "max_dense": (5000, _int_at_least(1)),
+    "cycle_precision": ("same", _choice(("same", "float32"))),
     "distributed_coarse": (0, _int_at_least(0, "an integer >= 0 (0: off)")),
     "distributed_overlap": (2, _int_at_least(0, "an integer in [0, 2]", hi=2)),
 }
