@@ -2,7 +2,7 @@
 step after the first impact, its time step, and the projected wall time to t* = 8.
 
     .venv/bin/python benchmarks/report_case.py [--checkpoint CKPT] [--steps 10] [--rounds 3]
-        [--schemes wcsph isph vms] [--threads 1]
+        [--schemes wcsph isph vms [isph_f32cycle vms_compiled]] [--threads 1]
 
 From one checkpoint of the report's case at t = 0.5 s (made once by the command printed when
 it is missing), every scheme restarts the same particles with the settings of its own run in
@@ -39,17 +39,17 @@ MAKE_CKPT = (
     "output.every=0.25 output.checkpoint_every=0.25 output.progress=false runtime.threads=1 "
     "hydra.run.dir=runs/bench/report_case_t05"
 )
-# each scheme as its report-case run in docs/validation.md
+# each scheme as its report-case run in docs/validation.md; the variants: the opt-in fast paths
 SETTINGS = {
-    "wcsph": [
-        "scheme=wcsph",
-        "scheme.compile=true",
-        "runtime.dtype=float32",
-        "neighbours.skin=0.15",
-    ],
+    "wcsph": ["scheme=wcsph", "scheme.compile=true", "runtime.dtype=float32", "neighbours.skin=0.15"],
     "isph": ["scheme=isph", "scheme.dt=1e-4", "runtime.dtype=float64"],
+    "isph_f32cycle": [
+        "scheme=isph", "scheme.dt=1e-4", "runtime.dtype=float64", "solver.cycle_precision=float32",
+    ],
     "vms": ["scheme=vms", "scheme.dt=1e-4", "runtime.dtype=float64"],
-}
+    "vms_compiled": ["scheme=vms", "scheme.dt=1e-4", "runtime.dtype=float64", "scheme.compile=true"],
+}  # fmt: skip
+DEFAULT_CASES = ["wcsph", "isph", "vms"]
 T_END = 1.4  # t* = 8 [s]
 
 
@@ -61,7 +61,7 @@ class Case:
         ov = ["experiment=lobovsky_report", "output.progress=false", *SETTINGS[name], *extra]
         self.sim = Simulation.from_config(compose(ov))
         dtype = getattr(torch, self.sim.config["runtime"]["dtype"])
-        same = payload.get("config_scheme") == name
+        same = payload.get("config_scheme") == self.sim.scheme.name
         pl = payload if same else {**payload, "scheme": {}}  # another scheme's scalars: none
         self.state, self.step, _ = self.sim.restore(pl, dtype=dtype)
         self.seconds, self.sim_time, self.steps = [], 0.0, 0
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=10, help="steps per round")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=3, help="untimed steps (compile, first solve)")
-    ap.add_argument("--schemes", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--schemes", nargs="+", default=DEFAULT_CASES, choices=list(SETTINGS))
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--set", nargs="*", default=[], help="SCHEME:KEY=VALUE overrides")
     ap.add_argument("--common", nargs="*", default=[], help="KEY=VALUE for every scheme")

@@ -54,6 +54,7 @@ def test_two_sigterms_20ms_apart_leave_a_loadable_checkpoint(tmp_path):
     run_dir = tmp_path / "run"
     env = dict(os.environ, TORCHSPH_NO_PROGRESS="1")
     big = ["scene.dx=0.004", "scene.t_end=10", "output.every=0", "output.checkpoint_every=0"]
+    big.append("scheme.compile=false")  # stepping within 0.5 s: no one-off compile (auto)
     cmd = [sys.executable, "-m", "torchsph", *BASE, *big, f"hydra.run.dir={run_dir}"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     deadline = time.time() + 120
