@@ -48,6 +48,11 @@ SETTINGS = {
     ],
     "vms": ["scheme=vms", "scheme.dt=1e-4", "runtime.dtype=float64"],
     "vms_compiled": ["scheme=vms", "scheme.dt=1e-4", "runtime.dtype=float64", "scheme.compile=true"],
+    # the adaptive step (CFL 0.25 of the scheme's config) instead of the report's fixed 1e-4 s
+    "isph_adaptive": ["scheme=isph", "scheme.dt=null", "runtime.dtype=float64"],
+    "vms_adaptive_compiled": [
+        "scheme=vms", "scheme.dt=null", "runtime.dtype=float64", "scheme.compile=true",
+    ],
 }  # fmt: skip
 DEFAULT_CASES = ["wcsph", "isph", "vms"]
 T_END = 1.4  # t* = 8 [s]
