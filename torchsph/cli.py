@@ -173,6 +173,7 @@ def run_from_config(cfg, run_dir: Path, overrides=None, *, record=None, log=None
     from .logs import banner, end_message, summary_line
     from .run.restart import check_time
     from .simulation import Simulation
+    from .viz.last_frame import run_picture
 
     c, payload = _restart_config(cfg, overrides)
     c = validate(c)
@@ -223,28 +224,11 @@ def run_from_config(cfg, run_dir: Path, overrides=None, *, record=None, log=None
         if path.suffix == ".xdmf":  # per-rank files: their assembling XDMF
             files = {"ParaView": path}
         if out["picture"]:
-            files["picture"] = _picture(path)
+            files["picture"] = run_picture(path)
         files["checkpoint"] = ckpt
         ranks = None if sim.domain is None else sim.domain.world
         _say(log, end_message(summary_line(c, state.t, info, n_total, ranks), files), end=True)
     return path
-
-
-def _picture(path: Path) -> Path:
-    """The PNG of the run's last frame beside its file (``output.picture``); a picture that
-    cannot be drawn is a warning, never a failed run (its files are written)."""
-    import logging
-
-    from .io.reader import RunFileError
-    from .viz.last_frame import write_last_frame
-    from .viz.source import VizError
-
-    png = Path(path).with_suffix(".png")
-    try:
-        return write_last_frame(path, png)
-    except (VizError, RunFileError, OSError) as exc:
-        logging.getLogger("torchsph").warning("no picture of the last frame: %s", exc)
-        return png
 
 
 def _say(log, text: str, *, end: bool = False) -> None:
