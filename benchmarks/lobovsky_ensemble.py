@@ -318,6 +318,8 @@ def plot(res: dict, png: Path) -> None:
                     ms=8,
                     label="experiment (repr. run)" if k == 0 else None,
                 )
+        if q == "impact_peak":
+            a.set_yscale("log")  # a model peak may be several times the experiment's
         a.set_xticks(range(len(SENSORS)), SENSORS)
         a.set_title(title)
         a.legend(fontsize=7)
