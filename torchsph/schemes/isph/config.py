@@ -35,7 +35,7 @@ CONFIG_KEYS = {
     "surface_offset": number(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
     "surface_extrapolation": string({"none", "gravity", "lagged"}),
     "walls": string({"active", "mirror"}, nullable=True),
-    "time_integration": string({"midpoint", "euler"}),
+    "time_integration": string({"midpoint", "euler", "verlet"}),
     "pressure_gradient": string({"sum", "difference"}),
     "wall_guard": number(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx; 0 = off)"),
     "anchor_radius": number(
@@ -114,7 +114,7 @@ class Walls:
 
 @dataclass(frozen=True)
 class Motion:
-    """Time integration (midpoint | euler), viscosity (explicit | implicit), CFL number,
+    """Time integration (midpoint | euler | verlet), viscosity (explicit | implicit), CFL number,
     fixed dt [s] or None, CFL velocity floor [m/s], shifting coefficient A and its velocity
     correction."""
 

@@ -17,7 +17,8 @@ Operators (NUMERICS §3): the Poisson matrix is the V-weighted Morris Laplacian 
 Dirichlet rows); <div u>_i = sum_j V_j (u_j - u_i) . L_i gradW_ij and <grad p>_i = L_i sum_j
 V_j (p_j - p_i) gradW_ij with the Bonet-Lok correction L_i (exact for linear fields); V =
 m / rho0. ``time_integration = midpoint`` (Lind et al. 2012, J. Comput. Phys. 231:1499)
-does the phases at x^{n+1/2} = x^n + dt/2 u^n and ends with x^{n+1/2} + dt/2 u^{n+1}.
+does the phases at x^{n+1/2} = x^n + dt/2 u^n and ends with x^{n+1/2} + dt/2 u^{n+1};
+``verlet`` (second order, :mod:`.time`) kicks, drifts, and projects at x^{n+1} with dt/2.
 Walls: Adami et al. 2012 geometry (torchsph.physics.walls); free surface: torchsph.physics.
 free_surface, p_s = delta |grad p*| (delta = surface_offset dx); shifting: Lind et al. 2012,
 Sun et al. 2017 (torchsph.physics.shifting). Measured runs: docs/history/isph.md.
@@ -54,6 +55,7 @@ from ...physics.walls import extrapolate_wall, no_penetration_guard, shepard_to_
 from ...state import FLUID, WALL, ParticleState
 from ..base import Scheme, SolveRecord, implicit_contract
 from . import ppe
+from . import time as verlet
 from .config import settings
 from .ppe import Geometry, PPEConstants, Prediction, PressureEquation
 
@@ -171,6 +173,8 @@ class ISPH(Scheme):
         """One projection step of length dt [s]: predict, assemble, solve, correct."""
         if not self._initialised:
             state = self.initialise(state)
+        if self.motion.time_integration == "verlet":
+            return self.step_verlet(state, dt)
         if self.motion.time_integration == "midpoint":  # Lind et al. 2012: PPE at x^{n+1/2}
             state = half_drift(state, dt)
         state, pairs = self.neighbours.update(state)
@@ -184,6 +188,28 @@ class ISPH(Scheme):
         p, info = self.solve(state, pairs, geo, eq)
         self.last_stats = {**stats, **info.stats(**ppe.matrix_counts(eq.A, self.domain))}
         return self.correct(state, pairs, geo, pred, eq, p, dt)
+
+    def step_verlet(self, state: ParticleState, dt: float) -> ParticleState:
+        """The pressure-Verlet step (:mod:`.time`): first kick with the stored a^n, drift,
+        predict and project at x^{n+1} with dt/2, store a^{n+1} = f^{n+1} - <grad q>/rho0."""
+        a = state.extra.get(verlet.KICK_KEY)
+        if a is None:  # first step (or a restart without it): f^0 at x^0, no pressure
+            state, pairs = self.neighbours.update(state)
+            a = self.predict(state, pairs, self.geometry(state, pairs), dt)[0].f
+        state, pairs = self.neighbours.update(verlet.first_kick_drift(state, a, dt))
+        geo = self.geometry(state, pairs)
+        stats = {} if geo.ops is None else {"operator_fallback": geo.ops.n_fallback}
+        pred, viscous_its = self.predict(state, pairs, geo, 0.5 * dt)
+        if viscous_its is not None:
+            stats["viscous_iterations"] = viscous_its
+        g = self.gravity.to(state.dtype)
+        eq = ppe.assemble(state, pairs, geo, pred, self.ppe, g, 0.5 * dt, self.domain)
+        p, info = self.solve(state, pairs, geo, eq)
+        self.last_stats = {**stats, **info.stats(**ppe.matrix_counts(eq.A, self.domain))}
+        grad_q = self.pressure_gradient(0.5 * (p + state.p), pairs, geo, eq)
+        a_new = verlet.kick_acceleration(pred.f, grad_q, self.rho0, geo.fluid)
+        out = self.correct(state, pairs, geo, pred, eq, p, dt, kick=0.5 * dt)
+        return out.with_extra(**{verlet.KICK_KEY: a_new})
 
     def geometry(self, state: ParticleState, pairs: Pairs) -> Geometry:
         """The step's :class:`~.ppe.Geometry` (volumes, masks, wall pairs, operator set, L)."""
@@ -256,11 +282,14 @@ class ISPH(Scheme):
         x = res.x if domain is None else domain.halo_update(res.x, A.index)
         return A.scatter(x, g=eq.p_s), SolveInfo.from_result(res)
 
-    def correct(self, state, pairs, geo: Geometry, pred: Prediction, eq, p, dt: float):
-        """Phase 4: u^{n+1} = u* - (dt/rho0) <grad p>, the closing drift, density, shifting."""
+    def correct(self, state, pairs, geo: Geometry, pred: Prediction, eq, p, dt: float, kick=None):
+        """Phase 4: u^{n+1} = u* - (dt/rho0) <grad p>, the closing drift, density, shifting.
+        ``kick``: the projection's time constant in place of dt, and no drift (verlet: the
+        positions are already x^{n+1})."""
         fl, V, v_wall, mo = geo.fluid[:, None], geo.V, geo.v_wall, self.motion
         grad_p = self.pressure_gradient(p, pairs, geo, eq)
-        u_new = torch.where(fl, pred.u_star - (dt / self.rho0) * grad_p, v_wall)
+        c = dt if kick is None else kick
+        u_new = torch.where(fl, pred.u_star - (c / self.rho0) * grad_p, v_wall)
         if geo.wp is not None and self.wall_settings.guard > 0:
             d_min = self.wall_settings.guard * self.dx
             u_new = no_penetration_guard(
@@ -271,7 +300,10 @@ class ISPH(Scheme):
         ):
             (u_new,) = halo_sync(self.domain, u_new)  # their neighbours' u^{n+1}
         midpoint = mo.time_integration == "midpoint"
-        x_new = closing_drift(state, u_new, dt, midpoint=midpoint, walls_move=False)
+        if kick is None:
+            x_new = closing_drift(state, u_new, dt, midpoint=midpoint, walls_move=False)
+        else:
+            x_new = state.x
         rho_new = self.density_update(state, pairs, geo, u_new, eq.surface, dt)
         if mo.shifting > 0:
             dr = self.shift(state, pairs, V, dt, eq.surface, eq.normal)

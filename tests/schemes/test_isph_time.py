@@ -1,0 +1,72 @@
+"""ISPH time integration: the second-order pressure-Verlet step (``scheme.time_integration =
+verlet``, torchsph.schemes.isph.time) against the default midpoint step on Taylor-Green
+(Re = 100, ``scheme.operators = second_order``, the CFL step: dt proportional to dx). The
+numbers asserted are relative L2 velocity errors against the analytic solution and the
+observed order between two resolutions (issue 26 target: >= 1.8)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchsph.simulation import Simulation
+
+
+def make(overrides, dx: float, t_end: float) -> Simulation:
+    from torchsph.cli import compose
+
+    ov = ["scene=taylor_green", "scheme=isph", f"scene.dx={dx}", f"scene.t_end={t_end}"]
+    return Simulation.from_config(compose(ov + list(overrides)))
+
+
+def tg_error(time_integration: str, dx: float, t_end: float) -> tuple[float, list]:
+    """Relative L2 velocity error at t_end and the per-step solver stats."""
+    ov = ["scheme.operators=second_order", f"scheme.time_integration={time_integration}"]
+    sim = make(ov, dx, t_end)
+    state, stats = sim.initial_state(), []
+    while state.t < t_end - 1e-12:
+        state = sim(state, min(sim.stable_dt(state), t_end - state.t))
+        stats.append(dict(sim.scheme.last_stats))
+    ve = sim.scene.analytic["v"](state.x, state.t)
+    err = (state.v - ve).norm(dim=1).pow(2).mean().sqrt() / ve.norm(dim=1).pow(2).mean().sqrt()
+    return float(err), stats
+
+
+def test_verlet_is_a_declared_choice_and_midpoint_the_default():
+    from torchsph.cli import compose
+
+    assert compose(["scheme=isph"])["scheme"]["time_integration"] == "midpoint"
+    sim = make(["scheme.time_integration=verlet"], 0.1, 0.05)
+    assert sim.scheme.motion.time_integration == "verlet"
+
+
+def test_verlet_velocity_is_divergence_free_on_the_reported_positions():
+    """After one CFL step at dx = 1/32 the midpoint step's velocity error is its O(dt) offset
+    (issue 26: 0.0166 at dx = 1/32); the Verlet step's velocity is projected on the positions
+    it is reported on: its one-step error is several times smaller."""
+    sims = {}
+    for ti in ("midpoint", "verlet"):
+        sim = make(["scheme.operators=second_order", f"scheme.time_integration={ti}"], 1 / 32, 1)
+        s = sim.initial_state()
+        s = sim(s, sim.stable_dt(s))
+        ve = sim.scene.analytic["v"](s.x, s.t)
+        sims[ti] = float(
+            (s.v - ve).norm(dim=1).pow(2).mean().sqrt() / ve.norm(dim=1).pow(2).mean().sqrt()
+        )
+    print(f"one CFL step, dx = 1/32: {sims}")
+    assert sims["verlet"] < 0.3 * sims["midpoint"], sims
+
+
+@pytest.mark.slow
+def test_verlet_taylor_green_order_at_the_cfl_step():
+    """Re = 100 to t = 1 at dx = 0.025, 0.0125 with the CFL step (cfl 0.25). The measured
+    errors are given in the report (conf/scheme/isph.yaml's comment); the target is an
+    observed order >= 1.8 (issue 26)."""
+    dxs = (0.025, 0.0125)
+    errs = [tg_error("verlet", dx, 1.0)[0] for dx in dxs]
+    order = math.log(errs[0] / errs[1]) / math.log(dxs[0] / dxs[1])
+    print(f"verlet taylor-green, CFL step: errors {errs}, order {order:.2f}")
+    assert order >= 1.8, (errs, order)
+    assert torch.isfinite(torch.tensor(errs)).all()
