@@ -9,7 +9,6 @@ from __future__ import annotations
 import math
 
 import pytest
-import torch
 
 from torchsph.simulation import Simulation
 
@@ -21,9 +20,10 @@ def make(overrides, dx: float, t_end: float) -> Simulation:
     return Simulation.from_config(compose(ov + list(overrides)))
 
 
-def tg_error(time_integration: str, dx: float, t_end: float) -> tuple[float, list]:
+def tg_error(time_integration: str, dx: float, t_end: float, extra=()) -> tuple[float, list]:
     """Relative L2 velocity error at t_end and the per-step solver stats."""
     ov = ["scheme.operators=second_order", f"scheme.time_integration={time_integration}"]
+    ov += list(extra)
     sim = make(ov, dx, t_end)
     state, stats = sim.initial_state(), []
     while state.t < t_end - 1e-12:
@@ -61,12 +61,15 @@ def test_verlet_velocity_is_divergence_free_on_the_reported_positions():
 
 @pytest.mark.slow
 def test_verlet_taylor_green_order_at_the_cfl_step():
-    """Re = 100 to t = 1 at dx = 0.025, 0.0125 with the CFL step (cfl 0.25). The measured
-    errors are given in the report (conf/scheme/isph.yaml's comment); the target is an
-    observed order >= 1.8 (issue 26)."""
+    """Re = 100 to t = 1 at dx = 0.025, 0.0125 with the CFL step (cfl 0.25) and the shifted
+    velocity Taylor-corrected (scheme.shifting_correction; the default shifting alone leaves
+    0.0121, 0.0064: order 0.9). Measured 4.7e-3, 2.0e-4 (~160 s); the midpoint step with the
+    correction blows up at dx = 0.025, without it 0.044, 0.019. Targets (issue 26): order
+    >= 1.8, error at dx = 0.0125 at most 1e-3."""
     dxs = (0.025, 0.0125)
-    errs = [tg_error("verlet", dx, 1.0)[0] for dx in dxs]
+    sc = ["scheme.shifting_correction=true"]
+    errs = [tg_error("verlet", dx, 1.0, sc)[0] for dx in dxs]
     order = math.log(errs[0] / errs[1]) / math.log(dxs[0] / dxs[1])
     print(f"verlet taylor-green, CFL step: errors {errs}, order {order:.2f}")
     assert order >= 1.8, (errs, order)
-    assert torch.isfinite(torch.tensor(errs)).all()
+    assert errs[1] <= 1e-3, errs
