@@ -73,3 +73,12 @@ def test_verlet_taylor_green_order_at_the_cfl_step():
     print(f"verlet taylor-green, CFL step: errors {errs}, order {order:.2f}")
     assert order >= 1.8, (errs, order)
     assert errs[1] <= 1e-3, errs
+
+
+def test_verlet_refuses_mirrored_walls_with_a_free_surface():
+    from torchsph.cli import compose
+    from torchsph.config import ConfigError
+
+    cfg = compose(["scene=hydrostatic", "scheme=isph", "scheme.time_integration=verlet"])
+    with pytest.raises(ConfigError, match="verlet"):
+        Simulation.from_config(cfg)

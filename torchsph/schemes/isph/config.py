@@ -188,6 +188,13 @@ def cross_check(cfg: dict) -> None:
             "operators need scheme.walls = 'active' (the mirrored wall pressure is per pair, not "
             "a field they can take); allowed: scheme.walls=active, or scheme.operators=standard"
         )
+    walls = sk["walls"] or ("mirror" if sk["operators"] == "standard" else "active")
+    if sk["time_integration"] == "verlet" and walls == "mirror" and has_free_surface(cfg["scene"]):
+        raise ConfigError(
+            "scheme.time_integration = verlet with mirrored walls and a free surface: the "
+            "hydrostatic tank blows up within 2 s; allowed: scheme.walls=active (or "
+            "scheme.time_integration=midpoint)"
+        )
     alpha = sk["density_relaxation"]
     if has_free_surface(cfg["scene"]) and sk["density"] == "summation" and alpha > 0.05:
         raise ConfigError(

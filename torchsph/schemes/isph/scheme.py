@@ -193,9 +193,11 @@ class ISPH(Scheme):
         """The pressure-Verlet step (:mod:`.time`): first kick with the stored a^n, drift,
         predict and project at x^{n+1} with dt/2, store a^{n+1} = f^{n+1} - <grad q>/rho0."""
         a = state.extra.get(verlet.KICK_KEY)
+        p_kick = state.p
         if a is None:  # first step (or a restart without it): f^0 at x^0, no pressure
             state, pairs = self.neighbours.update(state)
             a = self.predict(state, pairs, self.geometry(state, pairs), dt)[0].f
+            p_kick = torch.zeros_like(state.p)
         state, pairs = self.neighbours.update(verlet.first_kick_drift(state, a, dt))
         geo = self.geometry(state, pairs)
         stats = {} if geo.ops is None else {"operator_fallback": geo.ops.n_fallback}
@@ -206,7 +208,7 @@ class ISPH(Scheme):
         eq = ppe.assemble(state, pairs, geo, pred, self.ppe, g, 0.5 * dt, self.domain)
         p, info = self.solve(state, pairs, geo, eq)
         self.last_stats = {**stats, **info.stats(**ppe.matrix_counts(eq.A, self.domain))}
-        grad_q = self.pressure_gradient(0.5 * (p + state.p), pairs, geo, eq)
+        grad_q = self.pressure_gradient(0.5 * (p + p_kick), pairs, geo, eq)
         a_new = verlet.kick_acceleration(pred.f, grad_q, self.rho0, geo.fluid)
         out = self.correct(state, pairs, geo, pred, eq, p, dt, kick=0.5 * dt)
         return out.with_extra(**{verlet.KICK_KEY: a_new})
