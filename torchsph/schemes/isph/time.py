@@ -16,7 +16,8 @@ The pressure impulse is a trapezoid over x^n and x^{n+1} and the positions a Ver
 both are second order; the velocity is divergence-free on x^{n+1}. q averages two solves:
 with q = p^{n+1} the multiplier has an undamped period-2 mode (p^{n+1} = 2p - p^n); with the
 average its modes decay by sqrt(1/2) per step. The first step (no stored a^n) kicks with f^0
-only. Shapes: a, f (N, d) [m/s^2]; p, q (N,) [Pa].
+only and averages p^1 with 0 (the pressure its kick used), so q^1 ~ p, not (p^1 + p^0) / 2.
+Shapes: a, f (N, d) [m/s^2]; p, q (N,) [Pa].
 """
 
 from __future__ import annotations
