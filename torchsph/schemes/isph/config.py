@@ -35,7 +35,7 @@ CONFIG_KEYS = {
     "surface_offset": number(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx)"),
     "surface_extrapolation": string({"none", "gravity", "lagged"}),
     "walls": string({"active", "mirror"}, nullable=True),
-    "time_integration": string({"midpoint", "euler"}),
+    "time_integration": string({"midpoint", "euler", "verlet"}),
     "pressure_gradient": string({"sum", "difference"}),
     "wall_guard": number(lambda v: 0 <= v <= 1, "a number in [0, 1] (fraction of dx; 0 = off)"),
     "anchor_radius": number(
@@ -114,7 +114,7 @@ class Walls:
 
 @dataclass(frozen=True)
 class Motion:
-    """Time integration (midpoint | euler), viscosity (explicit | implicit), CFL number,
+    """Time integration (midpoint | euler | verlet), viscosity (explicit | implicit), CFL number,
     fixed dt [s] or None, CFL velocity floor [m/s], shifting coefficient A and its velocity
     correction."""
 
@@ -187,6 +187,13 @@ def cross_check(cfg: dict) -> None:
             f"scheme.walls = mirror with scheme.operators = {sk['operators']}: the consistent "
             "operators need scheme.walls = 'active' (the mirrored wall pressure is per pair, not "
             "a field they can take); allowed: scheme.walls=active, or scheme.operators=standard"
+        )
+    walls = sk["walls"] or ("mirror" if sk["operators"] == "standard" else "active")
+    if sk["time_integration"] == "verlet" and walls == "mirror" and has_free_surface(cfg["scene"]):
+        raise ConfigError(
+            "scheme.time_integration = verlet with mirrored walls and a free surface: the "
+            "hydrostatic tank blows up within 2 s; allowed: scheme.walls=active (or "
+            "scheme.time_integration=midpoint)"
         )
     alpha = sk["density_relaxation"]
     if has_free_surface(cfg["scene"]) and sk["density"] == "summation" and alpha > 0.05:
