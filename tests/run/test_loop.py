@@ -200,3 +200,20 @@ def test_failure_checkpoint_is_the_last_checked_state(tmp_path):
     assert info.steps == 10 and out.t == pytest.approx(ref.t, rel=1e-12)
     order_a, order_b = torch.argsort(ref.id), torch.argsort(out.id)
     assert torch.equal(ref.x[order_a], out.x[order_b])
+
+
+def test_the_last_check_removes_a_particle_that_left_like_every_check():
+    """A fluid particle outside the domain when the loop ends (here: no step at all, so only
+    the final check sees it) is removed under ``out_of_domain = remove``, as by every in-loop
+    check, instead of stopping a finished run."""
+    from torchsph.cli import compose
+    from torchsph.simulation import Simulation
+
+    sim = Simulation.from_config(compose(["scene.dx=0.02", "output.progress=false"]))
+    s = sim.initial_state()
+    i = int((s.kind == 0).nonzero()[0, 0])
+    x = s.x.clone()
+    x[i, 0] = 50.0  # far outside the tank
+    out, _ = sim.run(s.replace(x=x), t_end=1.0, n_steps=0)
+    assert out.n == s.n - 1 and sim.n_lost == 1
+    assert int(s.id[i]) not in out.id.tolist()
