@@ -206,9 +206,6 @@ def test_the_last_check_removes_a_particle_that_left_like_every_check():
     """A fluid particle outside the domain when the loop ends (here: no step at all, so only
     the final check sees it) is removed under ``out_of_domain = remove``, as by every in-loop
     check, instead of stopping a finished run."""
-    from torchsph.cli import compose
-    from torchsph.simulation import Simulation
-
     sim = Simulation.from_config(compose(["scene.dx=0.02", "output.progress=false"]))
     s = sim.initial_state()
     i = int((s.kind == 0).nonzero()[0, 0])
