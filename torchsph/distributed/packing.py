@@ -63,26 +63,24 @@ class Packer:
     def _get(state, name):
         return state.extra[name[6:]] if name.startswith("extra.") else getattr(state, name)
 
-    def pack_f(self, state, rows=None) -> torch.Tensor:
-        """(n or len(rows), kf) float buffer of the state's float tensors (in ``state.dtype``)."""
+    def _pack(self, state, fields, rows, dtype) -> torch.Tensor:
+        """(n or len(rows), k) buffer of ``fields`` of the state, each flattened per particle."""
         cols = []
-        for f in self.f:
+        for f in fields:
             t = self._get(state, f.name)
             if rows is not None:
                 t = t[rows]
-            cols.append(t.reshape(t.shape[0], -1).to(self.dtype))
-        return torch.cat(cols, 1) if cols else state.x.new_zeros(state.n, 0)
+            cols.append(t.reshape(t.shape[0], -1).to(dtype))
+        n = state.n if rows is None else int(rows.numel())
+        return torch.cat(cols, 1) if cols else torch.zeros(n, 0, dtype=dtype, device=state.x.device)
+
+    def pack_f(self, state, rows=None) -> torch.Tensor:
+        """(n or len(rows), kf) float buffer of the state's float tensors (in ``state.dtype``)."""
+        return self._pack(state, self.f, rows, self.dtype)
 
     def pack_i(self, state, rows=None) -> torch.Tensor:
         """(n or len(rows), ki) int64 buffer of the state's integer and bool tensors."""
-        cols = []
-        for f in self.i:
-            t = self._get(state, f.name)
-            if rows is not None:
-                t = t[rows]
-            cols.append(t.reshape(t.shape[0], -1).to(torch.int64))
-        n = state.n if rows is None else int(rows.numel())
-        return torch.cat(cols, 1) if cols else state.id.new_zeros(n, 0)
+        return self._pack(state, self.i, rows, torch.int64)
 
     def unpack(self, F: torch.Tensor, I: torch.Tensor, t: float) -> ParticleState:
         """The state held by a float buffer F (m, kf) and an int buffer I (m, ki) at time t."""

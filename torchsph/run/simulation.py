@@ -231,15 +231,7 @@ class Simulation(nn.Module):
     def _check_step(self, state: ParticleState, step: int) -> None:
         """The state check of a retried step (every step under ``on_failure = retry``):
         non-finite fields, the blow-up guard, particles outside unless they are removed."""
-        check_state(
-            state,
-            step,
-            search=self.neighbours.search,
-            lo=self.scene.lo,
-            hi=self.scene.hi,
-            max_speed=self.policy.max_speed,
-            outside=not self.policy.remove_out_of_domain,
-        )
+        self.check(state, step, outside=not self.policy.remove_out_of_domain)
 
     def dt_limit(self, state: ParticleState) -> tuple[float, float] | None:
         """(the fixed ``scheme.dt``, the scheme's stable dt at ``state`` without it) [s] for a
@@ -295,9 +287,10 @@ class Simulation(nn.Module):
             self.neighbours.invalidate()
         return new
 
-    def check(self, state: ParticleState, step: int) -> None:
-        """Raise SimulationError on non-finite fields, particles outside the domain or a fluid
-        particle faster than the policy's ``max_speed`` (the blow-up guard)."""
+    def check(self, state: ParticleState, step: int, *, outside: bool = True) -> None:
+        """Raise SimulationError on non-finite fields, particles outside the domain (unless
+        ``outside`` is false) or a fluid particle faster than the policy's ``max_speed`` (the
+        blow-up guard)."""
         check_state(
             state,
             step,
@@ -305,6 +298,7 @@ class Simulation(nn.Module):
             lo=self.scene.lo,
             hi=self.scene.hi,
             max_speed=self.policy.max_speed,
+            outside=outside,
         )
 
     def run(
