@@ -75,6 +75,8 @@ SCENE_POSITIVE = {
     "tank_length",
     "tank_height",
     "width",
+    "Ra",  # convection
+    "aspect",  # convection
 }
 SCENE_NONNEG = {"nu", "g", "F"}
 

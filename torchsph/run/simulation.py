@@ -340,7 +340,8 @@ class Simulation(nn.Module):
 
     # ---------------------------------------------------------------- diagnostics & restart
     def diagnostics(self, state: ParticleState, *, step: int, dt: float) -> dict:
-        """Kinetic energy [J (per m in 2D)], fluid mass [kg], max speed [m/s] (host values)."""
+        """Kinetic energy [J (per m in 2D)], fluid mass [kg], max speed [m/s] (host values),
+        and the scheme's own columns where it defines ``diagnostics(state) -> dict``."""
         f = state.kind == FLUID
         m = state.m[f]
         v2 = (state.v[f] ** 2).sum(-1)
@@ -352,7 +353,7 @@ class Simulation(nn.Module):
                 [self.domain.allreduce(vals[:2], "sum"), self.domain.allreduce(vals[2:], "max")]
             )
         ke, mass, vmax = vals.tolist()
-        return {
+        out = {
             "t": state.t,
             "step": step,
             "dt": dt,
@@ -362,6 +363,10 @@ class Simulation(nn.Module):
             "n_lost": self.n_lost,
             "n_spray": self.n_spray,
         }
+        scheme_diagnostics = getattr(self.scheme, "diagnostics", None)
+        if callable(scheme_diagnostics):  # a scheme's own series (convection: nusselt, vrms)
+            out.update(scheme_diagnostics(state))
+        return out
 
     def snapshot(self, step: int, schedule: dict) -> dict:
         """Everything of a checkpoint but the state, as of now: step count, output schedule,

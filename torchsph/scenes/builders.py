@@ -354,3 +354,6 @@ SNAP_KEYS = {"H", "W", "L", "tank_length", "tank_height", "width"}
 from .viscous import SCENES as _VISCOUS_SCENES  # noqa: E402  (couette, narrow_channel, step_tank, viscous_gravity_current)
 
 SCENES.update(_VISCOUS_SCENES)
+from .convection import SCENES as _CONVECTION_SCENES  # noqa: E402  (convection: Blankenbach)
+
+SCENES.update(_CONVECTION_SCENES)

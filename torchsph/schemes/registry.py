@@ -12,6 +12,7 @@ SCHEMES = {
     "wcsph": "torchsph.schemes.wcsph",  # explicit weakly compressible SPH
     "isph": "torchsph.schemes.isph",  # projection incompressible SPH
     "vms": "torchsph.schemes.vms",  # velocity-pressure monolithic implicit, VMS-stabilised
+    "stokes": "torchsph.schemes.stokes",  # Stokes limit of vms + heat equation (convection)
 }
 
 

@@ -1,0 +1,16 @@
+# @package _global_
+# Blankenbach et al. (1989) case 2a: Ra = 1e4, eta = exp(-ln(1000) T), steady Nu = 10.0660,
+# Vrms = 480.4334. torchsph experiment=blankenbach_2a
+defaults:
+  - override /scene: convection
+  - override /scheme: stokes
+  - override /solver: mg_fgmres
+scene:
+  Ra: 1.0e+4
+  gamma: 6.907755279  # ln(1000)
+  dx: 0.015625       # 64 x 64 particles
+  t_end: 0.3
+scheme:
+  stop_at_steady: true
+output:
+  every: 0.002

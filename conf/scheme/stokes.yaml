@@ -1,0 +1,21 @@
+# Thermal convection at infinite Prandtl number: the Stokes limit of the VMS scheme (no
+# inertia; A11 = -div(eta (grad u + grad u^T)); tau = h_e^2 / (c1 eta), the VMS tau as
+# rho/dt -> 0) with the heat equation (implicit diffusion by MG-CG, AB2 advection).
+# Runs scene=convection (mirror-ghost free-slip walls). Solver: FGMRES + block preconditioner
+# (its multigrid sweeps come from the solver group).
+name: stokes           # scheme name (fixed for this file)
+particles: eulerian    # eulerian: particles fixed on the lattice, u . grad T in the heat equation (the only mode built)
+c1: 4.0                # tau = h_e^2 / (c1 eta) (the VMS viscous constant)
+h_e: null              # element length; null = diameter of the circle with one neighbour cell's area (as vms)
+dt: null               # fixed time step (diffusion units); null = adaptive dt = cfl dx / |u|max
+cfl: 0.6               # advective CFL number of the adaptive step (|u|max = sqrt(d) max |u_k|)
+dt_max: null           # largest adaptive step; null = no cap
+rtol: 1.0e-6           # FGMRES relative tolerance of the Stokes solve (warm-started)
+maxiter: 400           # FGMRES iteration limit
+restart: 50            # FGMRES restart length
+velocity_block: multigrid  # A11 preconditioner: multigrid (one V-cycle per component) | jacobi
+transpose: true        # include the grad u^T grad eta term (temperature-dependent viscosity)
+precond_every: 10      # rebuild the block preconditioner every this many steps when eta depends on T
+steady_window: 0.02    # steady-state detector: time window (diffusion units)
+steady_tol: 1.0e-4     # steady once (max - min) / mean of Nu and Vrms over the window is below this
+stop_at_steady: false  # true: end the run once steady (before scene.t_end)

@@ -1,0 +1,85 @@
+"""Stokes limit of the VMS scheme (torchsph/schemes/stokes): the assembled operator against
+its matrix-free oracle, a manufactured free-slip solution (second order), and the block
+solve's iteration count at a viscosity contrast of 1e3."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchsph.linalg import gmres
+from torchsph.schemes.stokes import StokesPreconditioner, StokesSystem
+from torchsph.schemes.stokes.standalone import build
+
+
+def _system(n: int, case: str = "1a", amplitude: float = 0.0):
+    scheme, state = build(n, case)
+    state, pairs = scheme.neighbours.update(state)
+    if amplitude:
+        x, z = state.x[:, 0], state.x[:, 1]
+        T = (1 - z) + amplitude * torch.cos(math.pi * x) * torch.sin(math.pi * z)
+        state = state.with_extra(T=T)
+    _, ops, _ = scheme.geometry(state, pairs)
+    T_full, *_ = scheme.temperature(state)
+    return scheme, state, pairs, ops, T_full
+
+
+def test_assembled_operator_equals_matrix_free():
+    """The CSR block operator (the fast path) equals the pair passes, variable viscosity."""
+    scheme, state, _, ops, T_full = _system(8, "2a", amplitude=0.3)
+    sysm = scheme.stokes_system(state, ops, T_full)
+    assert sysm.grad_eta is not None  # the transpose term is exercised
+    dense = sysm.to_dense()
+    sysm.assemble()
+    err = (sysm.to_dense() - dense).abs().max() / dense.abs().max()
+    assert err < 1e-13
+
+
+def _manufactured_error(n: int) -> float:
+    """u = curl of psi = sin(pi x) sin(pi z) (free slip on the unit square), eta = 1,
+    f = -lap u = 2 pi^2 u, p = 0: the max velocity error relative to max |u|."""
+    scheme, state, pairs, ops, _ = _system(n)
+    x = state.x
+    pi = math.pi
+    u = torch.stack(
+        [pi * torch.sin(pi * x[:, 0]) * torch.cos(pi * x[:, 1]),
+         -pi * torch.cos(pi * x[:, 0]) * torch.sin(pi * x[:, 1])], dim=1,
+    )  # fmt: skip
+    f = 2 * pi**2 * u
+    V = state.m / state.rho
+    eta = torch.ones_like(V)
+    h = scheme.neighbours.kernel.h
+    sysm = StokesSystem(
+        ops, eta, f[ops.fidx], torch.zeros_like(V), V, h=h, h_e=2.5 * h, force_full=f
+    )
+    sysm.assemble()
+    M = StokesPreconditioner(sysm, pairs, scheme.neighbours.nl.grid, state.x)
+    res = gmres(sysm, sysm.rhs(), M=M, rtol=1e-10, maxiter=300, restart=60)
+    assert res.converged
+    U, _ = sysm.unpack(res.x)
+    return float((U - u[ops.fidx]).abs().max() / u.abs().max())
+
+
+def test_manufactured_free_slip_solution_second_order():
+    e16, e32 = _manufactured_error(16), _manufactured_error(32)
+    order = math.log2(e16 / e32)
+    assert e32 < 5e-3, (e16, e32)
+    assert order > 1.7, (e16, e32, order)
+
+
+@pytest.mark.parametrize("n", [16, 32])
+def test_block_solve_iterations_bounded_at_contrast_1e3(n):
+    """eta = exp(-ln(1000) T) (contrast 1e3 across the box, case 2a) from a cold start:
+    FGMRES with the block preconditioner reaches 1e-8 in a bounded number of iterations
+    (measured 44 at 16^2 and 47 at 32^2; the bound allows for the growth with n)."""
+    scheme, state, pairs, ops, T_full = _system(n, "2a", amplitude=0.1)
+    eta = torch.exp(-math.log(1000.0) * T_full)
+    assert float(eta.max() / eta.min()) > 900.0
+    sysm = scheme.stokes_system(state, ops, T_full)
+    sysm.assemble()
+    M = StokesPreconditioner(sysm, pairs, scheme.neighbours.nl.grid, state.x)
+    res = gmres(sysm, sysm.rhs(), M=M, rtol=1e-8, maxiter=400, restart=100)
+    assert res.converged
+    assert res.iterations <= 80, res.iterations

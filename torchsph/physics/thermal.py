@@ -1,0 +1,266 @@
+"""Temperature: Boussinesq buoyancy, temperature-dependent viscosity, implicit heat
+diffusion, advection and the convection diagnostics (written once, used by the schemes).
+
+Equations (dimensional; the non-dimensional Blankenbach form has rho0 = 1, kappa = 1,
+eta0 = 1, d = 1 and rho0 alpha |g| = Ra, time in diffusion units d^2 / kappa):
+
+    rho(T)  = rho0 (1 - alpha (T - T0))                  Boussinesq density [kg/m^3]
+    f_b     = (rho(T) - rho0) g = -rho0 alpha (T - T0) g  buoyancy force density [N/m^3]
+    eta(T)  = eta0 exp(-gamma T)                         viscosity [Pa s] (2a: gamma = ln 1000)
+    dT/dt + u . grad T = kappa lap T                     heat equation [K/s]
+
+Temperature is the per-particle extra ``state.extra['T']`` (N,) [K] (walls hold their
+mirror-ghost values). Walls (``ThermalWalls``): per axis and face ``fixed`` (T = T_w: the
+ghost T_g = 2 T_w - T_src) or ``insulating`` (zero flux: T_g = T_src), on the mirror
+lattice of :mod:`torchsph.physics.mirror`.
+
+Time step of the heat equation (:func:`heat_step`): implicit Euler diffusion, the advection
+term extrapolated (Adams-Bashforth 2, Ascher, Ruuth & Wetton 1995 SBDF1/AB2 type):
+
+    (T^{n+1} - T^n) / dt - kappa L T^{n+1} = -(3/2 a^n - 1/2 a^{n-1}),  a = u . G T
+
+solved by CG on V (I - dt kappa L) (SPD on the mirrored lattice) preconditioned by one
+background-cell multigrid V-cycle (:class:`~torchsph.linalg.BackgroundCellMultigrid` on the
+VMS :class:`~torchsph.schemes.vms.ShiftedLaplacian` structure). Its fixed point is the
+exact discrete steady state L T = a.
+
+Diagnostics (Blankenbach et al. 1989, GJI 98:23): Nusselt number at the top
+Nu = -<dT/dz>_top / <T>_bottom (second-order one-sided difference from the first two
+particle rows), Vrms = sqrt(<|u|^2>_V) over the box, mean temperature <T>_V.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from ..linalg import BackgroundCellMultigrid, ParticleLaplacian, cg
+from .mirror import MirroredOperators, MirrorMap
+
+__all__ = [
+    "SteadyState",
+    "ThermalWalls",
+    "boussinesq_force",
+    "boussinesq_density",
+    "convection_diagnostics",
+    "heat_step",
+    "temperature_ghosts",
+    "viscosity",
+    "wall_heat_flux",
+]
+
+WALL_KINDS = ("fixed", "insulating")
+
+
+def boussinesq_density(T: torch.Tensor, *, rho0: float, alpha: float, T0: float = 0.0):
+    """rho(T) = rho0 (1 - alpha (T - T0)) (N,) [kg/m^3] for T (N,) [K]."""
+    return rho0 * (1.0 - alpha * (T - T0))
+
+
+def boussinesq_force(T: torch.Tensor, gravity, *, rho0: float, alpha: float, T0: float = 0.0):
+    """f_b = -rho0 alpha (T - T0) g (N, d) [N/m^3]; gravity (d,) [m/s^2]."""
+    g = torch.as_tensor(gravity, device=T.device, dtype=T.dtype)
+    return -rho0 * alpha * (T - T0)[:, None] * g[None, :]
+
+
+def viscosity(T: torch.Tensor, *, eta0: float = 1.0, gamma: float = 0.0) -> torch.Tensor:
+    """eta(T) = eta0 exp(-gamma T) (N,) [Pa s] (Blankenbach 2a: gamma = ln 1000)."""
+    if gamma == 0.0:
+        return torch.full_like(T, eta0)
+    return eta0 * torch.exp(-gamma * T)
+
+
+@dataclass(frozen=True)
+class ThermalWalls:
+    """Per axis a (lower, upper) pair of faces, each ``("fixed", T_w)`` or
+    ``("insulating", None)``. Blankenbach box: x insulating, z bottom 1 and top 0."""
+
+    faces: tuple
+
+    def __post_init__(self):
+        for pair in self.faces:
+            for kind, _ in pair:
+                if kind not in WALL_KINDS:
+                    raise ValueError(f"thermal wall kind {kind!r}: allowed {WALL_KINDS}")
+
+    @classmethod
+    def box(cls, dim: int, *, bottom: float = 1.0, top: float = 0.0) -> ThermalWalls:
+        side = (("insulating", None), ("insulating", None))
+        vert = (("fixed", float(bottom)), ("fixed", float(top)))
+        return cls(faces=tuple([side] * (dim - 1) + [vert]))
+
+
+def temperature_ghosts(mm: MirrorMap, walls: ThermalWalls):
+    """The ghost map (S, C) (N,) of T: fixed faces odd about T_w, insulating even.
+
+    A ghost across several faces composes the reflections (f -> s f + c per face)."""
+    N = mm.src.shape[0]
+    S = torch.ones(N, dtype=mm.dist.dtype, device=mm.dist.device)
+    C = torch.zeros_like(S)
+    for a, pair in enumerate(walls.faces):
+        for side, (kind, Tw) in zip((-1, 1), pair):
+            if kind != "fixed":
+                continue
+            hit = mm.face[:, a] == side
+            S = torch.where(hit, -S, S)
+            C = torch.where(hit, 2.0 * Tw - C, C)
+    return S, C
+
+
+def advection(ops: MirroredOperators, U: torch.Tensor, T: torch.Tensor, S, C) -> torch.Tensor:
+    """a = u . G T (n_f,) for fluid velocities U (n_f, d) and temperatures T (n_f,)."""
+    return (U * ops.gradient(T, S, C)).sum(-1)
+
+
+def _heat_multigrid(ops: MirroredOperators, pairs, V, S, grid, x, dtk: float, mg: dict):
+    """One V-cycle on V + dt kappa V (-L): odd ghosts Dirichlet (coupling doubled for the
+    mirrored value), even ghosts dropped (Neumann by truncation)."""
+    from ..operators import morris_weights
+    from ..schemes.vms import ShiftedLaplacian
+
+    fluid = ops.mm.fluid
+    odd = (S < 0) & ~fluid
+    a = morris_weights(V, pairs) * ops.c_row.mean()
+    a = torch.where(odd[pairs.j], 2.0 * a, a)
+    lap = ParticleLaplacian(
+        pairs.i, pairs.j, a, V, dirichlet=odd, active=fluid | odd, isolated="ignore"
+    )
+    return BackgroundCellMultigrid(ShiftedLaplacian(lap, V[lap.index], dtk), grid, x, **mg)
+
+
+@dataclass
+class HeatSolve:
+    """Statistics of one implicit diffusion solve."""
+
+    iterations: int = 0
+    residual: float = 0.0
+    converged: bool = True
+    info: dict = field(default_factory=dict)
+
+
+def heat_step(
+    ops: MirroredOperators,
+    T: torch.Tensor,
+    adv: torch.Tensor,
+    adv_prev: torch.Tensor | None,
+    S: torch.Tensor,
+    C: torch.Tensor,
+    *,
+    dt: float,
+    kappa: float,
+    V: torch.Tensor,
+    precond=None,
+    rtol: float = 1e-10,
+):
+    """T^{n+1} (n_f,) from T^n (n_f,) and the advection terms a^n, a^{n-1} (n_f,) (None:
+    first step, a^n alone): V (T - dt kappa L T) = V (T^n - dt a*) + dt kappa V L(ghost C).
+
+    ``precond``: a preconditioner of V (I - dt kappa L) (:func:`_heat_multigrid`) or None.
+    Returns (T^{n+1}, HeatSolve)."""
+    Vf = V[ops.fidx]
+    dtk = dt * kappa
+    a_star = adv if adv_prev is None else 1.5 * adv - 0.5 * adv_prev
+
+    def apply(t):
+        return Vf * (t - dtk * ops.laplacian(t, S))
+
+    lift = dtk * (ops.laplacian(torch.zeros_like(T), S, C))  # the ghosts' constants
+    b = Vf * (T - dt * a_star + lift)
+    res = cg(apply, b, x0=T, M=precond, rtol=rtol, maxiter=500)
+    return res.x, HeatSolve(int(res.iterations), float(res.residual_history[-1] / max(res.b_norm, 1e-300)), bool(res.converged))
+
+
+def convection_diagnostics(
+    x_f: torch.Tensor, T_f: torch.Tensor, U_f: torch.Tensor, V_f: torch.Tensor, *, dx, lo, hi,
+    T_bottom: float = 1.0, T_top: float = 0.0, top_flux: torch.Tensor | None = None,
+) -> dict:  # fmt: skip
+    """Nusselt number at the top, Vrms and mean temperature of a lattice box (host floats).
+
+    ``nusselt``: top_flux depth / (width (T_bottom - T_top)) with ``top_flux`` the scheme's
+    heat flux through the top (:func:`wall_heat_flux`); without it, and always as
+    ``nusselt_gradient``: Nu = mean_x (9 T_1 - T_2 - 8 T_top) / (3 dx) / (T_bottom - T_top) (T_1, T_2 the rows
+    dx/2 and 3 dx/2 below the top: the quadratic through them and the wall value, second
+    order); Nu_volume = 1 + <w T>_V depth / (T_bottom - T_top) (the depth-averaged heat
+    flux, equal to Nu at steady state); Vrms = sqrt(sum V |u|^2 / sum V) [velocity units];
+    mean T = sum V T / sum V."""
+    z = x_f[:, -1]
+    top = hi[-1]
+    r1 = (z > top - dx) & (z < top)
+    r2 = (z > top - 2 * dx) & (z < top - dx)
+    n1, n2 = int(r1.sum()), int(r2.sum())
+    if n1 == 0 or n1 != n2:
+        raise ValueError(f"convection_diagnostics: top rows hold {n1} and {n2} particles")
+    flux = (9.0 * T_f[r1].mean() - T_f[r2].mean() - 8.0 * T_top) / (3.0 * dx)
+    area = math.prod(hi[a] - lo[a] for a in range(len(lo)))
+    vol = V_f.sum()
+    vrms = torch.sqrt((V_f * (U_f**2).sum(-1)).sum() / vol)
+    mean_T = (V_f * T_f).sum() / vol
+    depth, dT = hi[-1] - lo[-1], T_bottom - T_top
+    width = area / depth
+    nu_grad = flux * depth / dT
+    nu = nu_grad if top_flux is None else top_flux * depth / (width * dT)
+    # depth-averaged vertical heat flux: Nu = (<w T> - <dT/dz>) depth / dT, <dT/dz> = -dT/depth
+    nu_vol = ((V_f * U_f[:, -1] * T_f).sum() / vol) * depth / dT + 1.0
+    out = torch.stack([nu, nu_grad, nu_vol, vrms, mean_T, vol / area])
+    nu_v, nu_g, nu_vv, vrms_v, mt, fill = out.tolist()
+    return {
+        "nusselt": nu_v,
+        "nusselt_gradient": nu_g,
+        "nusselt_volume": nu_vv,
+        "vrms": vrms_v,
+        "mean_temperature": mt,
+        "volume_fraction": fill,
+    }
+
+
+def wall_heat_flux(
+    ops: MirroredOperators, T: torch.Tensor, S, C, V: torch.Tensor, *, axis: int, side: int
+) -> torch.Tensor:
+    """Heat leaving through one face (per unit kappa) as the scheme carries it: the pairs
+    of the diffusion operator that cross the face, Q = -sum_{i, g beyond} V_i a_ig (T_i -
+    T_g) (a_ig <= 0, renormalised Morris; the interior pairs cancel in sum V L T, so these
+    are the discrete boundary flux of the heat equation). T (n_f,); a 0-d tensor [K m^(d-1)]."""
+    beyond = (ops.mm.face[ops.j, axis] == side).to(T.dtype)
+    Tj = ops.pair_values(T, S, C)
+    return -(V[ops.i] * ops.a * (T[ops.row] - Tj) * beyond).sum()
+
+
+class SteadyState:
+    """Steady-state detector: steady once the relative change (max - min) / |mean| of every
+    watched series over the last ``window`` time units is below ``tol`` (the samples must
+    span the whole window).
+
+    ``push(values: dict, t: float) -> bool``; ``change`` holds the last relative changes."""
+
+    def __init__(self, names=("nusselt", "vrms"), *, window: float = 0.02, tol: float = 1e-4):
+        if not window > 0:
+            raise ValueError(f"SteadyState: window = {window}, expected > 0")
+        self.names, self.window, self.tol = tuple(names), float(window), float(tol)
+        self.times: list[float] = []
+        self.history: dict[str, list] = {n: [] for n in self.names}
+        self.change: dict[str, float] = {n: math.nan for n in self.names}
+
+    def push(self, values: dict, t: float) -> bool:
+        self.times.append(float(t))
+        for n in self.names:
+            self.history[n].append(float(values[n]))
+        # keep the newest samples spanning the window (and one sample before it)
+        k = 0
+        while k + 1 < len(self.times) and self.times[k + 1] <= t - self.window:
+            k += 1
+        if k:
+            del self.times[:k]
+            for h in self.history.values():
+                del h[:k]
+        return self.steady
+
+    @property
+    def steady(self) -> bool:
+        if len(self.times) < 2 or self.times[-1] - self.times[0] < self.window:
+            return False
+        for n, h in self.history.items():
+            m = sum(h) / len(h)
+            self.change[n] = (max(h) - min(h)) / max(abs(m), 1e-300)
+        return all(c < self.tol for c in self.change.values())

@@ -1,0 +1,61 @@
+"""The ``scheme=stokes`` config group: its keys (declared once) and the builder."""
+
+from __future__ import annotations
+
+from ...config.keys import NONNEG, POS, ConfigError, boolean, integer, number, string
+from ...physics.thermal import ThermalWalls
+from .scheme import Stokes
+
+__all__ = ["CONFIG_KEYS", "cross_check", "from_config"]
+
+CONFIG_KEYS = {
+    "name": string({"stokes"}),
+    "particles": string({"eulerian"}),
+    "c1": number(*POS),
+    "h_e": number(*POS, nullable=True),
+    "dt": number(*POS, nullable=True),
+    "cfl": number(lambda v: 0 < v <= 1, "a number in (0, 1]"),
+    "dt_max": number(*POS, nullable=True),
+    "rtol": number(lambda v: 0 < v < 1, "a number in (0, 1)"),
+    "maxiter": integer(*POS),
+    "restart": integer(*POS),
+    "velocity_block": string({"multigrid", "jacobi"}),
+    "transpose": boolean(),
+    "precond_every": integer(*POS),
+    "steady_window": number(*POS),
+    "steady_tol": number(*NONNEG),
+    "stop_at_steady": boolean(),
+}
+
+
+def cross_check(cfg: dict) -> None:
+    """stokes runs the ``convection`` scene only (mirror-ghost lattice box, temperature)."""
+    if cfg["scene"]["name"] != "convection":
+        raise ConfigError(
+            f"scheme.name = stokes with scene.name = {cfg['scene']['name']!r}: "
+            "the Stokes scheme runs scene=convection only"
+        )
+
+
+def from_config(cfg: dict, *, neighbours, scene, solver=None) -> Stokes:
+    """Stokes from the validated scheme group (without ``name``) and the scene's info."""
+    kw = dict(cfg)
+    kw.pop("particles", None)
+    info = scene.info
+    mg = {}
+    if solver:
+        mg = {k: solver[k] for k in ("pre_sweeps", "post_sweeps", "omega") if k in solver}
+    return Stokes(
+        neighbours=neighbours,
+        box_lo=info["box_lo"],
+        box_hi=info["box_hi"],
+        dx=scene.dx,
+        gravity=scene.gravity,
+        rho0=scene.rho0,
+        alpha=info["alpha"],
+        kappa=info["kappa"],
+        gamma=info["gamma"],
+        walls=ThermalWalls.box(scene.dim, bottom=info["T_bottom"], top=info["T_top"]),
+        mg_options=mg,
+        **kw,
+    )

@@ -1,0 +1,280 @@
+"""Thermal convection at infinite Prandtl number: the Stokes limit of the VMS scheme plus
+the heat equation (:mod:`torchsph.physics.thermal`).
+
+One step of dt (diffusion units in the non-dimensional scene):
+
+1. eta^n = eta(T^n), f^n = Boussinesq buoyancy of T^n; the Stokes block system
+   (:mod:`.system`, tau = h_e^2 / (c1 eta): the VMS tau as rho/dt -> 0) solved by FGMRES
+   right-preconditioned by :class:`.preconditioner.StokesPreconditioner`, warm-started
+   from the previous velocity and pressure: u^n, p^n;
+2. T^{n+1} by :func:`torchsph.physics.thermal.heat_step` (implicit diffusion, AB2
+   advection u^n . G T^n with variable-step weights).
+
+Particles: ``particles = eulerian`` (the only mode built): the particles stay on their
+lattice and the advection term u . grad T enters the heat equation. At infinite Prandtl
+number the steady Blankenbach flows need no particle transport; fixed particles keep the
+lattice (and its mirror-ghost walls) exact, so the operators stay second order and the
+particle distribution never degrades. The state's ``v`` holds u^n (the velocity of the
+temperature the step started from), ``extra['T']`` T^{n+1} with its ghost values.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import torch
+
+from ...linalg import gmres
+from ...physics.mirror import MirroredOperators, mirror_map
+from ...physics.thermal import (
+    ThermalWalls,
+    _heat_multigrid,
+    advection,
+    boussinesq_force,
+    convection_diagnostics,
+    heat_step,
+    temperature_ghosts,
+    viscosity,
+    wall_heat_flux,
+    SteadyState,
+)
+from ...state import FLUID, ParticleState
+from ..base import Contract, Scheme, SolveRecord
+from ..vms import element_length
+from .preconditioner import StokesPreconditioner
+from .system import StokesSystem
+
+__all__ = ["Stokes"]
+
+
+class Stokes(Scheme):
+    """Infinite-Prandtl thermal convection (module doc). Constants only.
+
+    Args:
+        neighbours: the run's :class:`~torchsph.neighbourhood.Neighbourhood`.
+        box_lo, box_hi: the fluid box [m]. dx: lattice spacing [m]. gravity: (d,) [m/s^2].
+        rho0, alpha, T0: Boussinesq constants. kappa: thermal diffusivity [m^2/s].
+        eta0, gamma: eta = eta0 exp(-gamma T). walls: :class:`ThermalWalls`.
+        c1: tau constant; h_e: element length [m] (None: one cell's circle diameter).
+        dt, cfl, dt_max: fixed step, or dt = cfl dx / |u|max capped by dt_max [s].
+        rtol, maxiter: FGMRES tolerance and iteration limit; restart: its restart length.
+        velocity_block: 'multigrid' | 'jacobi'. mg_options: multigrid keyword arguments.
+        steady_window, steady_tol, stop_at_steady: the steady-state detector over the
+            per-step (Nu, Vrms) in a time window [s] and whether it ends the run
+            (``finished``).
+        transpose: the grad u^T grad eta term. precond_every: preconditioner rebuild period
+            in steps with a temperature-dependent viscosity.
+    """
+
+    def __init__(
+        self, *, neighbours, box_lo, box_hi, dx: float, gravity, rho0=1.0, alpha=1.0, T0=0.0,
+        kappa=1.0, eta0=1.0, gamma=0.0, walls: ThermalWalls | None = None, c1=4.0, h_e=None,
+        dt=None, cfl=0.6, dt_max=None, u_floor=1.0, rtol=1e-6, maxiter=400, restart=50,
+        velocity_block="multigrid", mg_options=None, steady_window=0.02, steady_tol=1e-4,
+        stop_at_steady=False, transpose=True, precond_every=10,
+    ):  # fmt: skip
+        super().__init__()
+        self.neighbours = neighbours
+        self.box_lo, self.box_hi, self.dx = list(box_lo), list(box_hi), float(dx)
+        self.register_buffer("gravity", torch.as_tensor(gravity, dtype=torch.float64))
+        self.rho0, self.alpha, self.T0, self.kappa = rho0, alpha, T0, kappa
+        self.eta0, self.gamma = eta0, gamma
+        self.walls = walls or ThermalWalls.box(len(box_lo))
+        self.c1, self.h_e = c1, h_e
+        self.dt_fixed, self.cfl, self.dt_max, self.u_floor = dt, cfl, dt_max, u_floor
+        self.rtol, self.maxiter, self.restart = rtol, maxiter, restart
+        self.velocity_block, self.mg_options = velocity_block, dict(mg_options or {})
+        self.transpose = transpose
+        self.detector = SteadyState(window=steady_window, tol=steady_tol)
+        self.stop_at_steady = stop_at_steady
+        self.finished = False
+        self._geom = None  # (version, mirror map, operators, T ghost map)
+        self._heat_mg = None  # (version, dt, multigrid)
+        self._dt_prev = None
+        self._precond = None  # (version, step, preconditioner)
+        self._matrix = None  # (version, CSR operator, its sparsity pattern)
+        self._n_steps = 0
+        self.precond_every = int(precond_every)
+        self._record = SolveRecord()
+
+    @property
+    def contract(self) -> Contract:
+        return Contract(
+            name="stokes",
+            reads=frozenset({"x", "v", "p", "m", "rho", "kind", "T", "T_adv"}),
+            writes=frozenset({"v", "p", "T", "T_adv"}),
+            distributed="collective",
+            implicit=True,
+        )
+
+    @property
+    def last_solve(self) -> SolveRecord:
+        return self._record
+
+    def checkpoint_state(self) -> dict:
+        return {"dt_prev": self._dt_prev}
+
+    def restored(self, saved: dict) -> None:
+        self._dt_prev = saved.get("dt_prev")
+
+    # ------------------------------------------------------------------ geometry
+    def geometry(self, state: ParticleState, pairs):
+        """Mirror map, fluid-row operators and the T ghost map, once per neighbour build."""
+        ver = self.neighbours.version
+        if self._geom is None or self._geom[0] != ver:
+            mm = mirror_map(state.x, state.kind, self.box_lo, self.box_hi, self.dx)
+            V = state.m / state.rho
+            ops = MirroredOperators(pairs, V, mm, self.neighbours.kernel.support)
+            self._geom = (ver, mm, ops, temperature_ghosts(mm, self.walls))
+        return self._geom[1:]
+
+    def temperature(self, state: ParticleState):
+        """(T full (N,) with ghosts, T fluid (n_f,), ghost map (S, C))."""
+        _, ops, (S, C) = self._geom[1:]
+        T_f = state.extra["T"][ops.fidx]
+        mm = self._geom[1]
+        T_full = mm.extend(torch.zeros_like(state.extra["T"]).index_copy(0, ops.fidx, T_f), S, C)
+        return T_full, T_f, S, C
+
+    # ------------------------------------------------------------------ Stokes solve
+    def stokes_system(self, state: ParticleState, ops, T_full: torch.Tensor) -> StokesSystem:
+        """The block system of temperature T_full (N,) (ghosts included)."""
+        mm = ops.mm
+        eta = viscosity(T_full, eta0=self.eta0, gamma=self.gamma)
+        g = self.gravity.to(T_full)
+        kw = dict(rho0=self.rho0, alpha=self.alpha, T0=self.T0)
+        force = boussinesq_force(T_full[ops.fidx], g, **kw)
+        T_mid = 0.5 * (T_full + T_full[mm.src])  # the wall temperature on the mirror line
+        p_const = (boussinesq_force(T_mid, g, **kw) * mm.dist).sum(-1)
+        h = self.neighbours.kernel.h
+        h_e = self.h_e or element_length(self.neighbours.nl.grid.cell_size, state.dim)
+        return StokesSystem(
+            ops, eta, force, p_const, state.m / state.rho, h=h, h_e=h_e, c1=self.c1,
+            eta_ref=self.eta0, transpose=self.transpose,
+            force_full=boussinesq_force(T_full, g, **kw),
+        )  # fmt: skip
+
+    def solve_stokes(self, state: ParticleState, pairs, ops, T_full):
+        """(system, U (n_f, d), P (n_f,), solve statistics)."""
+        t0 = time.perf_counter()
+        sysm = self.stokes_system(state, ops, T_full)
+        ver = self.neighbours.version
+        cache = self._matrix
+        if cache is not None and cache[0] == ver and self.gamma == 0.0:
+            sysm.A = cache[1]  # constant viscosity: the operator does not depend on T
+        else:
+            pattern = cache[2] if cache is not None and cache[0] == ver else {}
+            self._matrix = (ver, sysm.assemble(pattern), pattern)
+        M = self.preconditioner(state, pairs, sysm)
+        x0 = sysm.pack(state.v[ops.fidx], state.p[ops.fidx])
+        b = sysm.rhs()
+        res = gmres(sysm, b, x0=x0, M=M, rtol=self.rtol, maxiter=self.maxiter, restart=self.restart)
+        U, P = sysm.unpack(res.x)
+        stats = {
+            "iterations": int(res.iterations),
+            "residual": float(res.residual_history[-1] / max(res.b_norm, 1e-300)),
+            "converged": bool(res.converged),
+            "seconds": time.perf_counter() - t0,
+        }
+        return sysm, U, P, stats
+
+    def preconditioner(self, state, pairs, sysm) -> StokesPreconditioner:
+        """The block preconditioner, rebuilt on a new neighbour list and, with a
+        temperature-dependent viscosity, every ``precond_every`` steps (its viscosities
+        may lag: it only has to be spectrally close)."""
+        ver = self.neighbours.version
+        pc = self._precond
+        stale = pc is None or pc[0] != ver
+        if not stale and self.gamma != 0.0:
+            stale = self._n_steps - pc[1] >= self.precond_every
+        if stale:
+            M = StokesPreconditioner(
+                sysm, pairs, self.neighbours.nl.grid, state.x,
+                velocity=self.velocity_block, mg_options=self.mg_options,
+            )  # fmt: skip
+            self._precond = pc = (ver, self._n_steps, M)
+        return pc[2]
+
+    # ------------------------------------------------------------------ step
+    def initialise(self, state: ParticleState) -> ParticleState:
+        state, _ = self.neighbours.update(state)
+        return state
+
+    def step(self, state: ParticleState, dt: float) -> ParticleState:
+        """One step (module doc): Stokes solve at T^n, then T^{n+1}."""
+        state, pairs = self.neighbours.update(state)
+        mm, ops, _ = self.geometry(state, pairs)
+        T_full, T_f, S, C = self.temperature(state)
+        sysm, U, P, stats = self.solve_stokes(state, pairs, ops, T_full)
+        adv = advection(ops, U, T_f, S, C)
+        prev = state.extra.get("T_adv")
+        a_star = adv
+        if prev is not None and self._dt_prev is not None:
+            w = dt / self._dt_prev  # variable-step AB2: (1 + w/2) a^n - (w/2) a^{n-1}
+            a_star = (1.0 + 0.5 * w) * adv - 0.5 * w * prev[ops.fidx]
+        T_new, hs = heat_step(
+            ops, T_f, a_star, None, S, C, dt=dt, kappa=self.kappa, V=state.m / state.rho,
+            precond=self.heat_multigrid(state, pairs, ops, S, dt),
+        )  # fmt: skip
+        self._dt_prev = dt
+        self._n_steps += 1
+        stats.update(heat_iterations=hs.iterations, heat_residual=hs.residual)
+        self._record = SolveRecord(stats)
+        N = state.n
+        T_out = mm.extend(torch.zeros(N, dtype=T_new.dtype, device=T_new.device).index_copy(
+            0, ops.fidx, T_new), S, C)  # fmt: skip
+        adv_full = torch.zeros_like(T_out).index_copy(0, ops.fidx, adv)
+        out = state.replace(
+            v=sysm.velocity_ghosts(U), p=sysm.pressure_ghosts(P), t=state.t + dt
+        ).with_extra(T=T_out, T_adv=adv_full)
+        self._watch(out, ops)
+        return out
+
+    def heat_multigrid(self, state, pairs, ops, S, dt):
+        """The diffusion solve's V-cycle, rebuilt on a new list or when dt moved by more
+        than 25 % since its build (a preconditioner only)."""
+        ver = self.neighbours.version
+        mg = self._heat_mg
+        if mg is None or mg[0] != ver or not 0.8 < dt / mg[1] < 1.25:  # may lag dt a little
+            V = state.m / state.rho
+            grid = self.neighbours.nl.grid
+            cyc = _heat_multigrid(ops, pairs, V, S, grid, state.x, dt * self.kappa, self.mg_options)
+            self._heat_mg = mg = (ver, dt, cyc)
+        return mg[2]
+
+    # ------------------------------------------------------------------ diagnostics
+    def diagnostics(self, state: ParticleState) -> dict:
+        """Nusselt number, Vrms, mean temperature (:func:`convection_diagnostics`) and the
+        steady-state detector's relative changes (host floats)."""
+        f = state.kind == FLUID
+        top = None
+        if self._geom is not None and self._geom[1].src.shape[0] == state.n:
+            _, T_f, S, C = self.temperature(state)
+            ops = self._geom[2]
+            V = state.m / state.rho
+            top = wall_heat_flux(ops, T_f, S, C, V, axis=state.dim - 1, side=1) * self.kappa
+            top = top / self.kappa
+        out = convection_diagnostics(
+            state.x[f], state.extra["T"][f], state.v[f], (state.m / state.rho)[f],
+            dx=self.dx, lo=self.box_lo, hi=self.box_hi,
+            T_bottom=self.walls.faces[-1][0][1], T_top=self.walls.faces[-1][1][1],
+            top_flux=top,
+        )  # fmt: skip
+        out["steady"] = float(self.detector.steady)
+        for k, v in self.detector.change.items():
+            out[f"change_{k}"] = v
+        return out
+
+    def _watch(self, state: ParticleState, ops) -> None:
+        values = self.diagnostics(state)
+        if self.detector.push(values, state.t) and self.stop_at_steady:
+            self.finished = True
+
+    def stable_dt(self, state: ParticleState) -> float:
+        """dt = min(cfl dx / max(|u|max, u_floor), dt_max) (advection; diffusion implicit)."""
+        if self.dt_fixed is not None:
+            return float(self.dt_fixed)
+        vmax = float(state.v.abs().amax()) * math.sqrt(state.dim) if state.n else 0.0
+        dt = self.cfl * self.dx / max(vmax, self.u_floor)
+        return min(dt, self.dt_max) if self.dt_max is not None else dt
