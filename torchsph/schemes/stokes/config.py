@@ -57,5 +57,6 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> Stokes:
         gamma=info["gamma"],
         walls=ThermalWalls.box(scene.dim, bottom=info["T_bottom"], top=info["T_top"]),
         mg_options=mg,
+        u_floor=scene.u_ref,
         **kw,
     )

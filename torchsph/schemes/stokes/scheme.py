@@ -57,7 +57,9 @@ class Stokes(Scheme):
         rho0, alpha, T0: Boussinesq constants. kappa: thermal diffusivity [m^2/s].
         eta0, gamma: eta = eta0 exp(-gamma T). walls: :class:`ThermalWalls`.
         c1: tau constant; h_e: element length [m] (None: one cell's circle diameter).
-        dt, cfl, dt_max: fixed step, or dt = cfl dx / |u|max capped by dt_max [s].
+        dt, cfl, dt_max, u_floor: fixed step, or dt = cfl dx / max(|u|max, u_floor) capped
+            by dt_max [s] (u_floor: the scene's velocity scale, 0.5 sqrt(Ra) in the
+            non-dimensional box, so the spin-up from rest is resolved).
         rtol, maxiter: FGMRES tolerance and iteration limit; restart: its restart length.
         velocity_block: 'multigrid' | 'jacobi'. mg_options: multigrid keyword arguments.
         steady_window, steady_tol, stop_at_steady: the steady-state detector over the

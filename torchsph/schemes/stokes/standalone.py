@@ -23,12 +23,16 @@ from .scheme import Stokes
 __all__ = ["build", "refine", "run"]
 
 
-def build(n: int, case: str = "1a", *, kernel="quintic_spline", h_factor=1.3, **scheme_kw):
-    """(Stokes scheme, initial state) of Blankenbach ``case`` on n x n particles (float64)."""
+def build(
+    n: int, case: str = "1a", *, kernel="quintic_spline", h_factor=1.3, amplitude=0.01,
+    **scheme_kw,
+):  # fmt: skip
+    """(Stokes scheme, initial state) of Blankenbach ``case`` on n x n particles (float64);
+    ``amplitude``: the initial perturbation (Blankenbach: 0.01)."""
     Ra, gamma, _, _ = BLANKENBACH[case]
     dx = 1.0 / n
     kern = make_kernel(kernel, dim=2, h=h_factor * dx)
-    scene = convection(dx=dx, Ra=Ra, gamma=gamma, support=kern.support)
+    scene = convection(dx=dx, Ra=Ra, gamma=gamma, amplitude=amplitude, support=kern.support)
     search = NeighbourSearch(
         support=kern.support, lo=scene.lo, hi=scene.hi, periodic=scene.periodic,
         skin=0.1 * kern.support,
@@ -36,7 +40,8 @@ def build(n: int, case: str = "1a", *, kernel="quintic_spline", h_factor=1.3, **
     info = scene.info
     scheme = Stokes(
         neighbours=Neighbourhood(search, kern), box_lo=info["box_lo"], box_hi=info["box_hi"],
-        dx=dx, gravity=scene.gravity, gamma=gamma, walls=ThermalWalls.box(2), **scheme_kw,
+        dx=dx, gravity=scene.gravity, gamma=gamma, walls=ThermalWalls.box(2),
+        u_floor=scene.u_ref, **scheme_kw,
     )  # fmt: skip
     return scheme, scheme.initialise(scene.state)
 

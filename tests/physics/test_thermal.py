@@ -1,0 +1,119 @@
+"""Temperature physics (torchsph/physics/thermal.py, physics/mirror.py): mirror ghosts against
+reflected positions, the renormalised Laplacian's order, conduction kept exactly, the decay
+of a diffusion mode by the MG-CG implicit step, Boussinesq forms and the steady detector."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchsph.physics.thermal import (
+    SteadyState,
+    ThermalWalls,
+    _heat_multigrid,
+    boussinesq_density,
+    boussinesq_force,
+    heat_step,
+    temperature_ghosts,
+    viscosity,
+    wall_heat_flux,
+)
+from torchsph.schemes.stokes.standalone import build
+
+
+def _geometry(n: int):
+    scheme, state = build(n, "1a")
+    state, pairs = scheme.neighbours.update(state)
+    mm, ops, (S, C) = scheme.geometry(state, pairs)
+    return scheme, state, pairs, mm, ops, S, C
+
+
+def test_mirror_images_are_reflected_positions():
+    """Brute force: reflect each wall particle across the faces it lies beyond."""
+    _, state, _, mm, _, _, _ = _geometry(8)
+    x = state.x
+    ref = x.clone()
+    ref = torch.where(ref < 0, -ref, ref)
+    ref = torch.where(ref > 1, 2 - ref, ref)
+    assert torch.allclose(x[mm.src], ref, atol=1e-12)
+    assert bool((mm.src[mm.fluid] == torch.nonzero(mm.fluid).flatten()).all())
+
+
+def _laplacian_error(n: int) -> float:
+    _, state, _, mm, ops, _, _ = _geometry(n)
+    xf = state.x[ops.fidx]
+    g = torch.sin(math.pi * xf[:, 0]) * torch.sin(math.pi * xf[:, 1])  # odd at all faces
+    lap = ops.laplacian(g, mm.sign([True, True]))
+    return float((lap + 2 * math.pi**2 * g).abs().max() / (2 * math.pi**2))
+
+
+def test_renormalised_laplacian_second_order_with_mirror_ghosts():
+    e16, e32 = _laplacian_error(16), _laplacian_error(32)
+    assert math.log2(e16 / e32) > 1.8, (e16, e32)
+
+
+def test_conduction_profile_is_kept_and_nusselt_is_one():
+    scheme, state, pairs, mm, ops, S, C = _geometry(16)
+    V = state.m / state.rho
+    T = 1.0 - state.x[ops.fidx, 1]  # conduction: T = 1 - z
+    mg = _heat_multigrid(ops, pairs, V, S, scheme.neighbours.nl.grid, state.x, 1e-3, {})
+    T1, hs = heat_step(ops, T, torch.zeros_like(T), None, S, C, dt=1e-3, kappa=1.0, V=V,
+                       precond=mg)  # fmt: skip
+    assert hs.converged
+    assert float((T1 - T).abs().max()) < 1e-9
+    Q = wall_heat_flux(ops, T, S, C, V, axis=1, side=1)
+    assert abs(float(Q) - 1.0) < 1e-10
+
+
+def test_diffusion_mode_decays_at_its_rate_mgcg():
+    """T = (1 - z) + A cos(pi x) sin(pi z), u = 0: A(t) = A exp(-2 pi^2 t)."""
+    scheme, state, pairs, mm, ops, S, C = _geometry(16)
+    V = state.m / state.rho
+    xf = state.x[ops.fidx]
+    mode = torch.cos(math.pi * xf[:, 0]) * torch.sin(math.pi * xf[:, 1])
+    T = (1.0 - xf[:, 1]) + 0.1 * mode
+    dt, steps = 2.5e-4, 200
+    mg = _heat_multigrid(ops, pairs, V, S, scheme.neighbours.nl.grid, state.x, dt, {})
+    its = []
+    for _ in range(steps):
+        T, hs = heat_step(ops, T, torch.zeros_like(T), None, S, C, dt=dt, kappa=1.0, V=V,
+                          precond=mg)  # fmt: skip
+        its.append(hs.iterations)
+    amp = float(((T - (1.0 - xf[:, 1])) * mode).sum() / (mode * mode).sum())
+    exact = 0.1 * math.exp(-2 * math.pi**2 * dt * steps)
+    assert abs(amp / exact - 1.0) < 1.5e-2, amp / exact  # time and space errors at 16^2
+    assert max(its) <= 10
+
+
+def test_boussinesq_and_viscosity_forms():
+    T = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    rho = boussinesq_density(T, rho0=1000.0, alpha=2e-4, T0=0.5)
+    assert torch.allclose(rho, torch.tensor([1000.1, 1000.0, 999.9], dtype=torch.float64))
+    f = boussinesq_force(T, [0.0, -10.0], rho0=1.0, alpha=1.0)
+    assert torch.allclose(f[:, 1], 10.0 * T) and bool((f[:, 0] == 0).all())
+    eta = viscosity(T, gamma=math.log(1000.0))
+    assert math.isclose(float(eta[0] / eta[2]), 1000.0, rel_tol=1e-12)
+
+
+def test_steady_state_detector():
+    det = SteadyState(window=0.1, tol=1e-3)
+    for k in range(20):  # still rising
+        assert not det.push({"nusselt": 1.0 + 0.1 * k, "vrms": 1.0}, 0.01 * k)
+    for k in range(20, 40):  # flat from t = 0.2
+        det.push({"nusselt": 3.0, "vrms": 2.0}, 0.01 * k)
+    assert det.steady and det.change["nusselt"] < 1e-12
+    with pytest.raises(ValueError):
+        SteadyState(window=0.0)
+
+
+def test_temperature_ghosts_fixed_and_insulating():
+    _, state, _, mm, ops, S, C = _geometry(8)
+    T = mm.extend(1.0 - state.x[:, 1], S, C)  # the linear profile continues through the walls
+    assert torch.allclose(T, 1.0 - state.x[:, 1], atol=1e-12)
+    S2, C2 = temperature_ghosts(mm, ThermalWalls.box(2, bottom=2.0, top=-1.0))
+    T2 = mm.extend(2.0 - 3.0 * state.x[:, 1], S2, C2)  # another linear profile
+    assert torch.allclose(T2, 2.0 - 3.0 * state.x[:, 1], atol=1e-12)
+    side = (mm.face[:, 0] != 0) & (mm.face[:, 1] == 0)  # insulating sides: even images
+    assert bool((S2[side] == 1).all()) and bool((C2[side] == 0).all())
