@@ -2,8 +2,9 @@
 # e.g.  torchsph scene=taylor_green scheme=wcsph runtime.dtype=float64
 defaults:
   - scene: dam_break        # what to simulate: dam_break | hydrostatic | taylor_green | poiseuille |
-                            #   couette | narrow_channel | step_tank | viscous_gravity_current
-  - scheme: wcsph           # how: wcsph | isph | vms
+                            #   couette | narrow_channel | step_tank | viscous_gravity_current |
+                            #   convection (with scheme=stokes)
+  - scheme: wcsph           # how: wcsph | isph | vms | stokes (infinite-Prandtl convection)
   - solver: mgcg            # linear solver of implicit schemes: mgcg | jacobi_cg | mg_fgmres
   - kernel: quintic_spline  # smoothing kernel and smoothing length
   - neighbours: default     # cell-list neighbour search settings

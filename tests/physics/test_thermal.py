@@ -12,9 +12,9 @@ import torch
 from torchsph.physics.thermal import (
     SteadyState,
     ThermalWalls,
-    _heat_multigrid,
     boussinesq_density,
     boussinesq_force,
+    heat_multigrid_cycle,
     heat_step,
     temperature_ghosts,
     viscosity,
@@ -58,7 +58,7 @@ def test_conduction_profile_is_kept_and_nusselt_is_one():
     scheme, state, pairs, mm, ops, S, C = _geometry(16)
     V = state.m / state.rho
     T = 1.0 - state.x[ops.fidx, 1]  # conduction: T = 1 - z
-    mg = _heat_multigrid(ops, pairs, V, S, scheme.neighbours.nl.grid, state.x, 1e-3, {})
+    mg = heat_multigrid_cycle(ops, pairs, V, S, scheme.neighbours.nl.grid, state.x, 1e-3, {})
     T1, hs = heat_step(ops, T, torch.zeros_like(T), None, S, C, dt=1e-3, kappa=1.0, V=V,
                        precond=mg)  # fmt: skip
     assert hs.converged
@@ -75,7 +75,7 @@ def test_diffusion_mode_decays_at_its_rate_mgcg():
     mode = torch.cos(math.pi * xf[:, 0]) * torch.sin(math.pi * xf[:, 1])
     T = (1.0 - xf[:, 1]) + 0.1 * mode
     dt, steps = 2.5e-4, 200
-    mg = _heat_multigrid(ops, pairs, V, S, scheme.neighbours.nl.grid, state.x, dt, {})
+    mg = heat_multigrid_cycle(ops, pairs, V, S, scheme.neighbours.nl.grid, state.x, dt, {})
     its = []
     for _ in range(steps):
         T, hs = heat_step(ops, T, torch.zeros_like(T), None, S, C, dt=dt, kappa=1.0, V=V,

@@ -18,7 +18,7 @@ def test_case_1a_coarse_short_spins_up_towards_reference():
     scheme, state = build(12, "1a", amplitude=0.1)
     state, hist, _, _ = run(scheme, state, t_end=0.1)
     nu, vrms = hist["nusselt"], hist["vrms"]
-    assert nu[0] < 1.1 and vrms[0] < 5.0  # starts from conduction
+    assert nu[0] < 1.1 and vrms[0] < 0.5 * vrms_ref  # starts from conduction
     assert max(nu) > nu_ref  # the first plume reaches the top
     assert abs(nu[-1] / nu_ref - 1) < 0.3, nu[-1]
     assert abs(vrms[-1] / vrms_ref - 1) < 0.15, vrms[-1]

@@ -44,7 +44,9 @@ __all__ = [
     "ThermalWalls",
     "boussinesq_force",
     "boussinesq_density",
+    "advection",
     "convection_diagnostics",
+    "heat_multigrid_cycle",
     "heat_step",
     "temperature_ghosts",
     "viscosity",
@@ -114,7 +116,7 @@ def advection(ops: MirroredOperators, U: torch.Tensor, T: torch.Tensor, S, C) ->
     return (U * ops.gradient(T, S, C)).sum(-1)
 
 
-def _heat_multigrid(ops: MirroredOperators, pairs, V, S, grid, x, dtk: float, mg: dict):
+def heat_multigrid_cycle(ops: MirroredOperators, pairs, V, S, grid, x, dtk: float, mg: dict):
     """One V-cycle on V + dt kappa V (-L): odd ghosts Dirichlet (coupling doubled for the
     mirrored value), even ghosts dropped (Neumann by truncation)."""
     from ..operators import morris_weights
@@ -157,7 +159,7 @@ def heat_step(
     """T^{n+1} (n_f,) from T^n (n_f,) and the advection terms a^n, a^{n-1} (n_f,) (None:
     first step, a^n alone): V (T - dt kappa L T) = V (T^n - dt a*) + dt kappa V L(ghost C).
 
-    ``precond``: a preconditioner of V (I - dt kappa L) (:func:`_heat_multigrid`) or None.
+    ``precond``: a preconditioner of V (I - dt kappa L) (:func:`heat_multigrid_cycle`) or None.
     Returns (T^{n+1}, HeatSolve)."""
     Vf = V[ops.fidx]
     dtk = dt * kappa
@@ -169,7 +171,11 @@ def heat_step(
     lift = dtk * (ops.laplacian(torch.zeros_like(T), S, C))  # the ghosts' constants
     b = Vf * (T - dt * a_star + lift)
     res = cg(apply, b, x0=T, M=precond, rtol=rtol, maxiter=500)
-    return res.x, HeatSolve(int(res.iterations), float(res.residual_history[-1] / max(res.b_norm, 1e-300)), bool(res.converged))
+    return res.x, HeatSolve(
+        int(res.iterations),
+        float(res.residual_history[-1] / max(res.b_norm, 1e-300)),
+        bool(res.converged),
+    )
 
 
 def convection_diagnostics(

@@ -28,16 +28,16 @@ import torch
 from ...linalg import gmres
 from ...physics.mirror import MirroredOperators, mirror_map
 from ...physics.thermal import (
+    SteadyState,
     ThermalWalls,
-    _heat_multigrid,
     advection,
     boussinesq_force,
     convection_diagnostics,
+    heat_multigrid_cycle,
     heat_step,
     temperature_ghosts,
     viscosity,
     wall_heat_flux,
-    SteadyState,
 )
 from ...state import FLUID, ParticleState
 from ..base import Contract, Scheme, SolveRecord
@@ -241,7 +241,9 @@ class Stokes(Scheme):
         if mg is None or mg[0] != ver or not 0.8 < dt / mg[1] < 1.25:  # may lag dt a little
             V = state.m / state.rho
             grid = self.neighbours.nl.grid
-            cyc = _heat_multigrid(ops, pairs, V, S, grid, state.x, dt * self.kappa, self.mg_options)
+            cyc = heat_multigrid_cycle(
+                ops, pairs, V, S, grid, state.x, dt * self.kappa, self.mg_options
+            )
             self._heat_mg = mg = (ver, dt, cyc)
         return mg[2]
 
