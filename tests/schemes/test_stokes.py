@@ -83,3 +83,28 @@ def test_block_solve_iterations_bounded_at_contrast_1e3(n):
     res = gmres(sysm, sysm.rhs(), M=M, rtol=1e-8, maxiter=400, restart=100)
     assert res.converged
     assert res.iterations <= 80, res.iterations
+
+
+def test_config_runs_write_convection_diagnostics_and_stop_at_steady():
+    """The 2a experiment file validates (ln 1000); a run from the config writes the scheme's
+    nusselt / vrms columns through Simulation.diagnostics, and the steady-state detector
+    ends the loop before t_end (a loose tolerance here)."""
+    from torchsph.cli import compose
+    from torchsph.config.validate import validate
+    from torchsph.errors import ConfigError
+    from torchsph.run.simulation import Simulation
+
+    gamma = validate(compose(["experiment=blankenbach_2a"]))["scene"]["gamma"]
+    assert math.isclose(gamma, math.log(1000.0), rel_tol=1e-9)
+    with pytest.raises(ConfigError, match="scene=convection only"):
+        validate(compose(["scheme=stokes"]))
+    cfg = validate(compose([
+        "experiment=blankenbach_1a", "scene.dx=0.0625", "scheme.steady_window=0.001",
+        "scheme.steady_tol=0.5", "runtime.threads=1",
+    ]))  # fmt: skip
+    sim = Simulation.from_config(cfg)
+    state, info = sim.run(sim.initial_state(), t_end=1.0)
+    assert sim.scheme.finished and state.t < 0.1
+    d = sim.diagnostics(state, step=1, dt=0.0)
+    assert {"nusselt", "vrms", "mean_temperature", "steady"} <= set(d)
+    assert d["steady"] == 1.0 and 1.0 < d["nusselt"] < 10.0

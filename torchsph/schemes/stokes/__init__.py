@@ -6,7 +6,7 @@ viscous form h_e^2 / (c1 eta) as rho/dt -> 0) with the heat equation of
 
 from __future__ import annotations
 
-from .config import CONFIG_KEYS, from_config
+from .config import CONFIG_KEYS, cross_check, from_config
 from .preconditioner import StokesPreconditioner
 from .scheme import Stokes
 from .system import StokesSystem, viscous_tau
@@ -16,6 +16,7 @@ __all__ = [
     "Stokes",
     "StokesPreconditioner",
     "StokesSystem",
+    "cross_check",
     "from_config",
     "viscous_tau",
 ]
