@@ -11,5 +11,6 @@ scene:
   t_end: 0.3
 scheme:
   stop_at_steady: true
+  cfl: 0.3            # AB2 central advection: Ra 1e5 at 16^2 blew up at cfl 0.6 (cell Peclet ~ 25)
 output:
   every: 0.002

@@ -97,7 +97,7 @@ def test_config_runs_write_convection_diagnostics_and_stop_at_steady():
     gamma = validate(compose(["experiment=blankenbach_2a"]))["scene"]["gamma"]
     assert math.isclose(gamma, math.log(1000.0), rel_tol=1e-9)
     with pytest.raises(ConfigError, match="scene=convection only"):
-        validate(compose(["scheme=stokes"]))
+        Simulation.from_config(validate(compose(["scheme=stokes", "scene.dx=0.05"])))
     cfg = validate(compose([
         "experiment=blankenbach_1a", "scene.dx=0.0625", "scheme.steady_window=0.001",
         "scheme.steady_tol=0.5", "runtime.threads=1",

@@ -29,16 +29,18 @@ CONFIG_KEYS = {
 
 
 def cross_check(cfg: dict) -> None:
-    """stokes runs the ``convection`` scene only (mirror-ghost lattice box, temperature)."""
-    if cfg["scene"]["name"] != "convection":
-        raise ConfigError(
-            f"scheme.name = stokes with scene.name = {cfg['scene']['name']!r}: "
-            "the Stokes scheme runs scene=convection only"
-        )
+    """No combination is refused at validation (every scheme validates with the default
+    scene); :func:`from_config` refuses a scene other than ``convection``."""
 
 
 def from_config(cfg: dict, *, neighbours, scene, solver=None) -> Stokes:
-    """Stokes from the validated scheme group (without ``name``) and the scene's info."""
+    """Stokes from the validated scheme group (without ``name``) and the scene's info;
+    ConfigError unless the scene is ``convection`` (mirror-ghost lattice box, temperature)."""
+    if scene.name != "convection" or "T" not in scene.state.extra:
+        raise ConfigError(
+            f"scheme.name = stokes with scene.name = {scene.name!r}: "
+            "the Stokes scheme runs scene=convection only"
+        )
     kw = dict(cfg)
     kw.pop("particles", None)
     info = scene.info
