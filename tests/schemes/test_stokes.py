@@ -73,7 +73,7 @@ def test_manufactured_free_slip_solution_second_order():
 def test_block_solve_iterations_bounded_at_contrast_1e3(n):
     """eta = exp(-ln(1000) T) (contrast 1e3 across the box, case 2a) from a cold start:
     FGMRES with the block preconditioner reaches 1e-8 in a bounded number of iterations
-    (measured 44 at 16^2 and 47 at 32^2; the bound allows for the growth with n)."""
+    (the same bound at both resolutions; counts in docs/validation.md)."""
     scheme, state, pairs, ops, T_full = _system(n, "2a", amplitude=0.1)
     eta = torch.exp(-math.log(1000.0) * T_full)
     assert float(eta.max() / eta.min()) > 900.0

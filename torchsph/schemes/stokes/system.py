@@ -15,7 +15,7 @@ div(eta grad u^T) = grad u^T grad eta + eta grad div u, the last term dropped as
 L_tau the same Laplacian with tau_ij = h_e^2 / (c1 (eta_i + eta_j) / 2), in residual form:
 per pair tau_ij a_ij (p_i - p_j - f_ij . x_ij), f_ij = (f_i + f_j) / 2, so a hydrostatic
 balance grad p = f (lap p = div f, large at high Ra) is not stabilised away (the plain
-form D u = tau lap p made div u ~ tau Ra: Vrms 60 % low at 16^2). G, D: the
+form D u = tau lap p makes div u ~ tau Ra; docs/validation.md). G, D: the
 Bonet-Lok-corrected difference gradient and divergence (pairing ``consistent``).
 
 Walls: free slip by mirror ghosts (:mod:`torchsph.physics.mirror`): the normal component odd,
