@@ -85,6 +85,7 @@ def test_block_solve_iterations_bounded_at_contrast_1e3(n):
     assert res.iterations <= 80, res.iterations
 
 
+@pytest.mark.filterwarnings("ignore:scene dam_break. lengths snapped")
 def test_config_runs_write_convection_diagnostics_and_stop_at_steady():
     """The 2a experiment file validates (ln 1000); a run from the config writes the scheme's
     nusselt / vrms columns through Simulation.diagnostics, and the steady-state detector
