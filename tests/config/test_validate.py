@@ -57,7 +57,7 @@ def test_unknown_scheme_lists_the_registered_ones():
     cfg = dict(validate(cfg))
     cfg["scheme"] = {"name": "ispx"}
     with pytest.raises(
-        ConfigError, match=r"scheme\.name = 'ispx': allowed \['wcsph', 'isph', 'vms'\]"
+        ConfigError, match=r"scheme\.name = 'ispx': allowed \['wcsph', 'isph', 'vms', 'stokes'\]"
     ):
         validate(cfg)
 
