@@ -3,6 +3,7 @@
 Cases (analytic references in the scenes):
 - ``taylor_green``: Re = 100, to t = 1 (``--t-tgv``), periodic box, relative L2 velocity error.
 - ``poiseuille``: body-force channel start-up to t = 0.2 s (series solution), relative L2.
+- ``couette``: start-up Couette flow (top plate at V0) to t = 0.2 s (series solution).
 
 For each run: the scheme's own stable time step (or ``--dt-factor`` x it), the wall time of
 the time loop only (set-up excluded). ISPH runs with ``scheme.shifting_correction=true``.
@@ -46,10 +47,11 @@ from torchsph.schemes import available, scheme_module  # noqa: E402
 from torchsph.simulation import Simulation  # noqa: E402
 
 OUT = ROOT / "runs" / "bench" / "work_precision.json"
-RULES = {"cfl": "cfl", "quadratic": "dx^2"}  # --dt-rule -> the records' dt_rule
+RULES = {"cfl": "cfl", "quadratic": "dx^2", "linear": "dx"}  # --dt-rule -> records' dt_rule
 CASES = {
     "taylor_green": {"dxs": [0.1, 0.05, 0.025, 0.0125], "quick": [0.1, 0.05], "t": 1.0},
     "poiseuille": {"dxs": [1e-4, 5e-5, 2.5e-5, 1.25e-5], "quick": [1e-4, 5e-5], "t": 0.2},
+    "couette": {"dxs": [1e-4, 5e-5, 2.5e-5, 1.25e-5], "quick": [1e-4, 5e-5], "t": 0.2},
 }
 
 
@@ -68,8 +70,9 @@ def rel_l2(v, v_ex, mask) -> float:
 
 
 def run_case(
-    case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_cap=None, extra=(), label=""
-):
+    case, scheme, ops, dx, t_end, dt_factor=1.0, dtype="float64", dt_cap=None, extra=(), label="",
+    dt_rule="dx^2",
+):  # fmt: skip
     over = [f"scene={case}", f"scene.dx={dx}", f"scheme={scheme}", f"runtime.dtype={dtype}"]
     if scheme == "wcsph" and not any(o.startswith("scheme.compile=") for o in extra):
         over.append("scheme.compile=false")  # eager unless asked (the default auto may fuse)
@@ -104,7 +107,7 @@ def run_case(
         "variant": label,
         "dx": dx,
         "dt": float(np.median(dts)),
-        "dt_rule": RULES["cfl" if dt_cap is None else "quadratic"],
+        "dt_rule": dt_rule if dt_cap is not None else "cfl",
         "n_particles": s.n,
         "steps": steps,
         "seconds": sec,
@@ -185,11 +188,13 @@ def main(argv=None):
     ap.add_argument("--dt-factor", type=float, default=1.0)
     ap.add_argument(
         "--dt-rule",
-        choices=["cfl", "quadratic"],
+        choices=["cfl", "quadratic", "linear"],
         default="cfl",
         help="cfl: each scheme's own step; quadratic: dt = --dt0 (dx / dx_coarsest)^2 (or the "
         "scheme's own step where smaller, e.g. an explicit viscous limit), so a first-order "
-        "time error falls as fast as a second-order space error",
+        "time error falls as fast as a second-order space error; linear: dt = --dt0 (dx / "
+        "dx_coarsest) (a CFL-like step where the scheme's own is not proportional to dx, e.g. "
+        "VMS's body-force limit on the channels)",
     )
     ap.add_argument("--dt0", type=float, default=0.005, help="quadratic rule: dt at the coarsest")
     ap.add_argument("--dxs", type=float, nargs="+", default=None, help="override the spacings")
@@ -224,10 +229,11 @@ def main(argv=None):
                         print(f"skip {case}/{scheme}/{ops} dx {dx}: over --max-seconds", flush=True)
                         continue
                     try:
-                        dt_q = a.dt0 * (dx / dxs[0]) ** 2 if a.dt_rule == "quadratic" else None
+                        power = {"quadratic": 2, "linear": 1}.get(a.dt_rule)
+                        dt_q = None if power is None else a.dt0 * (dx / dxs[0]) ** power
                         r = run_case(
                             case, scheme, ops, dx, spec["t"], a.dt_factor, dt_cap=dt_q,
-                            extra=a.set, label=a.label,
+                            extra=a.set, label=a.label, dt_rule=RULES[a.dt_rule],
                         )  # fmt: skip
                     except (ConfigError, RuntimeError, ValueError) as exc:
                         print(f"skip {case}/{scheme}/{ops} dx {dx}: {exc}", flush=True)

@@ -41,7 +41,7 @@ CONFIG_KEYS = {
     "correction_cond_max": number(
         lambda v: v == 0 or v >= 1, "0 (off), a number >= 1, or null", nullable=True
     ),
-    "time_integration": string({"euler", "midpoint"}),
+    "time_integration": string({"euler", "midpoint", "bdf2"}),
     "operators": string(set(OPERATOR_SETS)),
     "shifting": number(
         lambda v: 0 <= v <= 5, "a number in [0, 5] or null (scene default)", nullable=True

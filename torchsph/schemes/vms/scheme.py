@@ -34,6 +34,7 @@ from ...physics.shifting import fluid_speed_max, shift_displacement
 from ...physics.walls import no_penetration_guard
 from ...state import FLUID, ParticleState
 from ..base import Scheme, SolveRecord, implicit_contract
+from . import time as bdf2
 from .fused import BlockKernels
 from .preconditioner import BlockPreconditioner
 from .settings import (
@@ -115,6 +116,7 @@ class VMS(Scheme):
         self.kernels = kernels
         self._a_shift = 0.0  # mean shifting speed |dr|/dt of the last step (|a| in tau)
         self._S_ref = None  # reference kernel sum of the density relaxation (first step)
+        self._dt_prev = None  # the last step's dt [s] (BDF2: omega = dt / dt_prev)
         self.last_stats: dict = {}
 
     @classmethod
@@ -318,8 +320,11 @@ class VMS(Scheme):
         )
 
     # ------------------------------------------------------------------ solve
-    def system(self, state: ParticleState, pairs: Pairs, dt: float) -> BlockSystem:
-        """The step's :class:`BlockSystem` at the state (positions x^n)."""
+    def system(
+        self, state: ParticleState, pairs: Pairs, dt: float, viscous_split: bool = True
+    ) -> BlockSystem:
+        """The step's :class:`BlockSystem` at the state (positions x^n); ``viscous_split``
+        False: the viscosity fully implicit (BDF2)."""
         constants = StepConstants(
             rho=self.rho0,
             nu=self.nu,
@@ -328,6 +333,7 @@ class VMS(Scheme):
             gravity=self.gravity,
             h=self.h,
             support=self.neighbours.kernel.support,
+            viscous_split=viscous_split,
         )
         return BlockSystem(
             pairs,
@@ -361,9 +367,11 @@ class VMS(Scheme):
             mg_options=sol.spec.multigrid_options(),
         )
 
-    def _right_hand_side(self, state: ParticleState, pairs: Pairs, sysm: BlockSystem):
+    def _right_hand_side(self, state: ParticleState, pairs: Pairs, sysm: BlockSystem, history=None):
         """b (n_f, d + 1): the system's right-hand side with the density relaxation source
-        and, with orthogonal subscales, D pi^n of the previous pressure gradient pi^n."""
+        and, with orthogonal subscales, D pi^n of the previous pressure gradient pi^n;
+        ``history`` (BDF2): (u^, u~) (N, d), the old velocity and the deferred correction's
+        velocity in place of u^n."""
         comp = self.compression(state, pairs)
         div_pi = None
         if self.stabilisation.oss:
@@ -374,7 +382,8 @@ class VMS(Scheme):
             elif sysm.has_walls:  # walls: Shepard extrapolation of the fluid's pi
                 pi = torch.where(sysm.fluid[:, None], pi, sysm.extrapolate(pi))
             div_pi = divergence(pi, sysm.V, pairs, sysm.L)[sysm.fidx]
-        return sysm.rhs(state.v, None if comp is None else comp[sysm.fidx], div_pi)
+        u_old, u_defer = (state.v, None) if history is None else history
+        return sysm.rhs(u_old, None if comp is None else comp[sysm.fidx], div_pi, u_defer)
 
     def _krylov(self, op, b: torch.Tensor, kw: dict):
         sol = self.solver
@@ -382,15 +391,17 @@ class VMS(Scheme):
             return gmres(op, b, restart=sol.spec.restart, **kw)
         return bicgstab(op, b, **kw)
 
-    def solve(self, state: ParticleState, pairs: Pairs, dt: float):
-        """Assemble (matrix-free) and solve the step's block system; returns (system, X)."""
+    def solve(self, state: ParticleState, pairs: Pairs, dt: float, history=None):
+        """Assemble (matrix-free) and solve the step's block system; returns (system, X).
+        ``history`` (BDF2): (u^, u~) (N, d) with dt the effective step dt' (viscosity fully
+        implicit, u~ the initial guess)."""
         t0 = time.perf_counter()
-        sysm = self.system(state, pairs, dt)
+        sysm = self.system(state, pairs, dt, viscous_split=history is None)
         M = self.preconditioner(sysm, pairs, state)
-        b = self._right_hand_side(state, pairs, sysm)
+        b = self._right_hand_side(state, pairs, sysm, history)
         sol = self.solver
         kw = dict(
-            x0=sysm.pack(state.v, state.p),
+            x0=sysm.pack(state.v if history is None else history[1], state.p),
             M=M,
             # round-off floor of the relative residual (float32: ~6e-6)
             rtol=max(sol.spec.rtol, 50.0 * torch.finfo(b.dtype).eps),
@@ -454,12 +465,14 @@ class VMS(Scheme):
     def checkpoint_state(self) -> dict:
         """Scalars carried from step to step: the shifting speed in tau and the reference
         kernel sum of the density relaxation (set on the first step)."""
-        return {"a_shift": self._a_shift, "S_ref": self._S_ref}
+        return {"a_shift": self._a_shift, "S_ref": self._S_ref, "dt_prev": self._dt_prev}
 
     def restored(self, saved: dict) -> None:
         self._a_shift = float(saved.get("a_shift", 0.0))
         S = saved.get("S_ref")
         self._S_ref = None if S is None else float(S)
+        dtp = saved.get("dt_prev")
+        self._dt_prev = None if dtp is None else float(dtp)
 
     # ------------------------------------------------------------------ step
     def initialise(self, state: ParticleState) -> ParticleState:
@@ -470,12 +483,17 @@ class VMS(Scheme):
     def step(self, state: ParticleState, dt: float) -> ParticleState:
         """One implicit step: solve the block system at x^n, then x^{n+1} = x^n + dt u^{n+1}
         (``euler``); ``midpoint``: at x^{n+1/2} = x^n + dt/2 u^n, then x^{n+1} = x^{n+1/2} +
-        dt/2 u^{n+1} (Lind et al. 2012, the ISPH default)."""
-        half = self.time_step.time_integration == "midpoint"
-        if half:
+        dt/2 u^{n+1} (Lind et al. 2012, the ISPH default); ``bdf2``: the variable-step BDF2
+        step of :mod:`.time` at the predicted x* (backward Euler on the first step)."""
+        ti = self.time_step.time_integration
+        k = bdf2.bdf2_step(state, dt, self._dt_prev) if ti == "bdf2" else None
+        if ti == "midpoint":
             state = half_drift(state, dt)
+        elif k is not None:
+            state = state.replace(x=bdf2.predicted_positions(state, state.v, k))
         state, pairs = self.neighbours.update(state)
-        sysm, X = self.solve(state, pairs, dt)
+        hist = None if k is None else bdf2.history_velocity(state, k)  # in the list's order
+        sysm, X = self.solve(state, pairs, dt if k is None else k.dt_eff, hist)
         d = state.dim
         fluid = state.kind == FLUID
         v_new = state.v.clone()
@@ -485,13 +503,19 @@ class VMS(Scheme):
         if self.wall_model.wall_guard > 0 and sysm.has_walls:
             v_new = self.guard(state, pairs, v_new)
         p_new = sysm.pressure(X[:, d])
-        x_new = closing_drift(state, v_new, dt, midpoint=half, walls_move=True)
+        if k is None:
+            x_new = closing_drift(state, v_new, dt, midpoint=ti == "midpoint", walls_move=True)
+        else:
+            x_new = bdf2.closing_positions(state.x, state.kind, v_new, state.v, k)
+        out = state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
+        if ti == "bdf2":  # the Lagrangian increment, before shifting
+            out = out.with_extra(**self._bdf2_history(state, v_new, dt, k))
+            self._dt_prev = dt
         if self.shifting.shifting > 0:
             dr = self.shift(state, pairs, sysm, dt)
-            x_new = x_new + dr
+            out = out.replace(x=out.x + dr)
             speed = torch.linalg.vector_norm(dr, dim=-1)
             self._a_shift = float(self._fluid_mean(speed, state.kind == FLUID)) / dt
-        out = state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
         lagged = self.surface.surface_extrapolation == "lagged"
         if (self.free_surface and lagged) or self.stabilisation.oss:
             zu = X.new_zeros((sysm.nf, d))
@@ -499,6 +523,14 @@ class VMS(Scheme):
             gp_full = torch.zeros_like(state.v).index_copy_(0, sysm.fidx, gp)
             out = out.with_extra(grad_p=gp_full)
         return out
+
+    @staticmethod
+    def _bdf2_history(state, v_new, dt: float, k: bdf2.BDF2Step | None) -> dict:
+        """The BDF2 history after the step (state: u^n and the history in the list's
+        order): du = u^{n+1} - u^n and dx = c dx^n + dt' u^{n+1} (after backward Euler:
+        dt u^{n+1})."""
+        dx = dt * v_new if k is None else k.c * state.extra[bdf2.DX_KEY] + k.dt_eff * v_new
+        return bdf2.history(state, v_new, dx)
 
     def shift(self, state: ParticleState, pairs: Pairs, sysm: BlockSystem, dt: float):
         """Particle shifting (torchsph.physics.shifting), (N, d) [m], tangential only on free-surface

@@ -67,7 +67,7 @@ class Stabilisation:
 @dataclass(frozen=True)
 class TimeStepSettings:
     """Fixed step dt [s] or None (adaptive: cfl h / max(|v|max, u_floor [m/s]), the body-force
-    limit force_factor sqrt(h/|g|), dt_max [s]); positions 'euler' | 'midpoint'."""
+    limit force_factor sqrt(h/|g|), dt_max [s]); 'euler' | 'midpoint' | 'bdf2' (:mod:`.time`)."""
 
     dt: float | None = None
     cfl: float = 0.25

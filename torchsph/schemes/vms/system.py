@@ -77,7 +77,9 @@ def stabilisation_beta(
 @dataclass(frozen=True)
 class StepConstants:
     """rho [kg/m^3], nu [m^2/s], dt [s], beta, gravity (d,) [m/s^2], h (kernel smoothing
-    length) and support (kernel radius) [m]."""
+    length) and support (kernel radius) [m]; viscous_split: the viscosity's implicit weight
+    1 - beta and explicit beta on u^n (the report's form), else fully implicit (BDF2:
+    torchsph.schemes.vms.time)."""
 
     rho: float
     nu: float
@@ -86,6 +88,7 @@ class StepConstants:
     gravity: torch.Tensor
     h: float
     support: float
+    viscous_split: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,6 +151,7 @@ class BlockSystem:
         self.V = V
         self.domain = domain  # distributed: global sums of the gauge projection
         self.rho, self.nu, self.dt, self.beta, self.h = c.rho, c.nu, c.dt, c.beta, c.h
+        self.b_visc = c.beta if c.viscous_split else 0.0  # explicit viscous weight on u^n
         self.g = c.gravity.to(device=V.device, dtype=V.dtype)
         self.pairing = discretisation.pairing
         self.walls = wall_model.walls
@@ -272,9 +276,10 @@ class BlockSystem:
             self.p_hydro = torch.where(dry, torch.zeros_like(self.p_hydro), self.p_hydro)
 
     def _scaled_coefficients(self, pairs: Pairs, grad_p_air: torch.Tensor | None) -> None:
-        """cv = (1-beta) dt nu [m^2], p_scale = rho h / dt, the row sums diag_L, diag_Lv of
-        L_p and L_v (n_f,) and the air-ghost flux air (n_f,) or None."""
-        self.cv = (1.0 - self.beta) * self.dt * self.nu  # implicit viscous weight [m^2]
+        """cv = (1-b_visc) dt nu [m^2] (b_visc = beta, or 0 unsplit), p_scale = rho h / dt,
+        the row sums diag_L, diag_Lv of L_p and L_v (n_f,) and the air-ghost flux air (n_f,)
+        or None."""
+        self.cv = (1.0 - self.b_visc) * self.dt * self.nu  # implicit viscous weight [m^2]
         self.p_scale = self.rho * self.h / self.dt  # p = p_scale q
         # sum_j |a_ij| per fluid row of L_p (mirrored walls: the wall pairs are not in it)
         a_p = self.a if self.dp_wall is None else torch.where(self.wj, 0 * self.a, self.a)
@@ -440,6 +445,7 @@ class BlockSystem:
         u_n: torch.Tensor,
         compression: torch.Tensor | None = None,
         div_pi: torch.Tensor | None = None,
+        u_defer: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """b - A(0) for the state velocity u_n (N, d): wall and hydrostatic constants.
 
@@ -447,14 +453,17 @@ class BlockSystem:
         source (Asai et al. 2012) added to row 2 as + rho compression / dt. ``div_pi``
         (n_f,): D pi^n of the previous pressure gradient (orthogonal subscales, Codina 2002):
         the stabilisation becomes -beta dt (L_p p - D pi^n), added as - beta dt D pi^n.
+        ``u_defer`` (N, d): the velocity of the consistent sets' deferred viscous correction
+        (None: u_n; BDF2: the extrapolated u^{n+1}).
         """
         Un = u_n[self.fidx]
         zq = Un.new_zeros(self.nf)
         lap_un, _, div_n, _ = self.terms(Un, zq, const=True)
         b = self.beta
-        b1 = Un + b * self.dt * self.nu * lap_un + self.dt * self.g
+        b1 = Un + self.b_visc * self.dt * self.nu * lap_un + self.dt * self.g
         if self.ops is not None:  # nu [(1-b) L u^{n+1} + b L u^n], L = L_M + (L_c - L_M)
-            b1 = b1 + self.dt * self.nu * self.viscous_correction(Un)
+            Ud = Un if u_defer is None else u_defer[self.fidx]
+            b1 = b1 + self.dt * self.nu * self.viscous_correction(Ud)
         src = -b * self.rho * div_n
         if compression is not None:
             src = src + self.rho * compression / self.dt
