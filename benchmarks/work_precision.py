@@ -21,9 +21,12 @@ per line, and for the target errors 1e-1, 1e-2, 1e-3 the fastest configuration r
     .venv/bin/python benchmarks/work_precision.py --cases taylor_green --schemes isph vms \
         --dxs 0.1 0.05 0.025 --dt-rule quadratic --out runs/bench/work_precision_dt2.json
 
-The schemes' time errors are first order (the projection's pressure lags half a step behind
-the midpoint positions; VMS is backward Euler): with their CFL step the observed orders are
-capped near 1. ``--dt-rule quadratic`` refines dt as dx^2 and shows the spatial order.
+The default integrators' time errors are first order (the projection's pressure lags half a
+step behind the midpoint positions; VMS is backward Euler): with their CFL step the observed
+orders are capped near 1; the second-order ones are opt-in, ``--set
+scheme.time_integration=verlet`` (ISPH) or ``bdf2`` (VMS) with ``--label``. ``--dt-rule
+quadratic`` refines dt as dx^2 and shows the spatial order; ``--dt-rule linear`` (dt = --dt0
+dx / dx_coarsest) gives a CFL-like step where a scheme's own is not proportional to dx.
 """
 
 from __future__ import annotations

@@ -48,6 +48,44 @@ def test_bdf2_coefficients_are_the_variable_step_formula():
     assert 2.4 < OMEGA_MAX < 2.42
 
 
+def test_unsplit_viscosity_is_the_fully_implicit_block():
+    """The BDF2 system (``viscous_split=False``) against the report's split, tiny tank with
+    walls and a free surface at nu = 2 (beta ~ 0.5): only the velocity-velocity block
+    differs, by -beta dt nu L_v (the dense matrix of the matrix-free L_v), and the right-hand
+    side by the explicit beta dt nu L_v u^n; continuity rows and pressure columns are equal."""
+    from torchsph.cli import compose
+
+    nu, dt = 2.0, 0.01
+    ov = [
+        "scheme=vms",
+        "scene=hydrostatic",
+        "scene.dx=0.075",
+        f"scene.nu={nu}",
+        "runtime.dtype=float64",
+    ]
+    sim = Simulation.from_config(compose([*ov, "scene.disorder=0.1"]))
+    s, pairs = sim.neighbours.update(sim.initial_state())
+    gen = torch.Generator().manual_seed(1)
+    s = s.replace(v=0.01 * torch.randn(s.v.shape, generator=gen, dtype=s.v.dtype))
+    a = sim.scheme.system(s, pairs, dt=dt)
+    b = sim.scheme.system(s, pairs, dt=dt, viscous_split=False)
+    assert 0.05 < a.beta < 0.9 and b.beta == a.beta
+    assert b.cv == pytest.approx(dt * nu) and a.cv == pytest.approx((1 - a.beta) * dt * nu)
+    nf, d = a.nf, a.d
+    diff = (b.to_dense() - a.to_dense()).view(nf, d + 1, nf, d + 1)
+    zq = torch.zeros(nf, dtype=torch.float64)
+    eye = torch.eye(nf * d, dtype=torch.float64)
+    cols = [a.terms(eye[k].view(nf, d), zq, const=False)[0].reshape(-1) for k in range(nf * d)]
+    Lv = torch.stack(cols, dim=1).view(nf, d, nf, d)
+    tol = 1e-12 * float(diff.abs().max())
+    assert float(diff[:, d].abs().max()) <= tol and float(diff[:, :, :, d].abs().max()) <= tol
+    assert torch.allclose(diff[:, :d, :, :d], -a.beta * dt * nu * Lv, atol=tol)
+    lap_un = a.terms(s.v[a.fidx], zq, const=True)[0]
+    r = a.rhs(s.v) - b.rhs(s.v)
+    assert float(r[:, d].abs().max()) <= 1e-12 * float(r.abs().max())
+    assert torch.allclose(r[:, :d], a.beta * dt * nu * lap_un, rtol=1e-10, atol=1e-14)
+
+
 def test_bdf2_is_a_declared_choice_and_euler_the_default():
     from torchsph.cli import compose
 
