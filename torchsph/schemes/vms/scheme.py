@@ -500,16 +500,21 @@ class VMS(Scheme):
         v_new[sysm.fidx] = X[:, :d]
         vw = state.extra.get("v_wall")
         v_new = torch.where(fluid[:, None], v_new, vw if vw is not None else 0 * v_new)
+        guarded = None
         if self.wall_model.wall_guard > 0 and sysm.has_walls:
+            v_free = v_new
             v_new = self.guard(state, pairs, v_new)
+            guarded = (v_new != v_free).any(dim=-1)
         p_new = sysm.pressure(X[:, d])
         if k is None:
             x_new = closing_drift(state, v_new, dt, midpoint=ti == "midpoint", walls_move=True)
+            dx = dt * v_new  # the Lagrangian increment (bdf2 history)
         else:
-            x_new = bdf2.closing_positions(state.x, state.kind, v_new, state.v, k)
+            dx = bdf2.increment(state, v_new, k, guarded)
+            x_new = bdf2.closing_positions(state, dx, k)
         out = state.replace(x=x_new, v=v_new, p=p_new, t=state.t + dt)
-        if ti == "bdf2":  # the Lagrangian increment, before shifting
-            out = out.with_extra(**self._bdf2_history(state, v_new, dt, k))
+        if ti == "bdf2":  # the history: u^{n+1} - u^n and the increment before shifting
+            out = out.with_extra(**bdf2.history(state, v_new, dx))
             self._dt_prev = dt
         if self.shifting.shifting > 0:
             dr = self.shift(state, pairs, sysm, dt)
@@ -523,14 +528,6 @@ class VMS(Scheme):
             gp_full = torch.zeros_like(state.v).index_copy_(0, sysm.fidx, gp)
             out = out.with_extra(grad_p=gp_full)
         return out
-
-    @staticmethod
-    def _bdf2_history(state, v_new, dt: float, k: bdf2.BDF2Step | None) -> dict:
-        """The BDF2 history after the step (state: u^n and the history in the list's
-        order): du = u^{n+1} - u^n and dx = c dx^n + dt' u^{n+1} (after backward Euler:
-        dt u^{n+1})."""
-        dx = dt * v_new if k is None else k.c * state.extra[bdf2.DX_KEY] + k.dt_eff * v_new
-        return bdf2.history(state, v_new, dx)
 
     def shift(self, state: ParticleState, pairs: Pairs, sysm: BlockSystem, dt: float):
         """Particle shifting (torchsph.physics.shifting), (N, d) [m], tangential only on free-surface

@@ -16,7 +16,8 @@ deferred viscous remainder at the extrapolation u~ = u^n + w (u^n - u^{n-1}). Po
 
 (the Lagrangian increment, shifting left out), and the system is assembled at the
 prediction x* = x^ + dt' u~, which differs from x^{n+1} by dt' (u^{n+1} - u~) = O(dt^3);
-the velocity is divergence-free there. Walls move x_w + dt v_w. The first step (no history)
+the velocity is divergence-free there. Walls move x_w + dt v_w; particles the wall guard
+stopped step backward Euler in position. The first step (no history)
 and any step with w > 1 + sqrt(2) (BDF2's zero-stability bound) are backward Euler. History
 on the state: ``extra['bdf2_du']`` = u^n - u^{n-1}, ``extra['bdf2_dx']`` = dx^n (N, d).
 """
@@ -79,12 +80,24 @@ def predicted_positions(state: ParticleState, u_ext: torch.Tensor, k: BDF2Step) 
     return torch.where(fl, x_fluid, x_wall)
 
 
-def closing_positions(
-    x_pred: torch.Tensor, kind, v_new: torch.Tensor, u_ext: torch.Tensor, k: BDF2Step
+def increment(
+    state: ParticleState, v_new: torch.Tensor, k: BDF2Step, guarded: torch.Tensor | None
 ) -> torch.Tensor:
-    """x^{n+1} = x* + dt' (u^{n+1} - u~) on the fluid; walls stay at x* (N, d) [m]."""
-    fl = (kind == FLUID)[:, None]
-    return torch.where(fl, x_pred + k.dt_eff * (v_new - u_ext), x_pred)
+    """The Lagrangian increment x^{n+1} - x^n (N, d) [m]: c dx^n + dt' u^{n+1}; particles the
+    wall guard stopped (``guarded`` (N,) bool) step backward Euler, dt u^{n+1} (the history
+    term would carry them on into the wall)."""
+    dx = k.c * state.extra[DX_KEY] + k.dt_eff * v_new
+    if guarded is None:
+        return dx
+    return torch.where(guarded[:, None], k.dt * v_new, dx)
+
+
+def closing_positions(state: ParticleState, dx: torch.Tensor, k: BDF2Step) -> torch.Tensor:
+    """x^{n+1} = x^n + dx on the fluid, x^n = x* - c dx^n - dt' u^n (``state`` at x* with
+    u^n; unguarded: x* + dt' (u^{n+1} - u^n)); walls stay at x* (N, d) [m]."""
+    fl = (state.kind == FLUID)[:, None]
+    x_n = state.x - k.c * state.extra[DX_KEY] - k.dt_eff * state.v
+    return torch.where(fl, x_n + dx, state.x)
 
 
 def history(state: ParticleState, v_new: torch.Tensor, dx: torch.Tensor) -> dict:
