@@ -11,6 +11,12 @@
   through the gauge where the fluid kernel sum sum_j V_j W exceeds one half.
 - ``front``: largest horizontal coordinate of fluid particles below ``height`` (the surge
   front along the floor).
+- ``runup`` / ``shoreline``: on a plane beach z_b = (x - x_toe) tan(beta) (x > x_toe), the wet
+  fluid particles are those within ``layer`` [m] (normal distance) above the beach; the
+  shoreline is the horizontal coordinate of the one furthest up, the run-up its height minus
+  the still-water reference ``z0`` [m] (the same reading of the scene's initial state, so that
+  R(0) = 0 on the lattice). ``peak: true`` records the running maximum (the maximum run-up R
+  so far; it restarts with the run's Probes object).
 
 Each probe first selects the particles within a support of its points (one pass over N), then
 evaluates the kernel on that small subset: no pair list is needed. Values are recorded by
@@ -19,12 +25,14 @@ evaluates the kernel on that small subset: no pair list is needed. Values are re
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .kernels import Kernel
 from .state import FLUID, ParticleState
 
-KINDS = ("pressure", "level", "front")
+KINDS = ("pressure", "level", "front", "runup", "shoreline")
 
 
 def _interp_points(
@@ -58,7 +66,8 @@ class Probes:
     Spec keys: ``kind`` ('pressure' | 'level' | 'front'), ``name``; pressure: ``point`` (d,)
     [m] on the wall, ``normal`` (axis index of the wall normal), ``face`` [m] (sensor width),
     ``samples`` (points across the face, default 5); level: ``x`` (horizontal position(s), d-1)
-    and ``top`` [m] (line length); front: ``height`` [m], ``axis`` (default 0).
+    and ``top`` [m] (line length); front: ``height`` [m], ``axis`` (default 0); runup and
+    shoreline: ``x_toe`` [m], ``tan_beta``, ``layer`` [m], ``z0`` [m], ``peak`` (bool).
 
     Args:
         specs: the probe specifications. kernel: the run's kernel. dx: particle spacing [m].
@@ -77,6 +86,7 @@ class Probes:
                 s["pts"] = self._line_points(s, device, dtype)
             self.specs.append(s)
         self.names = [s["name"] for s in self.specs]
+        self.peak: dict[str, float] = {}  # running maxima of the ``peak`` probes
 
     def _face_points(self, s, device, dtype):
         p = torch.as_tensor(s["point"], device=device, dtype=dtype)
@@ -119,10 +129,39 @@ class Probes:
             elif s["kind"] == "level":
                 _, S = _interp_points(state, s["pts"], self.kernel, state.p)
                 vals.append((S > 0.5).to(state.dtype).sum() * s["dz"])
+            elif s["kind"] in ("runup", "shoreline"):
+                vals.append(_beach_reading(state, s))
             else:
                 ax = int(s.get("axis", 0))
                 f = (state.kind == FLUID) & (state.x[:, -1] < float(s["height"]))
                 xf = state.x[:, ax][f]
                 vals.append(xf.max() if xf.numel() else state.x.new_zeros(()))
         out = torch.stack(vals).tolist() if vals else []
+        for k, s in enumerate(self.specs):
+            if s.get("peak"):
+                out[k] = self.peak[s["name"]] = max(out[k], self.peak.get(s["name"], -math.inf))
         return {"t": state.t, **dict(zip(self.names, out))}
+
+
+def wet_tip(x: torch.Tensor, kind: torch.Tensor, *, x_toe: float, tan_beta: float, layer: float):
+    """(x_s, z_s) 0-d tensors [m] of the fluid particle furthest up the beach (largest x)
+    within ``layer`` [m] normal distance above it, z_b = (x - x_toe) tan(beta) on x > x_toe
+    (the shoreline); (x_toe, -inf) without one. x (N, d), kind (N,)."""
+    xs, z = x[:, 0], x[:, -1]
+    cos_b = 1.0 / math.sqrt(1.0 + tan_beta * tan_beta)
+    dist = (z - (xs - x_toe) * tan_beta) * cos_b
+    wet = (kind == FLUID) & (xs > x_toe) & (dist < layer)
+    k = torch.argmax(torch.where(wet, xs, torch.full_like(xs, -math.inf)))
+    return torch.where(wet[k], xs[k], xs.new_tensor(x_toe)), torch.where(wet[k], z[k], -math.inf)
+
+
+def _beach_reading(state: ParticleState, s: dict) -> torch.Tensor:
+    """The run-up height z_s - z0 (``runup``) or the shoreline x_s (``shoreline``) [m]."""
+    xs, zs = wet_tip(
+        state.x, state.kind, x_toe=float(s["x_toe"]), tan_beta=float(s["tan_beta"]),
+        layer=float(s["layer"]),
+    )  # fmt: skip
+    if s["kind"] == "shoreline":
+        return xs
+    z0 = float(s.get("z0", 0.0))
+    return torch.clamp(zs - z0, min=-z0)  # no wet particle (z_s = -inf): the toe's height 0

@@ -59,7 +59,14 @@ def string(choices=None, nullable=False):
 POS = (lambda v: v > 0, "a number > 0")
 NONNEG = (lambda v: v >= 0, "a number >= 0")
 
-FREE_SURFACE_SCENES = ("dam_break", "hydrostatic", "step_tank", "viscous_gravity_current")
+FREE_SURFACE_SCENES = (
+    "dam_break",
+    "hydrostatic",
+    "step_tank",
+    "viscous_gravity_current",
+    "solitary_runup",
+    "wave_tank",
+)
 
 
 def has_free_surface(scene_cfg: Mapping) -> bool:

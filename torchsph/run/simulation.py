@@ -24,6 +24,7 @@ from ..io.checkpoint import state_from_dict, state_to_dict
 from ..kernels import make_kernel
 from ..neighbourhood import Neighbourhood
 from ..neighbours import NeighbourSearch
+from ..physics.motion import check_hooks
 from ..probes import Probes
 from ..scenes import Scene, build_scene
 from ..schemes.base import Scheme
@@ -120,6 +121,8 @@ class Simulation(nn.Module):
         self.config = config
         self.removed = Removed()
         self.n_retries = 0
+        # the scene's per-step hooks (moving walls, damping zones; none: a no-op)
+        self.hooks = check_hooks(scene, scheme.contract, distributed=domain is not None)
         if domain is not None:
             domain.attach(neighbours)
 
@@ -184,6 +187,8 @@ class Simulation(nn.Module):
     def forward(self, state: ParticleState, dt: float) -> ParticleState:
         """Advance one step of dt [s]."""
         if self.domain is None:
+            if self.hooks:
+                return self.hooks.step(state, dt, self.scheme.step)
             return self.scheme.step(state, dt)
         d = self.domain
         contract = self.scheme.contract

@@ -354,3 +354,7 @@ SNAP_KEYS = {"H", "W", "L", "tank_length", "tank_height", "width"}
 from .viscous import SCENES as _VISCOUS_SCENES  # noqa: E402  (couette, narrow_channel, step_tank, viscous_gravity_current)
 
 SCENES.update(_VISCOUS_SCENES)
+
+from .waves import SCENES as _WAVE_SCENES  # noqa: E402  (solitary_runup, wave_tank)
+
+SCENES.update(_WAVE_SCENES)

@@ -1,0 +1,251 @@
+"""Wave scenes: a piston wave maker at x = 0 in a flume of still-water depth d (2D).
+
+* ``solitary_runup``: Goring's (1978) solitary-wave paddle, a flat bottom ``flat_length`` long
+  joined at the toe x_toe to a plane beach of slope 1 : cot(beta). Probes: wave gauges on the
+  flat part (``G1``, ``G2``, ...: water level, eta = level - d), the shoreline and the run-up
+  height (``runup``, and its running maximum ``runup_max``). Synolakis (1987):
+  R/d = 2.831 sqrt(cot beta) (H/d)^(5/4) for non-breaking waves (H/d < 0.818 cot^(-10/9)).
+* ``wave_tank``: regular waves from linear wave-maker theory (Biesel stroke), a flat bottom,
+  a damping zone (:class:`~torchsph.physics.damping.DampingZone`) over the last
+  ``damping_length`` before the end wall, wave gauges every eighth of a wavelength.
+
+Walls: dummy particles on the fluid lattice (cell-centred, spacing dx) filling a normal
+thickness of ``layers_for(support, dx)`` spacings below the bottom profile
+z_b = max(0, (x - x_toe) tan beta), so the slope has no gaps in the wall closure; the
+paddle is a block of the same thickness behind x = 0, moved by
+:class:`~torchsph.physics.motion.PrescribedMotion`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..physics.damping import DampingZone
+from ..physics.motion import PrescribedMotion, moving_wall_extras
+from ..physics.wavemaker import GoringSolitary, PistonRegular, synolakis_runup
+from ..probes import wet_tip
+from .base import Scene, assemble, lattice, layers_for
+
+G = 9.81  # gravity [m/s^2] (as torchsph.scenes.builders)
+
+
+def _rows(depth: float, dx: float, key: str = "depth") -> int:
+    n = int(round(depth / dx))
+    if n < 4 or abs(n * dx - depth) > 1e-9 * max(depth, dx):
+        raise ValueError(
+            f"scene.{key} = {depth:g}: must be a whole multiple (>= 4) of scene.dx = {dx:g}"
+        )
+    return n
+
+
+def _flume(*, dx, depth, nl, x_back, x_end, x_toe, tan_beta, z_top, end_wall, device, dtype):
+    """(fluid x, wall x, paddle mask over the wall rows) of the flume: fluid 0 < x < x_end,
+    z_b < z < depth; walls below z_b (normal thickness nl dx), the paddle block
+    -nl dx < x < 0 up to z_top, an end wall beyond x_end (``end_wall``)."""
+    t = nl * dx
+    n_back = int(math.ceil((x_back + t) / dx))
+    n_end = int(math.ceil((x_end + t) / dx))
+    n_top = int(math.ceil(z_top / dx))
+    pts = lattice([-n_back * dx, -t], [n_end * dx, n_top * dx], dx, device=device, dtype=dtype)
+    x, z = pts[:, 0], pts[:, 1]
+    eps = 1e-9 * dx
+    slope = (x - x_toe) * tan_beta
+    zb = slope.clamp(min=0.0) if tan_beta > 0 else torch.zeros_like(x)
+    cos_b = 1.0 / math.sqrt(1.0 + tan_beta * tan_beta)
+    inside = torch.maximum(-z, (slope - z) * cos_b) if tan_beta > 0 else -z  # depth in solid
+    bottom = (z < zb) & (inside <= t + eps)
+    paddle = (x < 0) & (x > -t) & (z > 0)
+    fluid = (x > 0) & (x < x_end) & (z > zb) & (z < depth)
+    wall = bottom | paddle
+    if end_wall:
+        wall = wall | ((x > x_end) & (z > 0))
+    return pts[fluid], pts[wall], paddle[wall]
+
+
+def _moving_state(fluid, wall, paddle, *, rho0, dx, depth, g):
+    """The assembled state at hydrostatic pressure with the paddle rows marked as moving."""
+    state = assemble(fluid, wall, rho0=rho0, dx=dx)
+    fl = state.kind == 0
+    state = state.replace(p=torch.where(fl, rho0 * g * (depth - state.x[:, -1]), state.p))
+    moving = torch.cat([torch.zeros(fluid.shape[0], dtype=torch.bool, device=fluid.device), paddle])
+    return state.with_extra(**moving_wall_extras(state.x, moving))
+
+
+def _gauges(xs, top: float) -> list[dict]:
+    return [
+        {"kind": "level", "name": f"G{k + 1}", "x": [float(x)], "top": top}
+        for k, x in enumerate(xs)
+    ]
+
+
+def solitary_runup(
+    *,
+    dim: int = 2,
+    dx: float = 0.05,
+    depth: float = 1.0,
+    wave_height: float = 0.1,
+    cot_beta: float = 2.5,
+    flat_length: float | None = None,
+    rho0: float = 1000.0,
+    nu: float = 1.0e-6,
+    g: float = G,
+    t_end: float = 8.0,
+    support: float,
+    device=None,
+    dtype=torch.float64,
+) -> Scene:
+    """Solitary wave (Goring paddle) of height ``wave_height`` [m] in depth ``depth`` [m] on a
+    plane beach 1 : ``cot_beta`` whose toe is ``flat_length`` [m] from the paddle (null:
+    S + 1.5 / k, so that the paddle is done before the wave's reflection returns, k the
+    solitary wave number sqrt(3 H / (4 d^3)), S the stroke)."""
+    if dim != 2:
+        raise ValueError(f"scene.dim = {dim}: solitary_runup is 2D only (allowed: 2)")
+    if cot_beta <= 0:
+        raise ValueError(f"scene.cot_beta = {cot_beta}: expected a number > 0")
+    _rows(depth, dx)
+    law = GoringSolitary(wave_height=wave_height, depth=depth, g=g)
+    nl = layers_for(support, dx)
+    if flat_length is None:
+        flat_length = law.stroke + 1.5 / law.k
+    x_toe = dx * round(flat_length / dx)
+    R = synolakis_runup(wave_height / depth, cot_beta) * depth
+    z_top = depth + max(2.0 * R, 0.5 * depth) + 2 * support
+    x_end = x_toe + (z_top - support) * cot_beta
+    fluid, wall, paddle = _flume(
+        dx=dx, depth=depth, nl=nl, x_back=0.0, x_end=x_end, x_toe=x_toe, tan_beta=1 / cot_beta,
+        z_top=z_top, end_wall=False, device=device, dtype=dtype,
+    )  # fmt: skip
+    state = _moving_state(fluid, wall, paddle, rho0=rho0, dx=dx, depth=depth, g=g)
+    layer = 1.5 * dx
+    _, z0 = wet_tip(state.x, state.kind, x_toe=x_toe, tan_beta=1 / cot_beta, layer=layer)
+    beach = {"x_toe": x_toe, "tan_beta": 1 / cot_beta, "layer": layer, "z0": float(z0)}
+    gx = [x for x in torch.arange(2.0, x_toe / depth, 2.0).tolist()]
+    probes = _gauges([x * depth for x in gx], z_top) + [
+        {"kind": "runup", "name": "runup", **beach},
+        {"kind": "runup", "name": "runup_max", "peak": True, **beach},
+        {"kind": "shoreline", "name": "shoreline", **beach},
+    ]
+    t_toe = (law.lam / law.k + x_toe) / law.c
+    t = nl * dx
+    return Scene(
+        name="solitary_runup",
+        state=state,
+        dx=dx,
+        lo=[-t - dx, -t],
+        hi=[x_end + t + dx, z_top + 2 * depth],
+        periodic=[False, False],
+        gravity=[0.0, -g],
+        rho0=rho0,
+        nu=nu,
+        u_ref=law.c,
+        t_end=t_end,
+        free_surface=True,
+        open_hi=[False, True],
+        length=depth,
+        info={
+            "depth": depth,
+            "wave_height": wave_height,
+            "cot_beta": cot_beta,
+            "x_toe": x_toe,
+            "stroke": law.stroke,
+            "k": law.k,
+            "celerity": law.c,
+            "paddle_duration": law.duration,
+            "t_toe": t_toe,  # the crest at the toe (linear estimate) [s]
+            "runup_synolakis": R,
+            "gauges_x": dict(zip([f"G{k + 1}" for k in range(len(gx))], [x * depth for x in gx])),
+            "probes": probes,
+            "step_hooks": [PrescribedMotion(law, axis=0)],
+        },
+    )
+
+
+def wave_tank(
+    *,
+    dim: int = 2,
+    dx: float = 0.02,
+    depth: float = 0.4,
+    wave_height: float = 0.02,
+    period: float = 1.2,
+    tank_length: float | None = None,
+    damping_length: float | None = None,
+    damping_strength: float = 10.0,
+    ramp_periods: float = 2.0,
+    flap: bool = False,
+    rho0: float = 1000.0,
+    nu: float = 1.0e-6,
+    g: float = G,
+    t_end: float = 12.0,
+    support: float,
+    device=None,
+    dtype=torch.float64,
+) -> Scene:
+    """Regular waves of height ``wave_height`` [m] and ``period`` [s] in depth ``depth`` [m]
+    from a piston (or, ``flap``, its stroke given to a bottom-hinged flap) whose stroke is the
+    Biesel one, ramped over ``ramp_periods``; a tank ``tank_length`` long (null: 3 wavelengths
+    plus the damping zone), the damping zone over its last ``damping_length`` (null: 1.5
+    wavelengths; 0: none) with strength ``damping_strength`` [1/s]."""
+    if dim != 2:
+        raise ValueError(f"scene.dim = {dim}: wave_tank is 2D only (allowed: 2)")
+    _rows(depth, dx)
+    law = PistonRegular(
+        wave_height=wave_height, period=period, depth=depth, ramp=ramp_periods * period, g=g,
+        flap=flap,
+    )  # fmt: skip
+    wl = 2 * math.pi / law.k
+    damp = 1.5 * wl if damping_length is None else damping_length
+    length = 3 * wl + damp if tank_length is None else tank_length
+    length = dx * round(length / dx)
+    nl = layers_for(support, dx)
+    z_top = depth + 3 * wave_height + 2 * support
+    fluid, wall, paddle = _flume(
+        dx=dx, depth=depth, nl=nl, x_back=0.5 * law.stroke + dx, x_end=length, x_toe=0.0,
+        tan_beta=0.0, z_top=z_top, end_wall=True, device=device, dtype=dtype,
+    )  # fmt: skip
+    state = _moving_state(fluid, wall, paddle, rho0=rho0, dx=dx, depth=depth, g=g)
+    if flap:
+        motion = PrescribedMotion(law, axis=0, kind="flap", hinge=[0.0, 0.0], lever=depth)
+    else:
+        motion = PrescribedMotion(law, axis=0)
+    hooks = [motion]
+    if damp > 0:
+        hooks.append(DampingZone(x_start=length - damp, x_end=length, strength=damping_strength))
+    x_g = torch.arange(0.5 * wl, length - damp - 0.2 * wl + 1e-9, wl / 8).tolist()
+    t = nl * dx
+    return Scene(
+        name="wave_tank",
+        state=state,
+        dx=dx,
+        lo=[-0.5 * law.stroke - t - 2 * dx, -t],
+        hi=[length + t + dx, z_top + 2 * depth],
+        periodic=[False, False],
+        gravity=[0.0, -g],
+        rho0=rho0,
+        nu=nu,
+        u_ref=math.sqrt(g * depth),
+        t_end=t_end,
+        free_surface=True,
+        open_hi=[False, True],
+        length=depth,
+        info={
+            "depth": depth,
+            "wave_height": wave_height,
+            "period": period,
+            "k": law.k,
+            "kd": law.kd,
+            "wavelength": wl,
+            "omega": law.omega,
+            "celerity": law.omega / law.k,
+            "stroke": law.stroke,
+            "biesel": law.ratio,
+            "damping": [length - damp, length] if damp > 0 else None,
+            "gauges_x": {f"G{k + 1}": x for k, x in enumerate(x_g)},
+            "probes": _gauges(x_g, z_top),
+            "step_hooks": hooks,
+        },
+    )
+
+
+SCENES = {"solitary_runup": solitary_runup, "wave_tank": wave_tank}
