@@ -5,7 +5,7 @@ dx: 0.02             # particle spacing [m] (depth / 20)
 depth: 0.4           # still-water depth d [m] (a whole multiple of dx)
 wave_height: 0.02    # target wave height H [m]
 period: 1.2          # wave period T [s] (kd = 1.27 at d = 0.4 m)
-tank_length: null    # tank length [m]; null: 3 wavelengths + the damping zone
+flume_length: null   # tank length [m]; null: 3 wavelengths + the damping zone
 damping_length: null # damping zone length [m] before the end wall; null: 1.5 wavelengths; 0: none
 damping_strength: 10.0  # relaxation rate beta [1/s]: v <- v (1 - dt beta xi^2)
 ramp_periods: 2.0    # half-cosine ramp of the paddle stroke [periods]

@@ -101,7 +101,8 @@ class PistonRegular:
 class GoringSolitary:
     """Goring's (1978) piston motion for a solitary wave of height H [m] in depth d [m].
 
-    theta = k (c t - X) - lam; X = (H / (k d)) (1 + tanh theta) - X(t=0), so the paddle starts
+    theta = k (c t - X') - lam with X' = (H / (k d)) (1 + tanh theta) (Newton on theta); the
+    paddle position X = X' - X'(t=0) (``x0`` = X'(0), exponentially small), so the paddle starts
     at X = 0 and ends at the stroke S = 2 H / (k d) = sqrt(16 H d / 3); ``lam`` = 3.8 puts the
     crest 3.8 / k ahead of the paddle's start. Duration (theta from -lam to +lam):
     t_end = (2 lam / k + S) / c.
@@ -112,20 +113,19 @@ class GoringSolitary:
         self.k = math.sqrt(3 * self.H / (4 * self.d**3))
         self.c = math.sqrt(g * (self.d + self.H))
         self.stroke = 2 * self.H / (self.k * self.d)
-        self.x0 = 0.0
-        self.x0 = self._x(self._theta(0.0))
+        self.x0 = 0.5 * self.stroke * (1.0 + math.tanh(self._theta(0.0)))
         self.duration = (2 * self.lam / self.k + self.stroke) / self.c
 
     def _x(self, theta: float) -> float:
         return 0.5 * self.stroke * (1.0 + math.tanh(theta)) - self.x0
 
     def _theta(self, t: float) -> float:
-        """theta + k X(theta) = k c t - lam, by Newton (F' = 1 + (H/d) sech^2 > 0)."""
+        """theta + k X'(theta) = k c t - lam, by Newton (F' = 1 + (H/d) sech^2 > 0)."""
         rhs = self.k * self.c * t - self.lam
         th = rhs
         for _ in range(100):
             s2 = 1.0 / math.cosh(th) ** 2 if abs(th) < 350 else 0.0
-            f = th + self.k * (0.5 * self.stroke * (1.0 + math.tanh(th)) - self.x0) - rhs
+            f = th + self.k * 0.5 * self.stroke * (1.0 + math.tanh(th)) - rhs
             step = f / (1.0 + self.H / self.d * s2)
             th -= step
             if abs(step) < 1e-14 * max(1.0, abs(th)):

@@ -169,7 +169,7 @@ def wave_tank(
     depth: float = 0.4,
     wave_height: float = 0.02,
     period: float = 1.2,
-    tank_length: float | None = None,
+    flume_length: float | None = None,
     damping_length: float | None = None,
     damping_strength: float = 10.0,
     ramp_periods: float = 2.0,
@@ -184,7 +184,7 @@ def wave_tank(
 ) -> Scene:
     """Regular waves of height ``wave_height`` [m] and ``period`` [s] in depth ``depth`` [m]
     from a piston (or, ``flap``, its stroke given to a bottom-hinged flap) whose stroke is the
-    Biesel one, ramped over ``ramp_periods``; a tank ``tank_length`` long (null: 3 wavelengths
+    Biesel one, ramped over ``ramp_periods``; a tank ``flume_length`` long (null: 3 wavelengths
     plus the damping zone), the damping zone over its last ``damping_length`` (null: 1.5
     wavelengths; 0: none) with strength ``damping_strength`` [1/s]."""
     if dim != 2:
@@ -196,7 +196,7 @@ def wave_tank(
     )  # fmt: skip
     wl = 2 * math.pi / law.k
     damp = 1.5 * wl if damping_length is None else damping_length
-    length = 3 * wl + damp if tank_length is None else tank_length
+    length = 3 * wl + damp if flume_length is None else flume_length
     length = dx * round(length / dx)
     nl = layers_for(support, dx)
     z_top = depth + 3 * wave_height + 2 * support
@@ -212,7 +212,8 @@ def wave_tank(
     hooks = [motion]
     if damp > 0:
         hooks.append(DampingZone(x_start=length - damp, x_end=length, strength=damping_strength))
-    x_g = torch.arange(0.5 * wl, length - damp - 0.2 * wl + 1e-9, wl / 8).tolist()
+    n_g = max(1, int(math.floor((length - damp - 0.7 * wl) / (wl / 8) + 1e-9)) + 1)
+    x_g = [min(0.5 * wl, 0.5 * (length - damp)) + k * wl / 8 for k in range(n_g)]
     t = nl * dx
     return Scene(
         name="wave_tank",

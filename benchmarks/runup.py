@@ -1,0 +1,141 @@
+"""Solitary-wave run-up on a steep plane beach against Synolakis (1987).
+
+For each H/d and resolution: the ``solitary_runup`` scene (Goring paddle, depth d = 1 m, beach
+1 : cot beta), WCSPH (fused kernels), run until the run-up has peaked; R = the maximum of the
+``runup`` probe. Fits log(R/d) = log(a) + n log(H/d) per resolution (``exponent`` n, target
+5/4) and, with n fixed at 5/4, the prefactor ratio a / (2.831 sqrt(cot beta)).
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/runup.py            # 4 H/d x 2 dx
+    .venv/bin/python benchmarks/runup.py --ratios 0.1 --dx 0.1        # one quick case
+
+Writes ``runs/bench/runup.json`` and ``runs/bench/runup.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchsph.cli import compose
+from torchsph.physics.wavemaker import breaking_limit, synolakis_runup
+from torchsph.simulation import Simulation
+
+OUT = Path(__file__).resolve().parents[1] / "runs" / "bench"
+
+
+def run_case(ratio, dx, cot, *, depth=1.0, compile_="true", probe_dt=0.01, extra=()):
+    """(R/d, t of the maximum [s], steps, seconds, particles, the largest elevation eta/d at
+    each gauge on the flat part)."""
+    ov = [
+        "scene=solitary_runup", f"scene.dx={dx}", f"scene.depth={depth}",
+        f"scene.wave_height={ratio * depth}", f"scene.cot_beta={cot}",
+        f"scheme.compile={compile_}", *extra,
+    ]  # fmt: skip
+    sim = Simulation.from_config(compose(ov))
+    info = sim.scene.info
+    t_cap = info["t_toe"] + (2.0 * cot * depth + 6.0 * depth) / math.sqrt(9.81 * depth)
+    s = sim.initial_state()
+    t0 = time.perf_counter()
+    series, steps, next_probe, best, eta = [], 0, 0.0, (-math.inf, 0.0), {}
+    while s.t < t_cap:
+        s = sim(s, sim.stable_dt(s))
+        steps += 1
+        if s.t >= next_probe:
+            pr = sim.probes.sample(s)
+            r = pr["runup"]
+            for g in info["gauges_x"]:
+                eta[g] = max(eta.get(g, -math.inf), pr[g] - depth)
+            series.append((s.t, r))
+            best = max(best, (r, s.t))
+            next_probe += probe_dt
+            # past the toe, peaked and fallen back by half: the maximum is behind us
+            if s.t > info["t_toe"] and best[0] > 0 and r < 0.5 * best[0]:
+                break
+    sec = time.perf_counter() - t0
+    return best[0] / depth, best[1], steps, sec, int(s.n), {g: e / depth for g, e in eta.items()}
+
+
+def fit(h, r, cot):
+    """(exponent, free prefactor / (2.831 sqrt(cot)), prefactor ratio at n = 5/4)."""
+    lh, lr = np.log(h), np.log(r)
+    n, la = np.polyfit(lh, lr, 1)
+    law = 2.831 * math.sqrt(cot)
+    ratio = float(np.exp(np.mean(lr - 1.25 * lh)) / law)
+    return float(n), float(np.exp(la) / law), ratio
+
+
+def plot(path, cot, results):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4))
+    hh = np.linspace(0.03, 0.35, 100)
+    ax.loglog(hh, [synolakis_runup(x, cot) for x in hh], "k-", label="Synolakis 1987")
+    for dx, res in results.items():
+        h = [c["H_d"] for c in res["cases"]]
+        r = [c["R_d"] for c in res["cases"]]
+        ax.loglog(h, r, "o", label=f"WCSPH dx = d/{1 / float(dx):.0f} (n = {res['exponent']:.3f})")
+    ax.axvline(breaking_limit(cot), color="grey", ls=":", label="breaking limit")
+    ax.set_xlabel("H/d")
+    ax.set_ylabel("R/d")
+    ax.set_title(f"Solitary run-up, cot beta = {cot:g}")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cot", type=float, default=2.5)
+    ap.add_argument("--ratios", type=float, nargs="+", default=[0.08, 0.12, 0.16, 0.2])
+    ap.add_argument("--dx", type=float, nargs="+", default=[0.1, 0.05], help="[m], d = 1 m")
+    ap.add_argument("--compile", default="true", help="scheme.compile (true | false | auto)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", default=str(OUT / "runup.json"))
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    extra = [f"runtime.device={a.device}"]
+    print(f"cot beta = {a.cot:g} (breaks above H/d = {breaking_limit(a.cot):.3f})")
+    print("dx/d | H/d | R/d | Synolakis | ratio | t_max [s] | steps | particles | seconds | "
+          "eta_max/d at the gauges")  # fmt: skip
+    results = {}
+    for dx in a.dx:
+        cases = []
+        for ratio in a.ratios:
+            R, tm, steps, sec, n, eta = run_case(ratio, dx, a.cot, compile_=a.compile, extra=extra)
+            law = synolakis_runup(ratio, a.cot)
+            print(f"{dx:g} | {ratio:g} | {R:.4f} | {law:.4f} | {R / law:.3f} | {tm:.3f} | "
+                  f"{steps} | {n} | {sec:.1f} | "
+                  + " ".join(f"{e:.3f}" for e in eta.values()), flush=True)  # fmt: skip
+            cases.append(dict(H_d=ratio, R_d=R, synolakis=law, ratio=R / law, t_max=tm,
+                              steps=steps, particles=n, seconds=sec, eta_max=eta))  # fmt: skip
+        h = [c["H_d"] for c in cases]
+        r = [c["R_d"] for c in cases]
+        n_, pf, pr = fit(h, r, a.cot) if len(cases) >= 2 else (math.nan, math.nan, r[0] / cases[0]["synolakis"])
+        results[f"{dx:g}"] = dict(dx=dx, exponent=n_, prefactor_free=pf, prefactor_ratio=pr,
+                                  cases=cases)  # fmt: skip
+        print(f"dx = {dx:g}: exponent {n_:.4f}, prefactor ratio {pr:.4f} (free fit {pf:.4f})")
+    finest = results[f"{min(a.dx):g}"]
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    doc = dict(
+        cot_beta=a.cot, depth=1.0, scheme="wcsph", compile=a.compile,
+        exponent=finest["exponent"], prefactor_ratio=finest["prefactor_ratio"],
+        resolutions=results,
+    )  # fmt: skip
+    out.write_text(json.dumps(doc, indent=1))
+    plot(out.with_suffix(".png"), a.cot, results)
+    print(f"wrote {out} and {out.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,77 @@
+"""Wave scenes: the paddle moved by Goring's law through a run (WCSPH eager and fused, ISPH), a
+tiny run-up run recording its ``runup`` series in ``/probes``, the beach walls without gaps."""
+
+from __future__ import annotations
+
+import math
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from torchsph.cli import compose, main
+from torchsph.simulation import Simulation
+from torchsph.state import FLUID, WALL
+
+TINY = ["scene=solitary_runup", "scene.dx=0.2", "scene.wave_height=0.2", "scene.flat_length=3.0"]
+# a short piston tank: the paddle moves a good part of its stroke within 0.25 s
+TANK = ["scene=wave_tank", "scene.dx=0.1", "scene.depth=0.4", "scene.period=1.0",
+        "scene.wave_height=0.05", "scene.ramp_periods=0.25", "scene.flume_length=2.0",
+        "scene.damping_length=0.5"]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "scheme", [["scheme.compile=false"], ["scheme=isph", "scheme.dt=0.005"]], ids=["wcsph", "isph"]
+)
+def test_paddle_follows_the_law_in_a_run(scheme):
+    sim = Simulation.from_config(compose([*TANK, *scheme]))
+    law = sim.scene.info["step_hooks"][0].law
+    s0 = sim.initial_state()
+    s, _ = sim.run(s0, t_end=0.25)
+    mv = s.extra["moving"] > 0
+    X = law.position(s.t)
+    assert X > 0.2 * law.stroke  # the paddle has moved
+    dx = s.x[mv] - s.extra["x_wall0"][mv]
+    assert torch.allclose(dx[:, 0], torch.full_like(dx[:, 0], X), rtol=0, atol=1e-12)
+    assert float(dx[:, 1].abs().max()) == 0.0
+    # the walls that do not move stay; the fluid in front of the paddle moves with it
+    still = (s.kind == WALL) & ~mv
+    ids0 = s0.id[(s0.kind == WALL) & ~(s0.extra["moving"] > 0)]
+    assert torch.equal(torch.sort(s.id[still]).values, torch.sort(ids0).values)
+    fl = s.kind == FLUID
+    near = fl & (s.x[:, 0] < X + 0.15)
+    assert float(s.v[near, 0].mean()) > 0.3 * law.velocity(s.t)
+
+
+def test_beach_walls_have_no_gaps():
+    sim = Simulation.from_config(compose(TINY))
+    sc, s = sim.scene, sim.scene.state
+    wall = s.x[s.kind == WALL]
+    x_toe, tb = sc.info["x_toe"], 1 / sc.info["cot_beta"]
+    # every lattice point of the solid within one support below the bottom is a wall particle
+    dx, sup = sc.dx, sim.neighbours.kernel.support
+    on_slope = (wall[:, 0] > x_toe + sup) & (wall[:, 0] < x_toe + 3.0)
+    zb = (wall[on_slope, 0] - x_toe) * tb
+    depth = (zb - wall[on_slope, 1]) / math.sqrt(1 + tb * tb)
+    assert float(depth.min()) > 0 and float(depth.max()) >= sup - dx
+    cols = torch.unique(torch.floor(wall[on_slope, 0] / dx))
+    for c in cols.tolist()[:5]:  # each lattice column: contiguous from the surface down
+        z = torch.sort(wall[on_slope][torch.floor(wall[on_slope, 0] / dx) == c, 1]).values
+        assert torch.allclose(torch.diff(z), torch.full_like(torch.diff(z), dx))
+
+
+def test_runup_run_records_a_runup_series(tmp_path):
+    rc = main(
+        [*TINY, "scene.t_end=0.2", "output.probe_every=0.02", "output.progress=false",
+         "output.picture=false", "output.every=0", "scheme.compile=false", f"hydra.run.dir={tmp_path}"]
+    )  # fmt: skip
+    assert rc == 0
+    with h5py.File(tmp_path / "solitary_runup.h5", "r") as f:
+        grp = f["probes"]
+        assert {"t", "runup", "runup_max", "shoreline", "G1"} <= set(grp.keys())
+        r, rmax = grp["runup"][()], grp["runup_max"][()]
+        assert len(r) >= 8 and r[0] == 0.0
+        assert np.all(np.diff(rmax) >= 0) and np.allclose(rmax, np.maximum.accumulate(r))
+        # the still water has not moved at the gauge 2 m out yet (the crest takes ~3 s)
+        assert abs(grp["G1"][-1] - 1.0) < 0.05
