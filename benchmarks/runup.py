@@ -96,7 +96,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--cot", type=float, default=2.5)
     ap.add_argument("--ratios", type=float, nargs="+", default=[0.08, 0.12, 0.16, 0.2])
-    ap.add_argument("--dx", type=float, nargs="+", default=[0.1, 0.05], help="[m], d = 1 m")
+    ap.add_argument("--dx", type=float, nargs="+", default=[0.1, 1 / 14], help="[m], d = 1 m")
     ap.add_argument("--compile", default="true", help="scheme.compile (true | false | auto)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
@@ -120,11 +120,20 @@ def main():
                               steps=steps, particles=n, seconds=sec, eta_max=eta))  # fmt: skip
         h = [c["H_d"] for c in cases]
         r = [c["R_d"] for c in cases]
-        n_, pf, pr = fit(h, r, a.cot) if len(cases) >= 2 else (math.nan, math.nan, r[0] / cases[0]["synolakis"])
-        results[f"{dx:g}"] = dict(dx=dx, exponent=n_, prefactor_free=pf, prefactor_ratio=pr,
+        n_, pf, pr = (
+            fit(h, r, a.cot)
+            if len(cases) >= 2
+            else (math.nan, math.nan, r[0] / cases[0]["synolakis"])
+        )
+        results[f"{dx:.6g}"] = dict(dx=dx, exponent=n_, prefactor_free=pf, prefactor_ratio=pr,
                                   cases=cases)  # fmt: skip
         print(f"dx = {dx:g}: exponent {n_:.4f}, prefactor ratio {pr:.4f} (free fit {pf:.4f})")
-    finest = results[f"{min(a.dx):g}"]
+        _write(a, results)
+
+
+def _write(a, results):
+    """runs/bench/runup.json and the PNG (after each resolution: partial results survive)."""
+    finest = min(results.values(), key=lambda r: r["dx"])
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     doc = dict(
@@ -134,7 +143,7 @@ def main():
     )  # fmt: skip
     out.write_text(json.dumps(doc, indent=1))
     plot(out.with_suffix(".png"), a.cot, results)
-    print(f"wrote {out} and {out.with_suffix('.png')}")
+    print(f"wrote {out} and {out.with_suffix('.png')}", flush=True)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 # e.g.  torchsph scene=taylor_green scheme=wcsph runtime.dtype=float64
 defaults:
   - scene: dam_break        # what to simulate: dam_break | hydrostatic | taylor_green | poiseuille |
-                            #   couette | narrow_channel | step_tank | viscous_gravity_current
+                            #   couette | narrow_channel | step_tank | viscous_gravity_current |
+                            #   solitary_runup | wave_tank
   - scheme: wcsph           # how: wcsph | isph | vms
   - solver: mgcg            # linear solver of implicit schemes: mgcg | jacobi_cg | mg_fgmres
   - kernel: quintic_spline  # smoothing kernel and smoothing length

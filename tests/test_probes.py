@@ -178,3 +178,26 @@ def test_dry_sensor_does_not_amplify_one_splash_particle():
         )
         r = pr.sample(s)["S"] / 1e4
         assert lo <= r <= hi, (dist, r)
+
+
+def test_interpolated_level_and_beach_shoreline():
+    """The interpolated gauge reads a resting tank's depth to a small fraction of dx; the
+    shoreline point of a particle above a 1:2 beach is its normal projection onto it."""
+    from torchsph.probes import wet_tip
+    from torchsph.state import FLUID, WALL
+
+    sim = Simulation.from_config(compose(["scene=hydrostatic", "scene.dx=0.02", "scene.H=0.3"]))
+    s = sim.scheme.initialise(sim.initial_state())
+    W = sim.scene.info["W"]
+    spec = {"kind": "level", "name": "g", "x": [0.5 * W], "top": 0.5, "interpolate": True}
+    r = Probes([spec], kernel=sim.neighbours.kernel, dx=0.02).sample(s)
+    assert abs(r["g"] - 0.3) < 0.01 * 0.02, r
+    # one fluid particle 0.05 m (normal) above z = (x - 1) / 2 at x = 2, a wall particle higher
+    tb = 0.5
+    cb, sb = 1 / math.sqrt(1 + tb * tb), tb / math.sqrt(1 + tb * tb)
+    x = torch.tensor([[2.0 - 0.05 * sb, 0.5 + 0.05 * cb], [3.0, 2.0]], dtype=torch.float64)
+    kind = torch.tensor([FLUID, WALL], dtype=torch.int8)
+    xs, zs = wet_tip(x, kind, x_toe=1.0, tan_beta=tb, layer=0.1)
+    assert float(xs) == pytest.approx(2.0, abs=1e-12) and float(zs) == pytest.approx(0.5, abs=1e-12)
+    _, z_dry = wet_tip(x, kind, x_toe=1.0, tan_beta=tb, layer=0.01)  # the particle too high
+    assert z_dry == -math.inf

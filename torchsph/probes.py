@@ -12,11 +12,15 @@
 - ``front``: largest horizontal coordinate of fluid particles below ``height`` (the surge
   front along the floor).
 - ``runup`` / ``shoreline``: on a plane beach z_b = (x - x_toe) tan(beta) (x > x_toe), the wet
-  fluid particles are those within ``layer`` [m] (normal distance) above the beach; the
-  shoreline is the horizontal coordinate of the one furthest up, the run-up its height minus
+  fluid particles are those within ``layer`` [m] (normal distance) above the beach; the one
+  furthest up, projected along the beach normal onto the beach, is the shoreline point
+  (x_s, z_s) (the projection removes the film's offset from the beach, which differs between
+  the lattice at rest and a thin run-up tongue); ``shoreline`` reads x_s, ``runup`` z_s minus
   the still-water reference ``z0`` [m] (the same reading of the scene's initial state, so that
-  R(0) = 0 on the lattice). ``peak: true`` records the running maximum (the maximum run-up R
-  so far; it restarts with the run's Probes object).
+  R(0) = 0). ``peak: true`` records the running maximum (the maximum run-up R so far; it
+  restarts with the run's Probes object).
+- ``level`` with ``interpolate: true``: the height where the kernel sum crosses one half,
+  interpolated linearly between the line's points (resolution well below the point spacing).
 
 Each probe first selects the particles within a support of its points (one pass over N), then
 evaluates the kernel on that small subset: no pair list is needed. Values are recorded by
@@ -128,7 +132,10 @@ class Probes:
                 vals.append(v.mean())
             elif s["kind"] == "level":
                 _, S = _interp_points(state, s["pts"], self.kernel, state.p)
-                vals.append((S > 0.5).to(state.dtype).sum() * s["dz"])
+                if s.get("interpolate"):
+                    vals.append(_crossing(S, s["pts"][:, -1]))
+                else:
+                    vals.append((S > 0.5).to(state.dtype).sum() * s["dz"])
             elif s["kind"] in ("runup", "shoreline"):
                 vals.append(_beach_reading(state, s))
             else:
@@ -143,16 +150,33 @@ class Probes:
         return {"t": state.t, **dict(zip(self.names, out))}
 
 
+def _crossing(S: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """The highest height [m] on the line points z (K,) (ascending) where the kernel sum S (K,)
+    falls through one half, linear between the two points around it (0 if S < 1/2 at the
+    bottom point; the top point if never)."""
+    above = S > 0.5
+    k = torch.arange(S.numel(), device=S.device)
+    last = torch.where(above, k, torch.full_like(k, -1)).max()  # highest wet point
+    j = last.clamp(min=0, max=S.numel() - 2)
+    s0, s1 = S[j], S[j + 1]
+    frac = ((s0 - 0.5) / (s0 - s1).clamp(min=1e-300)).clamp(0.0, 1.0)
+    zc = z[j] + frac * (z[j + 1] - z[j])
+    return torch.where(last < 0, z.new_zeros(()), torch.where(last == S.numel() - 1, z[-1], zc))
+
+
 def wet_tip(x: torch.Tensor, kind: torch.Tensor, *, x_toe: float, tan_beta: float, layer: float):
-    """(x_s, z_s) 0-d tensors [m] of the fluid particle furthest up the beach (largest x)
-    within ``layer`` [m] normal distance above it, z_b = (x - x_toe) tan(beta) on x > x_toe
-    (the shoreline); (x_toe, -inf) without one. x (N, d), kind (N,)."""
+    """(x_s, z_s) 0-d tensors [m]: the fluid particle furthest up the beach (largest x) within
+    ``layer`` [m] normal distance above it, z_b = (x - x_toe) tan(beta) on x > x_toe,
+    projected along the normal onto the beach (the shoreline point); (x_toe, -inf) without
+    one. x (N, d), kind (N,)."""
     xs, z = x[:, 0], x[:, -1]
     cos_b = 1.0 / math.sqrt(1.0 + tan_beta * tan_beta)
     dist = (z - (xs - x_toe) * tan_beta) * cos_b
     wet = (kind == FLUID) & (xs > x_toe) & (dist < layer)
     k = torch.argmax(torch.where(wet, xs, torch.full_like(xs, -math.inf)))
-    return torch.where(wet[k], xs[k], xs.new_tensor(x_toe)), torch.where(wet[k], z[k], -math.inf)
+    sin_b = tan_beta * cos_b
+    x_s, z_s = xs[k] + dist[k] * sin_b, z[k] - dist[k] * cos_b
+    return torch.where(wet[k], x_s, xs.new_tensor(x_toe)), torch.where(wet[k], z_s, -math.inf)
 
 
 def _beach_reading(state: ParticleState, s: dict) -> torch.Tensor:

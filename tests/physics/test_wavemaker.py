@@ -101,7 +101,9 @@ def test_motion_moves_the_paddle_rows_by_the_law():
     s = s.replace(t=t)
     s1 = mo.before_step(s, dt)
     v_mean = (law.position(t + dt) - law.position(t)) / dt
-    assert torch.allclose(s1.extra["v_wall"][1:3, 0], torch.full((2,), v_mean, dtype=torch.float64), rtol=1e-12)
+    assert torch.allclose(
+        s1.extra["v_wall"][1:3, 0], torch.full((2,), v_mean, dtype=torch.float64), rtol=1e-12
+    )
     assert torch.all(s1.extra["v_wall"][[0, 3]] == 0) and torch.all(s1.extra["v_wall"][:, 1] == 0)
     assert s1.extra["a_wall"][1, 0] == pytest.approx(law.acceleration(t + 0.5 * dt))
     # a scheme that leaves walls in place; the hook puts them on the law at t + dt

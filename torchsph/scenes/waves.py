@@ -75,7 +75,7 @@ def _moving_state(fluid, wall, paddle, *, rho0, dx, depth, g):
 
 def _gauges(xs, top: float) -> list[dict]:
     return [
-        {"kind": "level", "name": f"G{k + 1}", "x": [float(x)], "top": top}
+        {"kind": "level", "name": f"G{k + 1}", "x": [float(x)], "top": top, "interpolate": True}
         for k, x in enumerate(xs)
     ]
 
@@ -162,6 +162,18 @@ def solitary_runup(
     )
 
 
+def _tank_hooks(law, *, flap: bool, depth: float, zone, strength: float) -> list:
+    """The paddle's motion (piston, or a flap hinged at the bottom below x = 0) and the damping
+    zone over ``zone`` = (x_start, x_end) [m] (none if empty)."""
+    if flap:
+        hooks = [PrescribedMotion(law, axis=0, kind="flap", hinge=[0.0, 0.0], lever=depth)]
+    else:
+        hooks = [PrescribedMotion(law, axis=0)]
+    if zone[1] > zone[0]:
+        hooks.append(DampingZone(x_start=zone[0], x_end=zone[1], strength=strength))
+    return hooks
+
+
 def wave_tank(
     *,
     dim: int = 2,
@@ -205,13 +217,8 @@ def wave_tank(
         tan_beta=0.0, z_top=z_top, end_wall=True, device=device, dtype=dtype,
     )  # fmt: skip
     state = _moving_state(fluid, wall, paddle, rho0=rho0, dx=dx, depth=depth, g=g)
-    if flap:
-        motion = PrescribedMotion(law, axis=0, kind="flap", hinge=[0.0, 0.0], lever=depth)
-    else:
-        motion = PrescribedMotion(law, axis=0)
-    hooks = [motion]
-    if damp > 0:
-        hooks.append(DampingZone(x_start=length - damp, x_end=length, strength=damping_strength))
+    hooks = _tank_hooks(law, flap=flap, depth=depth, zone=(length - damp, length),
+                        strength=damping_strength)  # fmt: skip
     n_g = max(1, int(math.floor((length - damp - 0.7 * wl) / (wl / 8) + 1e-9)) + 1)
     x_g = [min(0.5 * wl, 0.5 * (length - damp)) + k * wl / 8 for k in range(n_g)]
     t = nl * dx
