@@ -72,6 +72,7 @@ def fit(h, r, cot):
 
 def plot(path, cot, results):
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -84,6 +85,10 @@ def plot(path, cot, results):
         r = [c["R_d"] for c in res["cases"]]
         ax.loglog(h, r, "o", label=f"WCSPH dx = d/{1 / float(dx):.0f} (n = {res['exponent']:.3f})")
     ax.axvline(breaking_limit(cot), color="grey", ls=":", label="breaking limit")
+    ax.set_xlim(0.05, 0.35)
+    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax.set_xticks([0.05, 0.1, 0.2, 0.3])
     ax.set_xlabel("H/d")
     ax.set_ylabel("R/d")
     ax.set_title(f"Solitary run-up, cot beta = {cot:g}")
@@ -101,7 +106,12 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default=str(OUT / "runup.json"))
+    ap.add_argument("--replot", action="store_true", help="only redraw the PNG from --out")
     a = ap.parse_args()
+    if a.replot:
+        doc = json.loads(Path(a.out).read_text())
+        plot(Path(a.out).with_suffix(".png"), doc["cot_beta"], doc["resolutions"])
+        return
     torch.set_num_threads(a.threads)
     extra = [f"runtime.device={a.device}"]
     print(f"cot beta = {a.cot:g} (breaks above H/d = {breaking_limit(a.cot):.3f})")
