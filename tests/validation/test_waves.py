@@ -75,3 +75,24 @@ def test_runup_run_records_a_runup_series(tmp_path):
         assert np.all(np.diff(rmax) >= 0) and np.allclose(rmax, np.maximum.accumulate(r))
         # the still water has not moved at the gauge 2 m out yet (the crest takes ~3 s)
         assert abs(grp["G1"][-1] - 1.0) < 0.05
+
+
+def test_fused_rates_move_the_paddle_as_the_eager_ones():
+    """The fused kernels' path (run eagerly here: the same functions torch.compile fuses)
+    against the eager operators over steps with a moving paddle."""
+    from torchsph.fused import FusedRates
+
+    out = []
+    for fused in (False, True):
+        sim = Simulation.from_config(compose([*TANK, "scheme.compile=false"]))
+        if fused:
+            sim.scheme._fused = FusedRates(compiled=False)
+        s = sim.initial_state()
+        for _ in range(15):
+            s = sim(s, 2e-3)
+        out.append(s.sorted_by_id())
+    a, b = out
+    assert float((a.x - b.x).abs().max()) < 1e-12
+    assert float((a.v - b.v).abs().max()) < 1e-9 * max(1.0, float(a.v.abs().max()))
+    mv = a.extra["moving"] > 0
+    assert float(a.v[mv, 0].abs().min()) > 0  # the paddle moves in both
