@@ -54,11 +54,43 @@ def run_case(ratio, dx, cot, *, depth=1.0, compile_="true", probe_dt=0.01, extra
             series.append((s.t, r))
             best = max(best, (r, s.t))
             next_probe += probe_dt
-            # past the toe, peaked and fallen back by half: the maximum is behind us
-            if s.t > info["t_toe"] and best[0] > 0 and r < 0.5 * best[0]:
+            # past the toe, peaked a while ago and fallen back by half: the maximum is behind us
+            late = s.t > max(info["t_toe"], best[1] + 1.5 * math.sqrt(depth / 9.81))
+            if late and best[0] > 0 and r < 0.5 * best[0]:
                 break
     sec = time.perf_counter() - t0
     return best[0] / depth, best[1], steps, sec, int(s.n), {g: e / depth for g, e in eta.items()}
+
+
+def linear_swe_runup(ratio, cot, *, n_per_d=50, g=9.81):
+    """R/d of the linear shallow-water equations (the model of Synolakis' linear theory, whose
+    asymptotic form is the 2.831 law) for a solitary wave H/d = ``ratio`` (shape
+    sech^2(gamma x / d), gamma = sqrt(3 H / 4 d)) incident on the beach 1 : ``cot`` joined at
+    the toe to depth d = 1: eta_t + (h u)_x = 0, u_t + g eta_x = 0 on a staggered grid of
+    ``n_per_d`` cells per depth up to the still-water shoreline (h = 0, no flux there), the
+    run-up the largest elevation of the shoreline cell. The crest starts at
+    d cot + acosh(sqrt(20)) d / gamma offshore of the shoreline (Synolakis 1987)."""
+    d, H = 1.0, ratio
+    gam = math.sqrt(3 * H / 4)
+    L = d * cot
+    x1 = L + d / gam * math.acosh(math.sqrt(20.0))
+    dx = d / n_per_d
+    xl = L - x1 - 8 * d / gam
+    nx = int(round((L - xl) / dx))
+    xf = xl + np.arange(nx + 1) * dx
+    xc = 0.5 * (xf[1:] + xf[:-1])
+    hf = np.clip(np.where(xf < 0, d, (L - xf) / cot), 0, None)
+    c = math.sqrt(g * d)
+    eta = H / np.cosh(gam / d * (xc - (L - x1))) ** 2
+    u = np.zeros(nx + 1)
+    u[1:-1] = 0.5 * (eta[1:] + eta[:-1]) * c / d  # the incident wave: u = c eta / d
+    dt = 0.4 * dx / c
+    rmax = -1.0
+    for _ in range(int((x1 + 3 * L + 4 * d) / c / dt)):
+        u[1:-1] -= g * dt * (eta[1:] - eta[:-1]) / dx
+        eta -= dt * np.diff(hf * u) / dx
+        rmax = max(rmax, eta[-1])
+    return rmax / d
 
 
 def fit(h, r, cot):
@@ -80,6 +112,9 @@ def plot(path, cot, results):
     fig, ax = plt.subplots(figsize=(5, 4))
     hh = np.linspace(0.03, 0.35, 100)
     ax.loglog(hh, [synolakis_runup(x, cot) for x in hh], "k-", label="Synolakis 1987")
+    hs = np.linspace(0.06, 0.3, 9)
+    ax.loglog(hs, [linear_swe_runup(x, cot) for x in hs], "k--", lw=0.8,
+              label="linear shallow water (the law's model)")  # fmt: skip
     for dx, res in results.items():
         h = [c["H_d"] for c in res["cases"]]
         r = [c["R_d"] for c in res["cases"]]
@@ -106,10 +141,20 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default=str(OUT / "runup.json"))
-    ap.add_argument("--replot", action="store_true", help="only redraw the PNG from --out")
+    ap.add_argument("--replot", action="store_true",
+                    help="only add the linear shallow-water reference to --out and redraw")  # fmt: skip
     a = ap.parse_args()
     if a.replot:
         doc = json.loads(Path(a.out).read_text())
+        for res in doc["resolutions"].values():
+            for c in res["cases"]:
+                c["linear_swe"] = linear_swe_runup(c["H_d"], doc["cot_beta"])
+                c["ratio_swe"] = c["R_d"] / c["linear_swe"]
+            h = [c["H_d"] for c in res["cases"]]
+            res["exponent_linear_swe"] = float(
+                np.polyfit(np.log(h), np.log([c["linear_swe"] for c in res["cases"]]), 1)[0]
+            )
+        Path(a.out).write_text(json.dumps(doc, indent=1))
         plot(Path(a.out).with_suffix(".png"), doc["cot_beta"], doc["resolutions"])
         return
     torch.set_num_threads(a.threads)

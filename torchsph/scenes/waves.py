@@ -118,7 +118,7 @@ def solitary_runup(
         z_top=z_top, end_wall=False, device=device, dtype=dtype,
     )  # fmt: skip
     state = _moving_state(fluid, wall, paddle, rho0=rho0, dx=dx, depth=depth, g=g)
-    layer = 1.5 * dx
+    layer = 2.5 * dx  # the staircase of wall particles lets the tongue ride up to ~1.5 dx high
     _, z0 = wet_tip(state.x, state.kind, x_toe=x_toe, tan_beta=1 / cot_beta, layer=layer)
     beach = {"x_toe": x_toe, "tan_beta": 1 / cot_beta, "layer": layer, "z0": float(z0)}
     gx = [x for x in torch.arange(2.0, x_toe / depth, 2.0).tolist()]
