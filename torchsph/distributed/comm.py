@@ -130,6 +130,28 @@ def broadcast_object(obj, src: int = 0):
     return box[0]
 
 
+class CommCounts:
+    """Running counts of this process's solver communication (what the solver statistics and
+    ``benchmarks/scaling.py`` report per solve): ``allreduce`` global reductions (Krylov dot
+    products, coarse gathers), ``exchange`` neighbour exchanges (halo updates of a vector,
+    their transposes, the multigrid's cell exchanges), ``bytes`` received by the exchanges."""
+
+    def __init__(self):
+        self.allreduce = 0
+        self.exchange = 0
+        self.bytes = 0
+
+    def snapshot(self) -> dict:
+        return {"allreduce": self.allreduce, "exchange": self.exchange, "bytes": self.bytes}
+
+    def since(self, snap: dict) -> dict:
+        """Counts since ``snap`` (a :meth:`snapshot`)."""
+        return {k: v - snap[k] for k, v in self.snapshot().items()}
+
+
+COUNTS = CommCounts()
+
+
 class DistributedReducer(Reducer):
     """Global reductions for the Krylov solvers: ``allreduce`` is ``torch.distributed.all_reduce``
     (SUM), and ghost rows are left out of every local partial sum.
@@ -157,6 +179,7 @@ class DistributedReducer(Reducer):
             return t
         t = t.clone()
         dist.all_reduce(t, op=dist.ReduceOp.SUM, group=self.group)
+        COUNTS.allreduce += 1
         return t
 
     def _weights(self, numel: int, like: torch.Tensor) -> torch.Tensor | None:

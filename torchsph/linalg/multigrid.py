@@ -97,6 +97,34 @@ def _coarsen_shape(shape):
     return tuple((s + 1) // 2 for s in shape)
 
 
+def factor_coarse(A: torch.Tensor, n: int, coarse_solver: str, max_dense: int):
+    """(solver, Cholesky factor or None, pseudo-inverse or None) of the coarsest level's CSR
+    operator A (n x n): dense Cholesky up to ``max_dense`` unknowns (a symmetric
+    pseudo-inverse, eigenvalues below 1e-12 max dropped, if A is singular: "pinv"), else
+    "jacobi" (sweeps from zero)."""
+    dtype = A.values().dtype
+    if coarse_solver == "cholesky" and 0 < n <= max_dense:
+        dense = A.to_dense()
+        dense = 0.5 * (dense + dense.T)
+        L, info = torch.linalg.cholesky_ex(dense.to(torch.float64))
+        if int(info) == 0:
+            return coarse_solver, L.to(dtype), None
+        # singular / indefinite coarse matrix: symmetric pseudo-inverse instead
+        evals, evecs = torch.linalg.eigh(dense.to(torch.float64))
+        cut = evals.abs().max() * 1e-12
+        inv = torch.where(evals > cut, 1.0 / evals, torch.zeros_like(evals))
+        return "pinv", None, ((evecs * inv) @ evecs.T).to(dtype)
+    if coarse_solver == "cholesky":
+        return "jacobi", None, None
+    return coarse_solver, None, None
+
+
+def jacobi_dinv(diag: torch.Tensor) -> torch.Tensor:
+    """1 / diag where diag > 0, else 0 (rows without a diagonal are left alone)."""
+    safe = torch.where(diag > 0, diag, torch.ones_like(diag))
+    return torch.where(diag > 0, 1.0 / safe, torch.zeros_like(diag))
+
+
 # ---------------------------------------------------------------------------- levels
 @dataclass
 class Level:
@@ -276,26 +304,12 @@ class BackgroundCellMultigrid(Preconditioner):
 
     def _factor_coarsest(self, coarse_solver: str, max_dense: int) -> None:
         """Dense Cholesky of the coarsest level (a symmetric pseudo-inverse if it is
-        singular), or Jacobi sweeps above ``max_dense`` unknowns."""
-        Lc = self.levels[-1]
-        dtype = Lc.A.values().dtype
-        self._chol = None
-        self.coarse_solver = coarse_solver
-        if coarse_solver == "cholesky" and 0 < Lc.n <= max_dense:
-            dense = Lc.A.to_dense()
-            dense = 0.5 * (dense + dense.T)
-            L, info = torch.linalg.cholesky_ex(dense.to(torch.float64))
-            if int(info) == 0:
-                self._chol = L.to(dtype)
-            else:
-                # singular / indefinite coarse matrix: symmetric pseudo-inverse instead
-                evals, evecs = torch.linalg.eigh(dense.to(torch.float64))
-                cut = evals.abs().max() * 1e-12
-                inv = torch.where(evals > cut, 1.0 / evals, torch.zeros_like(evals))
-                self._pinv = ((evecs * inv) @ evecs.T).to(dtype)
-                self.coarse_solver = "pinv"
-        elif coarse_solver == "cholesky":
-            self.coarse_solver = "jacobi"
+        singular), or Jacobi sweeps above ``max_dense`` unknowns (:func:`factor_coarse`)."""
+        self.coarse_solver, self._chol, pinv = factor_coarse(
+            self.levels[-1].A, self.levels[-1].n, coarse_solver, max_dense
+        )
+        if pinv is not None:
+            self._pinv = pinv
 
     def _cast(self, dtype: torch.dtype) -> None:
         """Store the hierarchy (operators, transfers, smoother, coarse factor) in ``dtype``."""
@@ -311,8 +325,7 @@ class BackgroundCellMultigrid(Preconditioner):
     # ------------------------------------------------------------------ helpers
     @staticmethod
     def _dinv(diag):
-        safe = torch.where(diag > 0, diag, torch.ones_like(diag))
-        return torch.where(diag > 0, 1.0 / safe, torch.zeros_like(diag))
+        return jacobi_dinv(diag)
 
     @staticmethod
     def _lin(coords, shape):

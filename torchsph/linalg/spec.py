@@ -123,7 +123,7 @@ def validate_config(cfg) -> dict:
         raise _err("rtol", c["rtol"], "rtol > 0 or atol > 0 (both are 0)")
     if c["pre_sweeps"] + c["post_sweeps"] == 0:
         raise _err("pre_sweeps", c["pre_sweeps"], "pre_sweeps + post_sweeps >= 1")
-    if c["method"] == "cg" and c["preconditioner"] == "multigrid":
+    if c["method"] in ("cg", "cg_fused") and c["preconditioner"] == "multigrid":
         if c["pre_sweeps"] != c["post_sweeps"]:
             raise _err(
                 "post_sweeps",

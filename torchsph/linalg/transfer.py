@@ -14,6 +14,7 @@ Shapes: coords (n, d) int64, offset (n, d), col / w (n, K), corner (n, K, d) int
 from __future__ import annotations
 
 import itertools
+import math
 
 import torch
 
@@ -32,13 +33,15 @@ def hat_ell(coords, offset, shape, periodic, dof_of_cell, kind: str = "bilinear"
     (n, d) int64 and ``offset`` (n, d) from its centre in coarse cell widths (clamped to
     [-0.5, 0.5]): hat weights ``prod_a (|t_a| if the corner steps along a else 1 - |t_a|)``
     towards the side of t, periodic axes wrapped, corners outside the grid or on dropped
-    cells (``dof_of_cell`` -1) removed and each row renormalised to sum 1."""
+    cells (``dof_of_cell`` -1) removed and each row renormalised to sum 1. ``dof_of_cell``:
+    (n_cells,) tensor, or a callable ``lin -> dof`` on linear cell indices (a distributed
+    level's lookup into the cells it knows; the weights are the same float operations)."""
     n, d = coords.shape
     dev = coords.device
     st = _strides(shape)
     if kind == "constant":
         lin = sum(coords[:, a] * st[a] for a in range(d))
-        col = dof_of_cell[lin]
+        col = dof_of_cell(lin) if callable(dof_of_cell) else dof_of_cell[lin]
         if bool((col < 0).any()):
             raise RuntimeError("constant prolongation: a fine point's own cell was dropped")
         w = torch.ones(n, 1, device=dev, dtype=offset.dtype)
@@ -47,7 +50,8 @@ def hat_ell(coords, offset, shape, periodic, dof_of_cell, kind: str = "bilinear"
     step = torch.where(t >= 0, 1, -1).to(torch.int64)
     w_nb = t.abs()
     w_own = 1.0 - w_nb
-    n_cells = dof_of_cell.numel()
+    n_cells = math.prod(shape)
+    lookup = dof_of_cell if callable(dof_of_cell) else dof_of_cell.__getitem__
     cols, wts, corners = [], [], []
     for corner in itertools.product((0, 1), repeat=d):
         lin = torch.zeros(n, device=dev, dtype=torch.int64)
@@ -65,7 +69,7 @@ def hat_ell(coords, offset, shape, periodic, dof_of_cell, kind: str = "bilinear"
             wa = w_nb[:, a] if s else w_own[:, a]
             w = wa if w is None else w * wa
             off.append(o)
-        dof = torch.where(valid, dof_of_cell[lin.clamp(max=n_cells - 1)], -1)
+        dof = torch.where(valid, lookup(lin.clamp(max=n_cells - 1)), -1)
         cols.append(dof)
         wts.append(torch.where(dof >= 0, w, torch.zeros_like(w)))
         corners.append(torch.stack(off, 1))

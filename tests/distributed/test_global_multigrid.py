@@ -1,0 +1,157 @@
+"""The global multigrid over ranks (torchsph.distributed.multigrid) is the serial V-cycle:
+MG-PCG on 2 and 4 ranks (Gloo) takes the serial iterates (same iteration count, solution to
+1e-10 relative, compared by global id); the cycle is symmetric over ranks; the fused
+(Chronopoulos-Gear) CG needs one all-reduce per iteration."""
+
+from __future__ import annotations
+
+import datetime
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from .test_distributed import _free_port, _sim
+
+pytestmark = pytest.mark.distributed
+
+# hydrostatic tank, p = 0 on its top rows; coarse_size 20: particles, cells and two more
+# cell levels (the last one agglomerated on rank 0)
+TANK = ["scene=hydrostatic", "scene.dx=0.01"]
+MG = dict(coarse_size=20, max_dense=5000)
+
+
+def _problem(sim, local, pairs):
+    from torchsph.linalg import ParticleLaplacian
+
+    fluid = local.kind == 0
+    top = local.x[:, -1] > 0.3 - 1.5 * sim.scene.dx
+    V = local.m / local.rho
+    A = ParticleLaplacian.from_pairs(
+        pairs, V, active=fluid, dirichlet=fluid & top, isolated="ignore"
+    )
+    b = A.rhs(torch.cos(4.0 * local.x[:, 0]) + local.x[:, 1])
+    return A, b
+
+
+def _solve(sim, local, pairs, domain=None, method="cg", agglomerate=0):
+    """(p (N,), iterations, cycle info, counts) of MG-PCG on the tank problem."""
+    from torchsph.distributed.comm import COUNTS
+    from torchsph.distributed.solve import HaloOperator
+    from torchsph.linalg import BackgroundCellMultigrid
+    from torchsph.linalg.krylov import METHODS
+
+    A, b = _problem(sim, local, pairs)
+    grid = sim.neighbours.nl.grid
+    if domain is None:
+        M, red = BackgroundCellMultigrid(A, grid, local.x, **MG), None
+    else:
+        from torchsph.distributed.multigrid import GlobalMultigrid
+
+        M = GlobalMultigrid(A, domain, grid, local.x, agglomerate=agglomerate, **MG)
+        red = domain.reducer(domain.owned_mask()[A.index])
+    snap = COUNTS.snapshot()
+    op = HaloOperator(A, domain, A.index)
+    res = METHODS[method](op, b, M=M, rtol=1e-10, maxiter=200, reducer=red)
+    counts = COUNTS.since(snap)
+    assert res.converged, res.summary()
+    x = res.x if domain is None else domain.halo_update(res.x, A.index)
+    return A.scatter(x), res.iterations, M.info(), counts
+
+
+def _case(tmp, rank, agglomerate):
+    sim = _sim(TANK)
+    d = sim.domain
+    local = d.exchange(sim.initial_state())
+    local, pairs = sim.neighbours.update(local)
+    out = {}
+    for method in ("cg", "cg_fused"):
+        p, its, info, counts = _solve(sim, local, pairs, d, method, agglomerate)
+        full = d.gather(d.strip(local.replace(p=p)))
+        out[method] = {"its": its, "info": info, "counts": counts}
+        if rank == 0:
+            out[method].update(p=full.p, id=full.id)
+    # symmetry of the cycle over ranks: <B r1, r2> = <r1, B r2> (owned rows)
+    from torchsph.distributed.multigrid import GlobalMultigrid
+
+    A, _ = _problem(sim, local, pairs)
+    M = GlobalMultigrid(A, d, sim.neighbours.nl.grid, local.x, **MG)
+    g = torch.Generator().manual_seed(rank)
+    wo = d.owned_mask()[A.index].to(torch.float64)
+    r1, r2 = (torch.randn(A.n, generator=g, dtype=torch.float64) * wo for _ in range(2))
+    out["sym"] = d.allreduce(torch.stack([(M(r1) * r2).sum(), (r1 * M(r2)).sum()]))
+    if rank == 0:
+        torch.save(out, tmp / f"mg_{d.world}_{agglomerate}.pt")
+
+
+def _worker(rank, world, port, tmp, aggs):
+    import torch.distributed as dist
+
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world)
+    )
+    torch.set_num_threads(1)
+    dist.init_process_group(
+        "gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=120)
+    )
+    try:
+        for a in aggs:
+            _case(Path(tmp), rank, a)
+            dist.barrier()
+    finally:
+        dist.destroy_process_group()
+
+
+def _spawn(world, tmp, aggs):
+    import torch.multiprocessing as mp
+
+    mp.start_processes(
+        _worker, args=(world, _free_port(), str(tmp), aggs), nprocs=world, join=True,
+        start_method="spawn",
+    )  # fmt: skip
+
+
+_SERIAL: dict = {}
+
+
+def _serial(method):
+    if method not in _SERIAL:
+        sim = _sim(TANK)
+        st, pairs = sim.neighbours.update(sim.initial_state())
+        p, its, info, _ = _solve(sim, st, pairs, None, method)
+        order = torch.argsort(st.id)
+        _SERIAL[method] = (p[order], st.id[order], its, info)
+    return _SERIAL[method]
+
+
+@pytest.fixture(scope="module")
+def ranks(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("gmg")
+    _spawn(2, tmp, [0, 50])
+    _spawn(4, tmp, [0])
+    return tmp
+
+
+@pytest.mark.parametrize("world, agg", [(2, 0), (2, 50), (4, 0)])
+@pytest.mark.parametrize("method", ["cg", "cg_fused"])
+def test_global_multigrid_takes_the_serial_iterates(ranks, world, agg, method):
+    out = torch.load(ranks / f"mg_{world}_{agg}.pt")
+    ref, ids, its, info = _serial(method)
+    o = out[method]
+    assert torch.equal(o["id"], ids)
+    assert o["info"]["sizes"] == info["sizes"] and len(info["sizes"]) >= 4
+    assert o["its"] == its >= 5
+    err = float((ref - o["p"]).abs().max() / ref.abs().max())
+    assert err <= 1e-10, err
+    # agglomerated: the coarsest level always, with agg = 400 the one above too
+    assert o["info"]["agglomerated"][-1] and not o["info"]["agglomerated"][1]
+    if agg:
+        assert o["info"]["agglomerated"][-2]
+    c = o["counts"]  # one all-reduce per iteration (fused CG) + the start and the exit check
+    if method == "cg_fused":
+        assert c["allreduce"] <= its + 3, c
+    else:
+        assert c["allreduce"] >= 3 * its, c
+    s12 = out["sym"]
+    assert abs(float(s12[0] - s12[1])) <= 1e-12 * abs(float(s12[0]))
