@@ -3,7 +3,8 @@
 # once (default and check) in torchsph.linalg.spec.SOLVER_KEYS: unknown keys or bad values
 # raise ConfigError.
 name: mgcg              # label for logs
-method: cg              # Krylov method: cg (SPD) | bicgstab | gmres (flexible, restarted)
+method: cg              # Krylov method: cg (SPD) | cg_fused (SPD, one reduction per
+                        # iteration: Chronopoulos-Gear) | bicgstab | gmres (flexible, restarted)
 preconditioner: multigrid  # none | jacobi | multigrid (background-cell geometric multigrid)
 rtol: 1.0e-8            # stop at ||b - A x|| <= max(rtol ||b||, atol)  (relative tolerance)
 atol: 0.0               # absolute tolerance (units of the V-weighted residual)
@@ -30,3 +31,7 @@ distributed_overlap: 2  # > 1 rank: pair layers of ghost unknowns in each rank's
                         # (0: block Jacobi with Dirichlet cuts; at most 2, the halo's depth)
 distributed_coarse: 0   # > 1 rank: most cell aggregates of a replicated global coarse correction
                         # (two-level hybrid Schwarz; 0: off)
+distributed_preconditioner: schwarz  # > 1 rank: schwarz (rank-local V-cycles, additive
+                        # Schwarz) | global_multigrid (the serial V-cycle over all ranks)
+distributed_agglomerate: 0  # global_multigrid: levels with at most this many unknowns (and
+                        # the coarsest) are gathered on rank 0 (0: the coarsest only)

@@ -85,7 +85,7 @@ def _case(tmp, rank, agglomerate):
         torch.save(out, tmp / f"mg_{d.world}_{agglomerate}.pt")
 
 
-def _worker(rank, world, port, tmp, aggs):
+def _worker(rank, world, port, tmp, aggs, isph=False):
     import torch.distributed as dist
 
     os.environ.update(
@@ -99,15 +99,17 @@ def _worker(rank, world, port, tmp, aggs):
         for a in aggs:
             _case(Path(tmp), rank, a)
             dist.barrier()
+        if isph:
+            _case_isph(Path(tmp), rank, world)
     finally:
         dist.destroy_process_group()
 
 
-def _spawn(world, tmp, aggs):
+def _spawn(world, tmp, aggs, isph=True):
     import torch.multiprocessing as mp
 
     mp.start_processes(
-        _worker, args=(world, _free_port(), str(tmp), aggs), nprocs=world, join=True,
+        _worker, args=(world, _free_port(), str(tmp), aggs, isph), nprocs=world, join=True,
         start_method="spawn",
     )  # fmt: skip
 
@@ -155,3 +157,61 @@ def test_global_multigrid_takes_the_serial_iterates(ranks, world, agg, method):
         assert c["allreduce"] >= 3 * its, c
     s12 = out["sym"]
     assert abs(float(s12[0] - s12[1])) <= 1e-12 * abs(float(s12[0]))
+
+
+# ---------------------------------------------------------------------------- ISPH
+# the dam break with a multigrid of 3 levels (coarse_size 50), the fused CG, global multigrid
+ISPH = [
+    "scene.dx=0.02",
+    "scheme=isph",
+    "solver.coarse_size=50",
+    "solver.method=cg_fused",
+    "solver.rtol=1e-10",
+]
+ISPH_STEPS = 6
+GLOBAL = ["solver.distributed_preconditioner=global_multigrid"]
+
+
+def _isph_run(overrides, steps):
+    """(final state, per-step iterations, per-step solver counts) of an ISPH run."""
+    from torchsph.distributed.comm import COUNTS
+
+    sim = _sim(overrides)
+    its, comm = [], []
+    step = sim.scheme.step
+
+    def counted(st, dt):
+        snap = COUNTS.snapshot()
+        out = step(st, dt)
+        its.append(int(sim.scheme.last_solve.iterations))
+        comm.append(COUNTS.since(snap))
+        return out
+
+    sim.scheme.step = counted
+    state, _ = sim.run(sim.initial_state(), n_steps=steps, check_every=0)
+    return sim, state, its, comm
+
+
+def _case_isph(tmp, rank, world):
+    sim, state, its, comm = _isph_run([*ISPH, *GLOBAL], ISPH_STEPS)
+    full = sim.domain.gather(state)
+    if rank == 0:
+        keep = {k: getattr(full, k) for k in ("id", "x", "v", "p")}
+        torch.save({"state": keep, "its": its, "comm": comm}, tmp / f"isph_{world}.pt")
+
+
+@pytest.mark.parametrize("world", [2, 4])
+def test_isph_dam_break_global_multigrid_equals_serial(ranks, world):
+    """ISPH through the global multigrid: per step the serial iteration count, the state to
+    round-off, one all-reduce per CG iteration (+ a few per step)."""
+    out = torch.load(ranks / f"isph_{world}.pt")
+    sim, serial, its, _ = _isph_run(ISPH, ISPH_STEPS)
+    assert out["its"] == its and min(its) >= 3, (out["its"], its)
+    s = serial.sorted_by_id()
+    assert torch.equal(s.id, out["state"]["id"])
+    for k in ("x", "v", "p"):
+        a, b = getattr(s, k), out["state"][k]
+        err = float((a - b).abs().max() / a.abs().max())
+        assert err <= 1e-10, f"{k}: {err:.3e}"
+    for n, c in zip(its, out["comm"], strict=True):
+        assert c["allreduce"] <= n + 10, (n, c)

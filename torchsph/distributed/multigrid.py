@@ -347,9 +347,11 @@ class GlobalMultigrid(Preconditioner):
 
     def _factor(self, coarse_solver: str, max_dense: int) -> None:
         Lc = self.levels[-1]
-        self._chol = self._pinv = None
+        self._chol = self._pinv = self._gather0 = None
         self.coarse_solver = coarse_solver
-        if Lc.smap is None or not Lc.local:  # coarsest still distributed: Jacobi sweeps
+        if Lc.smap is None and Lc.n > 0:  # the particles are the coarsest level: on rank 0
+            Lc = self._agglomerate_particles()
+        elif not Lc.local:  # coarsest still distributed (no reduction): Jacobi sweeps
             self.coarse_solver = "jacobi"
             return
         if Lc.n_own:
@@ -357,6 +359,35 @@ class GlobalMultigrid(Preconditioner):
             self.coarse_solver, self._chol, self._pinv = factor_coarse(
                 A, Lc.n_own, coarse_solver, max_dense
             )
+
+    def _agglomerate_particles(self) -> DLevel:
+        """A problem of at most ``coarse_size`` unknowns (the serial cycle is the coarse
+        solve of A_0): the owned rows of A_0 numbered globally (rank offsets; the ghosts'
+        numbers from their owners) and gathered on rank 0."""
+        c, lev0 = self.comm, self.levels[0]
+        n_own = int(self.own0.sum())
+        counts = torch.zeros(c.world, dtype=torch.float64)
+        counts[c.rank] = n_own
+        start = int(c.allreduce(counts)[: c.rank].sum())
+        num = torch.zeros(self.own0.numel(), dtype=torch.float64)
+        num[self.own0] = torch.arange(start, start + n_own, dtype=torch.float64)
+        num = self.domain.halo_update(num, self.rows).to(torch.int64)
+        A = lev0.A
+        r = csr_rows(A)
+        keep = self.own0[r]
+        v = A.values()[keep].to(torch.float64).view(torch.int64)
+        trip = torch.stack([num[r[keep]], num[A.col_indices().to(torch.int64)[keep]], v], 1)
+        got = c.route(trip, torch.zeros(trip.shape[0], dtype=torch.int64))
+        n = lev0.n if c.rank == 0 else 0
+        gv = got[:, 2].contiguous().view(torch.float64).to(A.values().dtype)
+        Ag = csr_from_coo(got[:, 0], got[:, 1], gv, (n, n), coalesce=True)
+        mine = torch.arange(n, dtype=torch.int64)
+        need = num[self.own0]
+        self._gather0 = CellMap(c, need, mine, torch.zeros_like(need))
+        smap = CellMap(c, mine, mine, torch.zeros_like(mine))
+        coarse = DLevel(Ag, jacobi_dinv(csr_diagonal_rect(Ag)), n, smap, local=True)
+        self._coarse0 = coarse
+        return coarse
 
     # ------------------------------------------------------------------ cycle
     def _Ax(self, lev: DLevel, x):
@@ -400,6 +431,12 @@ class GlobalMultigrid(Preconditioner):
             raise ValueError(f"GlobalMultigrid: r must be (n,), got {tuple(r.shape)}")
         if self.levels[0].n == 0:
             return torch.zeros_like(r)
+        if self._gather0 is not None:  # one level: the coarse solve on rank 0
+            rc = self._gather0.scatter_add(r[self.own0])
+            zc = self._coarse(self._coarse0, rc) if self.comm.rank == 0 else rc
+            z = torch.zeros_like(r)
+            z[self.own0] = self._gather0.gather(zc)
+            return z
         z = self._cycle(0, r)
         return torch.where(self.own0, z, torch.zeros_like(z))
 

@@ -24,6 +24,7 @@ import torch
 
 from ..linalg.krylov import Preconditioner
 from ..linalg.poisson import connected_components
+from .comm import COUNTS
 from .decompose import cell_coords
 
 
@@ -36,6 +37,15 @@ def owned_sum(domain, t: torch.Tensor, rows: torch.Tensor | None = None) -> torc
     m = domain.owned_mask()
     w = (m if rows is None else m[rows]).to(t.dtype)
     return domain.allreduce((t * w.reshape(-1, *([1] * (t.dim() - 1)))).sum(0))
+
+
+def counted_halo(domain, x: torch.Tensor, rows=None) -> torch.Tensor:
+    """:meth:`Domain.halo_update`, counted in :data:`~.comm.COUNTS` (one exchange, its bytes)."""
+    b0 = domain.stats["halo_bytes"]
+    out = domain.halo_update(x, rows)
+    COUNTS.exchange += 1
+    COUNTS.bytes += domain.stats["halo_bytes"] - b0
+    return out
 
 
 class HaloOperator:
@@ -57,7 +67,7 @@ class HaloOperator:
         self.device = getattr(A, "device", None)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        xh = x if self.domain is None else self.domain.halo_update(x, self.rows)
+        xh = x if self.domain is None else counted_halo(self.domain, x, self.rows)
         y = self.A.apply(xh)
         return y if self.volume is None else self.volume * xh + self.c * y
 
@@ -349,20 +359,29 @@ def solve_poisson(
     :meth:`~torchsph.linalg.PoissonSolver.solve_or_rescue`).
 
     Across ranks: halo-refreshed products (:class:`HaloOperator`), owned-row reductions and the
-    configured preconditioner over ranks (multigrid: additive Schwarz of the local V-cycles
-    with ``distributed_overlap`` layers, plus the replicated global coarse correction when
-    ``distributed_coarse`` > 0; Jacobi: the serial iterates up to round-off). ``sub(keep)``:
+    configured preconditioner over ranks (multigrid, ``distributed_preconditioner``
+    global_multigrid: the serial V-cycle over all ranks, :mod:`.multigrid`, the serial iterates
+    up to round-off; schwarz: additive Schwarz of the local V-cycles with
+    ``distributed_overlap`` layers, plus the replicated global coarse correction when
+    ``distributed_coarse`` > 0; Jacobi: the serial iterates up to round-off). The result's
+    ``info["comm"]``: the all-reduces, exchanges and bytes of the solve (set-up included). ``sub(keep)``:
     the Poisson matrix on the unknowns in ``keep`` (N,), Dirichlet 0 elsewhere; ``graph``: its
     pairs (i, j) inside the support (the overlap layers follow them). x0 (n,) over the unknowns;
     b_norm: ||b|| over all ranks (the rescue's absolute tolerance).
     """
     if domain is None:
         return solver.solve_or_rescue(A, b, matrix=A, x0=x0, grid=grid, x=x)
+    snap = COUNTS.snapshot()
     rows = A.index
     own = domain.owned_mask()[rows]
     op, red = HaloOperator(A, domain, rows), domain.reducer(own)
     spec = solver.spec
-    if spec.preconditioner == "multigrid":
+    if spec.preconditioner == "multigrid" and spec.distributed_preconditioner != "schwarz":
+        from .multigrid import GlobalMultigrid
+
+        opts = solver.multigrid_options()
+        M = GlobalMultigrid(A, domain, grid, x, agglomerate=spec.distributed_agglomerate, **opts)
+    elif spec.preconditioner == "multigrid":
         keep = overlap_mask(domain.owned_mask(), *graph, spec.distributed_overlap)
         As = sub(keep)
         M = SchwarzPreconditioner(solver.preconditioner(As, grid=grid, x=x), As.index, rows, domain)
@@ -371,7 +390,9 @@ def solve_poisson(
             M = HybridPreconditioner(M, coarse, op)
     else:
         M = OwnedPreconditioner(solver.preconditioner(A, grid=grid, x=x), own)
-    return solver.solve_or_rescue(op, b, matrix=A, b_norm=b_norm, x0=x0, M=M, reducer=red)
+    res = solver.solve_or_rescue(op, b, matrix=A, b_norm=b_norm, x0=x0, M=M, reducer=red)
+    res.info["comm"] = COUNTS.since(snap)
+    return res
 
 
 def halo_sync(domain, *fields: torch.Tensor) -> tuple[torch.Tensor, ...]:

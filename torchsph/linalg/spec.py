@@ -20,6 +20,9 @@ from .multigrid import COARSE_SOLVERS, CYCLES, PROLONGATIONS
 
 PRECONDITIONERS = ("none", "jacobi", "multigrid")
 FALLBACKS = ("none", "jacobi")
+# the multigrid preconditioner of a run on several ranks: additive Schwarz of the rank-local
+# V-cycles, or the serial V-cycle over all ranks (torchsph.distributed.multigrid)
+DISTRIBUTED_PRECONDITIONERS = ("schwarz", "global_multigrid")
 
 MULTIGRID_KEYS = {
     "cycle": "cycle",
@@ -71,6 +74,8 @@ SOLVER_KEYS: dict[str, tuple] = {
     "cycle_precision": ("same", _choice(("same", "float32"))),
     "distributed_coarse": (0, _int_at_least(0, "an integer >= 0 (0: off)")),
     "distributed_overlap": (2, _int_at_least(0, "an integer in [0, 2]", hi=2)),
+    "distributed_preconditioner": ("schwarz", _choice(DISTRIBUTED_PRECONDITIONERS)),
+    "distributed_agglomerate": (0, _int_at_least(0, "an integer >= 0 (0: the coarsest only)")),
 }
 DEFAULTS = {k: d for k, (d, _) in SOLVER_KEYS.items()}
 _KEYS = {k: key for k, (_, key) in SOLVER_KEYS.items()}
@@ -138,12 +143,16 @@ def validate_config(cfg) -> dict:
 class SolveSpec:
     """What a Poisson solve is asked to do (the validated ``solver`` group, frozen).
 
-    method: cg | bicgstab | gmres (``restart`` vectors per cycle); stop at ||r|| <= max(rtol
+    method: cg | cg_fused | bicgstab | gmres (``restart`` vectors per cycle); stop at ||r|| <= max(rtol
     ||b||, atol) or after ``maxiter``; SolverDivergence when ||r|| > divergence_factor ||r0||;
     preconditioner: none | jacobi | multigrid (``multigrid``: the BackgroundCellMultigrid
     options); fallback: none | jacobi (Jacobi-PCG, at most ``fallback_maxiter``, when the
-    multigrid solve fails); distributed_overlap / distributed_coarse: the Schwarz layers and
-    the replicated coarse correction of a run on several ranks.
+    multigrid solve fails); distributed_preconditioner: schwarz | global_multigrid, the
+    multigrid of a run on several ranks (the rank-local V-cycles in an additive Schwarz, or
+    the serial V-cycle over all ranks: the serial iterates); distributed_overlap /
+    distributed_coarse: the Schwarz layers and the replicated coarse correction;
+    distributed_agglomerate: the global multigrid's levels with at most this many unknowns
+    (and the coarsest) gathered on rank 0.
     """
 
     method: str = "cg"
@@ -159,6 +168,8 @@ class SolveSpec:
     multigrid: tuple = tuple((k, DEFAULTS[k]) for k in MULTIGRID_KEYS)
     distributed_overlap: int = 2
     distributed_coarse: int = 0
+    distributed_preconditioner: str = "schwarz"
+    distributed_agglomerate: int = 0
     name: str | None = None
 
     @classmethod
@@ -202,6 +213,7 @@ class SolveInfo:
     converged: bool
     fallback: bool
     preconditioner: str
+    comm: dict | None = None  # > 1 rank: all-reduces, exchanges, bytes (not in :meth:`stats`)
 
     @classmethod
     def from_result(cls, res: SolveResult) -> SolveInfo:
@@ -213,10 +225,12 @@ class SolveInfo:
             converged=bool(res.converged),
             fallback=bool(res.info.get("fallback", False)),
             preconditioner=str(res.info.get("preconditioner", "")),
+            comm=res.info.get("comm"),
         )
 
     def stats(self, **counts) -> dict:
         """The statistics in their column order, ``counts`` (unknowns, dirichlet, isolated)
         before the preconditioner name."""
-        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "preconditioner"}
+        skip = ("preconditioner", "comm")
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip}
         return {**out, **counts, "preconditioner": self.preconditioner}
