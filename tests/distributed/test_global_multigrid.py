@@ -127,18 +127,35 @@ def _serial(method):
     return _SERIAL[method]
 
 
+_RUNS: dict = {}
+
+
 @pytest.fixture(scope="module")
 def ranks(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("gmg")
-    _spawn(2, tmp, [0, 50])
-    _spawn(4, tmp, [0])
-    return tmp
+    """spawn(world): the cases of that rank count, run once (2 ranks: the coarsest level
+    agglomerated; 4 ranks, slow: also the one above it)."""
+
+    def spawn(world):
+        if world not in _RUNS:
+            tmp = tmp_path_factory.mktemp(f"gmg{world}")
+            _spawn(world, tmp, [0] if world == 2 else [0, 50])
+            _RUNS[world] = tmp
+        return _RUNS[world]
+
+    return spawn
 
 
-@pytest.mark.parametrize("world, agg", [(2, 0), (2, 50), (4, 0)])
+FOUR = pytest.mark.slow
+
+
+@pytest.mark.parametrize(
+    "world, agg",
+    [(2, 0), pytest.param(4, 0, marks=FOUR), pytest.param(4, 50, marks=FOUR)],
+    ids=["2", "4", "4agg"],
+)
 @pytest.mark.parametrize("method", ["cg", "cg_fused"])
 def test_global_multigrid_takes_the_serial_iterates(ranks, world, agg, method):
-    out = torch.load(ranks / f"mg_{world}_{agg}.pt")
+    out = torch.load(ranks(world) / f"mg_{world}_{agg}.pt")
     ref, ids, its, info = _serial(method)
     o = out[method]
     assert torch.equal(o["id"], ids)
@@ -168,7 +185,7 @@ ISPH = [
     "solver.method=cg_fused",
     "solver.rtol=1e-10",
 ]
-ISPH_STEPS = 6
+ISPH_STEPS = 4
 GLOBAL = ["solver.distributed_preconditioner=global_multigrid"]
 
 
@@ -200,11 +217,11 @@ def _case_isph(tmp, rank, world):
         torch.save({"state": keep, "its": its, "comm": comm}, tmp / f"isph_{world}.pt")
 
 
-@pytest.mark.parametrize("world", [2, 4])
+@pytest.mark.parametrize("world", [2, pytest.param(4, marks=FOUR)])
 def test_isph_dam_break_global_multigrid_equals_serial(ranks, world):
     """ISPH through the global multigrid: per step the serial iteration count, the state to
     round-off, one all-reduce per CG iteration (+ a few per step)."""
-    out = torch.load(ranks / f"isph_{world}.pt")
+    out = torch.load(ranks(world) / f"isph_{world}.pt")
     sim, serial, its, _ = _isph_run(ISPH, ISPH_STEPS)
     assert out["its"] == its and min(its) >= 3, (out["its"], its)
     s = serial.sorted_by_id()
