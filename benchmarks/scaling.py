@@ -13,9 +13,17 @@ comm_seconds_per_step, halo_bytes_per_step`` (plus ghosts and owned particles pe
 Strong scaling: the same ``--dx`` on every rank count. Weak scaling: dx shrinks with the rank
 count so that particles per rank stay fixed (dx_P = dx / P^(1/d)).
 
-Schemes: ``--scheme isph`` (default: the projection's pressure solve, multigrid-PCG serially,
-additive Schwarz of the local V-cycles over ranks), ``wcsph``, ``vms``; the mean Krylov
-iterations per step are recorded (``iterations_per_step``).
+Schemes: ``--scheme isph`` (default: the projection's pressure solve, multigrid-PCG serially;
+over ranks ``solver.distributed_preconditioner``: additive Schwarz of the local V-cycles, or
+``--set solver.distributed_preconditioner=global_multigrid``, the serial V-cycle over all
+ranks), ``wcsph``, ``vms``; the Krylov iterations per step (mean, min-max), rank 0's
+``torch.distributed`` calls per step (global collectives and all-to-all exchanges, counted by
+wrapping the functions) and the solver's own all-reduces and exchange bytes
+(:data:`torchsph.distributed.comm.COUNTS`) are recorded. Counts, not times, are what an
+oversubscribed machine measures:
+
+    .venv/bin/python benchmarks/scaling.py --kinds strong --ranks 1 2 4 8 --steps 5 \
+        --set solver.distributed_preconditioner=global_multigrid solver.method=cg_fused
 """
 
 from __future__ import annotations
@@ -32,6 +40,40 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
+GLOBAL_OPS = (
+    "all_reduce",
+    "all_gather",
+    "all_gather_object",
+    "broadcast",
+    "broadcast_object_list",
+    "barrier",
+    "gather",
+    "scatter",
+    "reduce",
+)
+EXCHANGE_OPS = ("all_to_all_single", "all_to_all")
+
+
+def count_collectives() -> dict:
+    """Wrap the ``torch.distributed`` collectives of this process with counters (the modules
+    call them as ``dist.<name>``, looked up at call time): {"global": n, "exchange": n}."""
+    import torch.distributed as dist
+
+    counts = {"global": 0, "exchange": 0}
+    for kind, names in (("global", GLOBAL_OPS), ("exchange", EXCHANGE_OPS)):
+        for name in names:
+            fn = getattr(dist, name, None)
+            if fn is None:
+                continue
+
+            def wrapped(*a, _fn=fn, _kind=kind, **kw):
+                counts[_kind] += 1
+                return _fn(*a, **kw)
+
+            setattr(dist, name, wrapped)
+    return counts
+
+
 def worker(args) -> None:
     import torch
 
@@ -42,6 +84,7 @@ def worker(args) -> None:
     from torchsph.simulation import Simulation
 
     comm.init()
+    calls = count_collectives()
     ov = [
         f"scene={args.scene}",
         f"scene.dx={args.dx}",
@@ -70,9 +113,14 @@ def worker(args) -> None:
         for k in d.stats:
             d.stats[k] = 0 * d.stats[k]
         d.allreduce(torch.zeros(1))  # line the ranks up before timing
+    from torchsph.distributed.comm import COUNTS
+
+    snap, c_calls = COUNTS.snapshot(), dict(calls)
     t0, c0 = time.perf_counter(), time.process_time()
     state, _ = sim.run(state, n_steps=args.steps, check_every=0)
     seconds = time.perf_counter() - t0
+    solver = COUNTS.since(snap)
+    calls = {k: (v - c_calls[k]) / args.steps for k, v in calls.items()}
     cpu = time.process_time() - c0  # this process's CPU time: shows contention on a busy host
     n_local = torch.tensor([float(state.n), float(d.n_ghost if d else 0)], dtype=torch.float64)
     rec = {
@@ -83,6 +131,15 @@ def worker(args) -> None:
         "ranks": comm.world_size(),
         "steps": args.steps,
         "iterations_per_step": sum(its) / max(len(its), 1),
+        "iterations_min_max": [min(its, default=0), max(its, default=0)],
+        # rank 0's torch.distributed calls per step: global collectives (all-reduce, gather,
+        # broadcast, barrier) and neighbour exchanges (all_to_all); the solver's own counts
+        "collectives_per_step": calls["global"] + calls["exchange"],
+        "global_collectives_per_step": calls["global"],
+        "exchanges_per_step": calls["exchange"],
+        "solver_allreduce_per_step": solver["allreduce"] / args.steps,
+        "solver_exchange_per_step": solver["exchange"] / args.steps,
+        "solver_bytes_per_step": solver["bytes"] / args.steps,
     }
     if d is None:
         rec.update(
@@ -234,7 +291,11 @@ def main(argv=None) -> int:
                 f"{rec['seconds_per_step'] * 1e3:8.1f} ms/step, comm "
                 f"{rec['comm_seconds_per_step'] * 1e3:7.1f} ms/step, halo "
                 f"{rec['halo_bytes_per_step'] / 1e3:8.1f} kB/step, "
-                f"{rec['iterations_per_step']:.1f} its/step",
+                f"{rec['iterations_per_step']:.1f} its/step "
+                f"({rec['iterations_min_max'][0]}-{rec['iterations_min_max'][1]}), "
+                f"collectives {rec['collectives_per_step']:.0f}/step "
+                f"(global {rec['global_collectives_per_step']:.0f}, exchanges "
+                f"{rec['exchanges_per_step']:.0f})",
                 flush=True,
             )
     for f in outdir.glob(".scaling_*.json"):
@@ -247,9 +308,10 @@ def main(argv=None) -> int:
     plot(records, png)
     hdr = (
         "| kind | ranks | particles | s/step | cpu s/step (max rank) | comm s/step | "
-        "halo kB/step | msgs/step | ghosts/rank | its/step | efficiency |"
+        "halo kB/step | msgs/step | ghosts/rank | its/step | collectives/step (global + "
+        "exchanges) | solver all-reduces/step | solver kB/step | efficiency |"
     )
-    print("\n" + hdr + "\n|" + "---|" * 11)
+    print("\n" + hdr + "\n|" + "---|" * 14)
     base = {}
     for r in records:
         b = base.setdefault(r["kind"], r)
@@ -262,7 +324,10 @@ def main(argv=None) -> int:
             f"{r['cpu_seconds_per_step']:.4f} | "
             f"{r['comm_seconds_per_step']:.4f} | {r['halo_bytes_per_step'] / 1e3:.1f} | "
             f"{r['messages_per_step']:.0f} | {r['ghosts_per_rank_mean']:.0f} | "
-            f"{r['iterations_per_step']:.1f} | {eff:.2f} |"
+            f"{r['iterations_per_step']:.1f} | {r['collectives_per_step']:.0f} "
+            f"({r['global_collectives_per_step']:.0f} + {r['exchanges_per_step']:.0f}) | "
+            f"{r['solver_allreduce_per_step']:.0f} | {r['solver_bytes_per_step'] / 1e3:.1f} | "
+            f"{eff:.2f} |"
         )
     print(f"\nwrote {path} and {png}")
     return 0
