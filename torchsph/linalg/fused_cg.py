@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import torch
 
-from .monitor import _cg_check, _exit_check, _identity, _Monitor, _start
+from .monitor import Monitor, cg_check, exit_check, identity, start_guess
 from .reduce import Reducer, as_reducer
 from .result import SolveResult
 
@@ -49,9 +49,9 @@ def cg_fused(
     :func:`~torchsph.linalg.krylov.cg`, one reduction per iteration (plus one at the start
     and one for the true residual at exit)."""
     red = as_reducer(reducer)
-    M = _identity if M is None else M
-    mon = _Monitor("cg_fused", b, b, rtol, atol, maxiter, divergence_factor, raise_on_fail)
-    x, r, mv = _start(A, b, x0)
+    M = identity if M is None else M
+    mon = Monitor("cg_fused", b, b, rtol, atol, maxiter, divergence_factor, raise_on_fail)
+    x, r, mv = start_guess(A, b, x0)
     mon.matvecs += mv
     restarts, first = 0, True
     while True:
@@ -71,7 +71,7 @@ def cg_fused(
             d = red.dots([(r, u), (w, u)])
             gamma, delta = d[0], d[1]
         x, r, rn, converged = _fused_cycle(A, M, red, mon, x, r, u, w, gamma, delta, callback)
-        out, r, tr = _exit_check(mon, red, A, b, x, converged, check_true_residual)
+        out, r, tr = exit_check(mon, red, A, b, x, converged, check_true_residual)
         if out is not None:
             return out
         if restarts >= max_restarts or mon.iterations >= mon.maxiter:
@@ -101,7 +101,7 @@ def _fused_cycle(A, M, red, mon, x, r, u, w, gamma, delta, callback):
         d = red.dots([(r, r), (r, u), (w, u)])
         rr_h, g_h, den_h = red.host(d[0], d[1], gamma / alpha)
         mon.iterations += 1
-        _cg_check(mon, x, p, alpha, den_h, g_h if rr_h > 0 else 1.0)
+        cg_check(mon, x, p, alpha, den_h, g_h if rr_h > 0 else 1.0)
         rn = math.sqrt(max(rr_h, 0.0))
         mon.record(rn, x)
         if callback is not None:

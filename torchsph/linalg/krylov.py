@@ -31,16 +31,14 @@ from functools import partial
 import torch
 
 from .fused_cg import cg_fused
-from .monitor import (  # noqa: F401  (the shared helpers' former home)
-    DEFAULT_MAXITER,
-    _cg_check,
-    _exit_check,
-    _finite,
-    _identity,
-    _initial,
-    _Monitor,
-    _start,
-)
+from .monitor import DEFAULT_MAXITER  # noqa: F401  (re-exported)
+from .monitor import Monitor as _Monitor
+from .monitor import cg_check as _cg_check
+from .monitor import exit_check as _exit_check
+from .monitor import finite as _finite
+from .monitor import identity as _identity
+from .monitor import initial as _initial
+from .monitor import start_guess as _start
 from .preconditioners import IdentityPreconditioner, JacobiPreconditioner, Preconditioner
 from .reduce import Reducer, as_reducer
 from .result import (

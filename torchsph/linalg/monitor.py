@@ -14,16 +14,16 @@ from .result import SolverBreakdown, SolverDivergence, SolveResult, SolverNotCon
 DEFAULT_MAXITER = 10_000
 
 
-def _identity(r: torch.Tensor) -> torch.Tensor:
+def identity(r: torch.Tensor) -> torch.Tensor:
     return r
 
 
-def _finite(v: float) -> bool:
+def finite(v: float) -> bool:
     return math.isfinite(v)
 
 
 # ---------------------------------------------------------------------------- monitor
-class _Monitor:
+class Monitor:
     """Tolerance, history, divergence checks and result construction for one solve."""
 
     def __init__(self, method, b, x, rtol, atol, maxiter, divergence_factor, raise_on_fail):
@@ -53,7 +53,7 @@ class _Monitor:
         self.x_shape = x.shape
 
     def start(self, b_norm: float, r0: float) -> None:
-        if not (_finite(b_norm) and _finite(r0)):
+        if not (finite(b_norm) and finite(r0)):
             raise SolverDivergence(
                 f"{self.method}: non-finite right-hand side or initial residual "
                 f"(||b|| = {b_norm}, ||r0|| = {r0})"
@@ -83,7 +83,7 @@ class _Monitor:
     def record(self, rn: float, x) -> None:
         """Append a residual; raise on NaN/Inf or divergence."""
         self.history.append(rn)
-        if not _finite(rn):
+        if not finite(rn):
             raise SolverDivergence(
                 f"{self.method}: non-finite residual at iteration {self.iterations}",
                 self.result(x, False, "non-finite residual"),
@@ -113,9 +113,9 @@ class _Monitor:
         return res
 
 
-def _initial(mon, red, A, b, x0):
+def initial(mon, red, A, b, x0):
     """x, r, ||r|| of the initial guess, and the result if it already meets the tolerance."""
-    x, r, mv = _start(A, b, x0)
+    x, r, mv = start_guess(A, b, x0)
     mon.matvecs += mv
     bn, rn = red.host(red.norm(b), red.norm(r))
     mon.start(bn, rn)
@@ -124,7 +124,7 @@ def _initial(mon, red, A, b, x0):
     return x, r, rn, None
 
 
-def _exit_check(mon, red, A, b, x, converged: bool, check_true_residual: bool):
+def exit_check(mon, red, A, b, x, converged: bool, check_true_residual: bool):
     """After a cycle of CG / BiCGStab: (result, r, true residual), the result None when the
     recursive residual converged but the true one b - A x misses the tolerance (restart)."""
     if not converged:
@@ -143,7 +143,7 @@ def _exit_check(mon, red, A, b, x, converged: bool, check_true_residual: bool):
     return None, r, tr
 
 
-def _start(A, b, x0):
+def start_guess(A, b, x0):
     """x, r for the initial guess (x0 None -> zeros, r = b without an operator call)."""
     if x0 is None:
         return torch.zeros_like(b), b.clone(), 0
@@ -153,9 +153,9 @@ def _start(A, b, x0):
     return x, b - A(x), 1
 
 
-def _cg_check(mon, x, p, alpha, pAp_h: float, rz_h: float) -> None:
+def cg_check(mon, x, p, alpha, pAp_h: float, rz_h: float) -> None:
     """Raise on non-finite or non-positive CG inner products (undoing the last step)."""
-    if not (_finite(pAp_h) and _finite(rz_h)):
+    if not (finite(pAp_h) and finite(rz_h)):
         raise SolverDivergence(
             f"cg: non-finite inner products at iteration {mon.iterations} "
             f"(<p, A p> = {pAp_h}, <r, M r> = {rz_h})",
