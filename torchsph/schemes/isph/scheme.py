@@ -260,8 +260,9 @@ class ISPH(Scheme):
             f = torch.where(wall, fw, f)
             u_star = torch.where(wall, v_wall + dt * fw, u_star)
         if self.domain is not None:  # owners' u*, f (and wall contact) on the ghosts
-            if has is None:
-                f, u_star = halo_sync(self.domain, f, u_star)
+            if has is None:  # a rank without walls: the same message layout as the others
+                no_walls = torch.zeros(state.n, dtype=torch.bool, device=f.device)
+                f, u_star, _ = halo_sync(self.domain, f, u_star, no_walls)
             else:
                 f, u_star, has = halo_sync(self.domain, f, u_star, has)
         return Prediction(f=f, u_star=u_star, has=has), its
