@@ -369,19 +369,20 @@ class GlobalMultigrid(Preconditioner):
         counts = torch.zeros(c.world, dtype=torch.float64)
         counts[c.rank] = n_own
         start = int(c.allreduce(counts)[: c.rank].sum())
-        num = torch.zeros(self.own0.numel(), dtype=torch.float64)
-        num[self.own0] = torch.arange(start, start + n_own, dtype=torch.float64)
+        dev = self.own0.device
+        num = torch.zeros(self.own0.numel(), dtype=torch.float64, device=dev)
+        num[self.own0] = torch.arange(start, start + n_own, dtype=torch.float64, device=dev)
         num = self.domain.halo_update(num, self.rows).to(torch.int64)
         A = lev0.A
         r = csr_rows(A)
         keep = self.own0[r]
         v = A.values()[keep].to(torch.float64).view(torch.int64)
         trip = torch.stack([num[r[keep]], num[A.col_indices().to(torch.int64)[keep]], v], 1)
-        got = c.route(trip, torch.zeros(trip.shape[0], dtype=torch.int64))
+        got = c.route(trip, torch.zeros(trip.shape[0], dtype=torch.int64, device=dev))
         n = lev0.n if c.rank == 0 else 0
         gv = got[:, 2].contiguous().view(torch.float64).to(A.values().dtype)
         Ag = csr_from_coo(got[:, 0], got[:, 1], gv, (n, n), coalesce=True)
-        mine = torch.arange(n, dtype=torch.int64)
+        mine = torch.arange(n, dtype=torch.int64, device=dev)
         need = num[self.own0]
         self._gather0 = CellMap(c, need, mine, torch.zeros_like(need))
         smap = CellMap(c, mine, mine, torch.zeros_like(mine))
