@@ -7,8 +7,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchsph.linalg.krylov import METHODS, cg
 from torchsph.linalg.fused_cg import cg_fused
+from torchsph.linalg.krylov import METHODS, cg
 from torchsph.linalg.reduce import Reducer
 
 
