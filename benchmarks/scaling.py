@@ -14,9 +14,9 @@ Strong scaling: the same ``--dx`` on every rank count. Weak scaling: dx shrinks 
 count so that particles per rank stay fixed (dx_P = dx / P^(1/d)).
 
 Schemes: ``--scheme isph`` (default: the projection's pressure solve, multigrid-PCG serially;
-over ranks ``solver.distributed_preconditioner``: global_multigrid (default), the serial
-V-cycle over all ranks, or ``--set solver.distributed_preconditioner=schwarz``, additive
-Schwarz of the local V-cycles), ``wcsph``, ``vms``; the Krylov iterations per step (mean, min-max), rank 0's
+over ranks ``solver.distributed_preconditioner``: schwarz (default), additive Schwarz of
+the local V-cycles, or ``--set solver.distributed_preconditioner=global_multigrid``, the
+serial V-cycle over all ranks), ``wcsph``, ``vms``; the Krylov iterations per step (mean, min-max), rank 0's
 ``torch.distributed`` calls per step (global collectives and all-to-all exchanges, counted by
 wrapping the functions) and the solver's own all-reduces and exchange bytes
 (:data:`torchsph.distributed.comm.COUNTS`) are recorded. Counts, not times, are what an

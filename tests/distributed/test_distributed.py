@@ -33,10 +33,10 @@ POIS3D = (
     ["scene=poiseuille", "scene.dim=3", "scene.dx=1e-4", "scheme.shifting=0"],
     2,
 )
-# the implicit schemes: VMS's restricted Schwarz over ranks takes other iterates than the
+# the implicit schemes: the Schwarz preconditioners over ranks take other iterates than the
 # serial multigrid, so the solves run to 1e-13 and the runs agree to round-off times the
-# conditioning; ISPH's global multigrid (the default over ranks) and Jacobi-PCG take the
-# serial iterates (test_global_multigrid.py asserts the counts)
+# conditioning; with Jacobi-PCG (and ISPH's solver.distributed_preconditioner=global_multigrid,
+# test_global_multigrid.py) the distributed CG takes the serial iterates (same counts)
 TIGHT = ["solver.rtol=1e-13"]
 ISPH_DAM = ("isph_dam2d", ["scene.dx=0.02", "scheme=isph", *TIGHT], 12)
 VMS_DAM = ("vms_dam2d", ["scene.dx=0.02", "scheme=vms", *TIGHT], 12)

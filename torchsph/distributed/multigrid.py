@@ -116,7 +116,7 @@ class CellMap:
     their owners' rows; each one exchange, none when no rank needs a remote cell.
     """
 
-    def __init__(self, comm: _Comm, need: torch.Tensor, owned: torch.Tensor, owner: torch.Tensor):
+    def __init__(self, comm: _Comm, need, owned, owner, collective: bool | None = None):
         self.comm, self.m, self.n = comm, int(need.numel()), int(owned.numel())
         mine = owner == comm.rank
         self.loc = torch.nonzero(mine).flatten()
@@ -125,8 +125,10 @@ class CellMap:
         rem = torch.nonzero(~mine).flatten()
         self.rem = rem[torch.argsort(owner[rem], stable=True)]
         sc = torch.bincount(owner[self.rem], minlength=comm.world)
-        flag = torch.tensor([float(self.rem.numel())], dtype=torch.float64)
-        self.collective = bool(comm.world > 1 and float(comm.allreduce(flag, "max")[0]) > 0)
+        if collective is None:  # does any rank need a remote cell?
+            flag = torch.tensor([float(self.rem.numel())], dtype=torch.float64)
+            collective = float(comm.allreduce(flag, "max")[0]) > 0
+        self.collective = bool(comm.world > 1 and collective)
         self.found = torch.zeros(self.m, dtype=torch.bool, device=need.device)
         self.found[self.loc] = True
         if not self.collective:
@@ -302,7 +304,8 @@ class GlobalMultigrid(Preconditioner):
         # every cell a local fine point's hat can touch, then which of them are kept
         col, w, _ = hat_ell(coords, offset, shape, periodic, lambda lin: lin, self.prolongation)
         cand = torch.unique(col[col >= 0])
-        tmap = CellMap(self.comm, cand, mine, owner(cand))
+        # messages unless both levels live on rank 0 (known on every rank: no all-reduce)
+        tmap = CellMap(self.comm, cand, mine, owner(cand), not (fine.local and agg))
 
         def lookup(lin):
             pos, ok = _find(cand, lin)
@@ -340,7 +343,7 @@ class GlobalMultigrid(Preconditioner):
         A = csr_from_coo(
             _find(mine, gr)[0], pos_sorted(gc), gv, (n_own, need.numel()), coalesce=True
         )
-        smap = CellMap(self.comm, need, mine, owner(need))
+        smap = CellMap(self.comm, need, mine, owner(need), not agg)
         lev = DLevel(A, jacobi_dinv(csr_diagonal_rect(A)), n_own, smap, local=agg)
         lev.smap_need = need
         return lev
@@ -384,8 +387,8 @@ class GlobalMultigrid(Preconditioner):
         Ag = csr_from_coo(got[:, 0], got[:, 1], gv, (n, n), coalesce=True)
         mine = torch.arange(n, dtype=torch.int64, device=dev)
         need = num[self.own0]
-        self._gather0 = CellMap(c, need, mine, torch.zeros_like(need))
-        smap = CellMap(c, mine, mine, torch.zeros_like(mine))
+        self._gather0 = CellMap(c, need, mine, torch.zeros_like(need), True)
+        smap = CellMap(c, mine, mine, torch.zeros_like(mine), False)
         coarse = DLevel(Ag, jacobi_dinv(csr_diagonal_rect(Ag)), n, smap, local=True)
         self._coarse0 = coarse
         return coarse
