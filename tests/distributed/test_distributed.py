@@ -35,7 +35,8 @@ POIS3D = (
 )
 # the implicit schemes: the Schwarz preconditioners over ranks take other iterates than the
 # serial multigrid, so the solves run to 1e-13 and the runs agree to round-off times the
-# conditioning; with Jacobi-PCG the distributed CG takes the serial iterates (same counts)
+# conditioning; with Jacobi-PCG (and ISPH's solver.distributed_preconditioner=global_multigrid,
+# test_global_multigrid.py) the distributed CG takes the serial iterates (same counts)
 TIGHT = ["solver.rtol=1e-13"]
 ISPH_DAM = ("isph_dam2d", ["scene.dx=0.02", "scheme=isph", *TIGHT], 12)
 VMS_DAM = ("vms_dam2d", ["scene.dx=0.02", "scheme=vms", *TIGHT], 12)

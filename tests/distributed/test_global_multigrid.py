@@ -1,0 +1,234 @@
+"""The global multigrid over ranks (torchsph.distributed.multigrid) is the serial V-cycle:
+MG-PCG on 2 and 4 ranks (Gloo) takes the serial iterates (same iteration count, solution to
+1e-10 relative, compared by global id); the cycle is symmetric over ranks; the fused
+(Chronopoulos-Gear) CG needs one all-reduce per iteration."""
+
+from __future__ import annotations
+
+import datetime
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from .test_distributed import _free_port, _sim
+
+pytestmark = pytest.mark.distributed
+
+# hydrostatic tank, p = 0 on its top rows; coarse_size 20: particles, cells and two more
+# cell levels (the last one agglomerated on rank 0)
+TANK = ["scene=hydrostatic", "scene.dx=0.01"]
+MG = dict(coarse_size=20, max_dense=5000)
+
+
+def _problem(sim, local, pairs):
+    from torchsph.linalg import ParticleLaplacian
+
+    fluid = local.kind == 0
+    top = local.x[:, -1] > 0.3 - 1.5 * sim.scene.dx
+    V = local.m / local.rho
+    A = ParticleLaplacian.from_pairs(
+        pairs, V, active=fluid, dirichlet=fluid & top, isolated="ignore"
+    )
+    b = A.rhs(torch.cos(4.0 * local.x[:, 0]) + local.x[:, 1])
+    return A, b
+
+
+def _solve(sim, local, pairs, domain=None, method="cg", agglomerate=0):
+    """(p (N,), iterations, cycle info, counts) of MG-PCG on the tank problem."""
+    from torchsph.distributed.comm import COUNTS
+    from torchsph.distributed.solve import HaloOperator
+    from torchsph.linalg import BackgroundCellMultigrid
+    from torchsph.linalg.krylov import METHODS
+
+    A, b = _problem(sim, local, pairs)
+    grid = sim.neighbours.nl.grid
+    if domain is None:
+        M, red = BackgroundCellMultigrid(A, grid, local.x, **MG), None
+    else:
+        from torchsph.distributed.multigrid import GlobalMultigrid
+
+        M = GlobalMultigrid(A, domain, grid, local.x, agglomerate=agglomerate, **MG)
+        red = domain.reducer(domain.owned_mask()[A.index])
+    snap = COUNTS.snapshot()
+    op = HaloOperator(A, domain, A.index)
+    res = METHODS[method](op, b, M=M, rtol=1e-10, maxiter=200, reducer=red)
+    counts = COUNTS.since(snap)
+    assert res.converged, res.summary()
+    x = res.x if domain is None else domain.halo_update(res.x, A.index)
+    return A.scatter(x), res.iterations, M.info(), counts
+
+
+def _case(tmp, rank, agglomerate):
+    sim = _sim(TANK)
+    d = sim.domain
+    local = d.exchange(sim.initial_state())
+    local, pairs = sim.neighbours.update(local)
+    out = {}
+    for method in ("cg", "cg_fused"):
+        p, its, info, counts = _solve(sim, local, pairs, d, method, agglomerate)
+        full = d.gather(d.strip(local.replace(p=p)))
+        out[method] = {"its": its, "info": info, "counts": counts}
+        if rank == 0:
+            out[method].update(p=full.p, id=full.id)
+    # symmetry of the cycle over ranks: <B r1, r2> = <r1, B r2> (owned rows)
+    from torchsph.distributed.multigrid import GlobalMultigrid
+
+    A, _ = _problem(sim, local, pairs)
+    M = GlobalMultigrid(A, d, sim.neighbours.nl.grid, local.x, **MG)
+    g = torch.Generator().manual_seed(rank)
+    wo = d.owned_mask()[A.index].to(torch.float64)
+    r1, r2 = (torch.randn(A.n, generator=g, dtype=torch.float64) * wo for _ in range(2))
+    out["sym"] = d.allreduce(torch.stack([(M(r1) * r2).sum(), (r1 * M(r2)).sum()]))
+    if rank == 0:
+        torch.save(out, tmp / f"mg_{d.world}_{agglomerate}.pt")
+
+
+def _worker(rank, world, port, tmp, aggs, isph=False):
+    import torch.distributed as dist
+
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world)
+    )
+    torch.set_num_threads(1)
+    dist.init_process_group(
+        "gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=120)
+    )
+    try:
+        for a in aggs:
+            _case(Path(tmp), rank, a)
+            dist.barrier()
+        if isph:
+            _case_isph(Path(tmp), rank, world)
+    finally:
+        dist.destroy_process_group()
+
+
+def _spawn(world, tmp, aggs, isph=True):
+    import torch.multiprocessing as mp
+
+    mp.start_processes(
+        _worker, args=(world, _free_port(), str(tmp), aggs, isph), nprocs=world, join=True,
+        start_method="spawn",
+    )  # fmt: skip
+
+
+_SERIAL: dict = {}
+
+
+def _serial(method):
+    if method not in _SERIAL:
+        sim = _sim(TANK)
+        st, pairs = sim.neighbours.update(sim.initial_state())
+        p, its, info, _ = _solve(sim, st, pairs, None, method)
+        order = torch.argsort(st.id)
+        _SERIAL[method] = (p[order], st.id[order], its, info)
+    return _SERIAL[method]
+
+
+_RUNS: dict = {}
+
+
+@pytest.fixture(scope="module")
+def ranks(tmp_path_factory):
+    """spawn(world): the cases of that rank count, run once (2 ranks: the coarsest level
+    agglomerated; 4 ranks, slow: also the one above it)."""
+
+    def spawn(world):
+        if world not in _RUNS:
+            tmp = tmp_path_factory.mktemp(f"gmg{world}")
+            _spawn(world, tmp, [0] if world == 2 else [0, 50])
+            _RUNS[world] = tmp
+        return _RUNS[world]
+
+    return spawn
+
+
+FOUR = pytest.mark.slow
+
+
+@pytest.mark.parametrize(
+    "world, agg",
+    [(2, 0), pytest.param(4, 0, marks=FOUR), pytest.param(4, 50, marks=FOUR)],
+    ids=["2", "4", "4agg"],
+)
+@pytest.mark.parametrize("method", ["cg", "cg_fused"])
+def test_global_multigrid_takes_the_serial_iterates(ranks, world, agg, method):
+    out = torch.load(ranks(world) / f"mg_{world}_{agg}.pt")
+    ref, ids, its, info = _serial(method)
+    o = out[method]
+    assert torch.equal(o["id"], ids)
+    assert o["info"]["sizes"] == info["sizes"] and len(info["sizes"]) >= 4
+    assert o["its"] == its >= 5
+    err = float((ref - o["p"]).abs().max() / ref.abs().max())
+    assert err <= 1e-10, err
+    # agglomerated: the coarsest level always, with agg = 400 the one above too
+    assert o["info"]["agglomerated"][-1] and not o["info"]["agglomerated"][1]
+    if agg:
+        assert o["info"]["agglomerated"][-2]
+    c = o["counts"]  # one all-reduce per iteration (fused CG) + the start and the exit check
+    if method == "cg_fused":
+        assert c["allreduce"] <= its + 3, c
+    else:
+        assert c["allreduce"] >= 3 * its, c
+    s12 = out["sym"]
+    assert abs(float(s12[0] - s12[1])) <= 1e-12 * abs(float(s12[0]))
+
+
+# ---------------------------------------------------------------------------- ISPH
+# the dam break with a multigrid of 3 levels (coarse_size 50), the fused CG, global multigrid
+ISPH = [
+    "scene.dx=0.02",
+    "scheme=isph",
+    "solver.coarse_size=50",
+    "solver.method=cg_fused",
+    "solver.rtol=1e-10",
+]
+ISPH_STEPS = 4
+GLOBAL = ["solver.distributed_preconditioner=global_multigrid"]
+
+
+def _isph_run(overrides, steps):
+    """(final state, per-step iterations, per-step solver counts) of an ISPH run."""
+    from torchsph.distributed.comm import COUNTS
+
+    sim = _sim(overrides)
+    its, comm = [], []
+    step = sim.scheme.step
+
+    def counted(st, dt):
+        snap = COUNTS.snapshot()
+        out = step(st, dt)
+        its.append(int(sim.scheme.last_solve.iterations))
+        comm.append(COUNTS.since(snap))
+        return out
+
+    sim.scheme.step = counted
+    state, _ = sim.run(sim.initial_state(), n_steps=steps, check_every=0)
+    return sim, state, its, comm
+
+
+def _case_isph(tmp, rank, world):
+    sim, state, its, comm = _isph_run([*ISPH, *GLOBAL], ISPH_STEPS)
+    full = sim.domain.gather(state)
+    if rank == 0:
+        keep = {k: getattr(full, k) for k in ("id", "x", "v", "p")}
+        torch.save({"state": keep, "its": its, "comm": comm}, tmp / f"isph_{world}.pt")
+
+
+@pytest.mark.parametrize("world", [2, pytest.param(4, marks=FOUR)])
+def test_isph_dam_break_global_multigrid_equals_serial(ranks, world):
+    """ISPH through the global multigrid: per step the serial iteration count, the state to
+    round-off, one all-reduce per CG iteration (+ a few per step)."""
+    out = torch.load(ranks(world) / f"isph_{world}.pt")
+    sim, serial, its, _ = _isph_run(ISPH, ISPH_STEPS)
+    assert out["its"] == its and min(its) >= 3, (out["its"], its)
+    s = serial.sorted_by_id()
+    assert torch.equal(s.id, out["state"]["id"])
+    for k in ("x", "v", "p"):
+        a, b = getattr(s, k), out["state"][k]
+        err = float((a - b).abs().max() / a.abs().max())
+        assert err <= 1e-10, f"{k}: {err:.3e}"
+    for n, c in zip(its, out["comm"], strict=True):
+        assert c["allreduce"] <= n + 10, (n, c)
