@@ -29,7 +29,7 @@ distributed_overlap: 2  # > 1 rank: pair layers of ghost unknowns in each rank's
                         # (0: block Jacobi with Dirichlet cuts; at most 2, the halo's depth)
 distributed_coarse: 0   # > 1 rank: most cell aggregates of a replicated global coarse correction
                         # (two-level hybrid Schwarz; 0: off)
-distributed_preconditioner: schwarz
+distributed_preconditioner: global_multigrid
                         # > 1 rank: schwarz (additive Schwarz of rank-local V-cycles) |
                         # global_multigrid (the serial V-cycle over all ranks: the serial iterates)
 distributed_agglomerate: 0  # global_multigrid: levels with at most this many unknowns (and

@@ -74,7 +74,7 @@ SOLVER_KEYS: dict[str, tuple] = {
     "cycle_precision": ("same", _choice(("same", "float32"))),
     "distributed_coarse": (0, _int_at_least(0, "an integer >= 0 (0: off)")),
     "distributed_overlap": (2, _int_at_least(0, "an integer in [0, 2]", hi=2)),
-    "distributed_preconditioner": ("schwarz", _choice(DISTRIBUTED_PRECONDITIONERS)),
+    "distributed_preconditioner": ("global_multigrid", _choice(DISTRIBUTED_PRECONDITIONERS)),
     "distributed_agglomerate": (0, _int_at_least(0, "an integer >= 0 (0: the coarsest only)")),
 }
 DEFAULTS = {k: d for k, (d, _) in SOLVER_KEYS.items()}
@@ -168,7 +168,7 @@ class SolveSpec:
     multigrid: tuple = tuple((k, DEFAULTS[k]) for k in MULTIGRID_KEYS)
     distributed_overlap: int = 2
     distributed_coarse: int = 0
-    distributed_preconditioner: str = "schwarz"
+    distributed_preconditioner: str = "global_multigrid"
     distributed_agglomerate: int = 0
     name: str | None = None
 
