@@ -7,6 +7,9 @@ between ``--from`` and ``--to`` [d], the amplitude decay between the first and l
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/solitary_flat.py --ratio 0.2 --dx 0.1
 
+``--laid X``: no paddle; the Boussinesq solitary wave (crest at X [d]) laid as the initial
+state instead (:func:`torchsph.physics.wavemaker.lay_solitary`), which separates propagation from generation.
+
 Writes ``runs/bench/solitary_flat.json``.
 """
 
@@ -22,6 +25,8 @@ import numpy as np
 import torch
 
 from torchsph.cli import compose
+from torchsph.physics.motion import StepHooks
+from torchsph.physics.wavemaker import lay_solitary
 from torchsph.simulation import Simulation
 
 OUT = Path(__file__).resolve().parents[1] / "runs" / "bench"
@@ -45,6 +50,7 @@ def main():
     ap.add_argument("--flat", type=float, default=16.0, help="flat length [d]")
     ap.add_argument("--from", dest="x0", type=float, default=4.0, help="first gauge [d]")
     ap.add_argument("--to", dest="x1", type=float, default=12.0, help="last gauge [d]")
+    ap.add_argument("--laid", type=float, default=None, help="lay the wave, crest at [d]")
     ap.add_argument("--compile", default="true")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=str(OUT / "solitary_flat.json"))
@@ -58,7 +64,12 @@ def main():
     xs = np.array([info["gauges_x"][g] for g in use])
     c_th = math.sqrt(9.81 * (1.0 + a.ratio))
     t_end = (info["paddle_duration"] * 0.5 + (a.x1 + 2.0 / info["k"]) / c_th) * 1.05
-    s, rec, nxt, steps, t0 = sim.initial_state(), [], 0.0, 0, time.perf_counter()
+    s = sim.initial_state()
+    if a.laid is not None:
+        sim.hooks = StepHooks([])
+        s = lay_solitary(s, sim.scheme.eos, wave_height=a.ratio, depth=1.0, x_crest=a.laid)
+        t_end = (a.x1 + 1.5 - a.laid) / c_th
+    rec, nxt, steps, t0 = [], 0.0, 0, time.perf_counter()
     while s.t < t_end:
         s = sim(s, sim.stable_dt(s))
         steps += 1

@@ -166,6 +166,27 @@ def solitary_profile(x, t: float, *, wave_height: float, depth: float, x_crest: 
     return wave_height / math.cosh(k * (x - x_crest - c * t)) ** 2
 
 
+def lay_solitary(state, eos, *, wave_height: float, depth: float, x_crest: float, g: float = G):
+    """A still flume state with the Boussinesq solitary wave eta = H sech^2(k (x - x_crest))
+    laid on it (fluid rows, kind 0, stretched by (d + eta)/d; u = c eta/(d + eta),
+    w = -z du/dx; hydrostatic p = rho0 g (d + eta - z), rho from ``eos`` (``density(p)``,
+    ``rho0``), m = rho V). Units m, s; state (N, 2) in 2D; returns a new state."""
+    H, d = float(wave_height), float(depth)
+    fl = state.kind == 0
+    x, z = state.x[:, 0], state.x[:, -1]
+    eta = solitary_profile(x, 0.0, wave_height=H, depth=d, x_crest=x_crest, g=g)
+    k, c = math.sqrt(3 * H / (4 * d**3)), math.sqrt(g * (d + H))
+    fac = torch.where(fl, 1 + eta / d, torch.ones_like(x))
+    zn = z * fac
+    u = c * eta / (d + eta)
+    dudx = c * d * (-2 * k * eta * torch.tanh(k * (x - x_crest))) / (d + eta) ** 2
+    v = torch.where(fl[:, None], torch.stack([u, -zn * dudx], 1), state.v)
+    p = torch.where(fl, eos.rho0 * g * (d + eta - zn), state.p)
+    rho = torch.where(fl, eos.density(p), state.rho)
+    m = torch.where(fl, state.m * fac * rho / state.rho, state.m)
+    return state.replace(x=torch.stack([x, zn], 1), v=v, p=p, rho=rho, m=m)
+
+
 def synolakis_runup(wave_height_ratio: float, cot_beta: float) -> float:
     """Synolakis (1987) maximum run-up of a non-breaking solitary wave on a plane beach,
     R/d = 2.831 sqrt(cot beta) (H/d)^(5/4)."""
