@@ -96,3 +96,60 @@ def test_fused_rates_move_the_paddle_as_the_eager_ones():
     assert float((a.v - b.v).abs().max()) < 1e-9 * max(1.0, float(a.v.abs().max()))
     mv = a.extra["moving"] > 0
     assert float(a.v[mv, 0].abs().min()) > 0  # the paddle moves in both
+
+
+LAID = ["scene=solitary_runup", "scene.dx=0.1", "scene.flat_length=30.0"]
+
+
+def _laid(ratio, extra=()):
+    from torchsph.physics.wavemaker import lay_solitary
+
+    sim = Simulation.from_config(compose([*LAID, f"scene.wave_height={ratio}", *extra]))
+    s0 = sim.initial_state()
+    return sim, s0, lay_solitary(s0, sim.scheme.eos, wave_height=ratio, depth=1.0, x_crest=8.0)
+
+
+def test_laid_solitary_wave_carries_its_volume_and_velocity():
+    """The laid wave's extra fluid volume is int_0^inf eta dx = (H / k) (1 + tanh(k x_crest)),
+    its crest velocity c H / (d + H)."""
+    H = 0.2
+    sim, s0, s = _laid(H, ["scheme.compile=false"])
+    fl = s.kind == FLUID
+    k, c = math.sqrt(3 * H / 4), math.sqrt(9.81 * (1 + H))
+    added = float((s.m[fl] / s.rho[fl]).sum() - (s0.m[fl] / s0.rho[fl]).sum())
+    assert added == pytest.approx(H / k * (1 + math.tanh(8 * k)), rel=1e-4)
+    crest = fl & ((s.x[:, 0] - 8.05).abs() < 0.01)
+    assert float(s.v[crest, 0].mean()) == pytest.approx(c * H / (1 + H), rel=1e-3)
+    assert float(s.x[crest, 1].max()) == pytest.approx(0.95 * (1 + H), rel=1e-3)
+
+
+def _laid_celerity(ratio):
+    """Crest celerity of the laid wave between the gauges at 10, 12 and 14 d, over the theory."""
+    sim, _, s = _laid(ratio)
+    sim.hooks = type(sim.hooks)([])  # no paddle
+    names = [g for g, x in sim.scene.info["gauges_x"].items() if 10 <= x <= 14]
+    xs = np.array([sim.scene.info["gauges_x"][g] for g in names])
+    c = math.sqrt(9.81 * (1 + ratio))
+    rec, nxt = [], 0.0
+    while s.t < (14.5 - 8.0) / c:
+        s = sim(s, sim.stable_dt(s))
+        if s.t >= nxt:
+            p = sim.probes.sample(s)
+            rec.append([p["t"]] + [p[g] for g in names])
+            nxt += 0.01
+    rec = np.array(rec)
+    tc = [rec[int(np.argmax(rec[:, 1 + j])), 0] for j in range(len(names))]
+    return float(np.polyfit(tc, xs, 1)[0]) / c
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "ratio",
+    [
+        0.05,
+        pytest.param(0.2, marks=pytest.mark.xfail(strict=True, reason="issue 28 (a): 11 % fast")),
+    ],
+)
+def test_laid_solitary_wave_celerity(ratio):
+    """WCSPH at d/10: the crest celerity within 3 % of sqrt(g (d + H)) (about 40 s each)."""
+    assert _laid_celerity(ratio) == pytest.approx(1.0, abs=0.03)
