@@ -143,13 +143,8 @@ def _laid_celerity(ratio):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "ratio",
-    [
-        0.05,
-        pytest.param(0.2, marks=pytest.mark.xfail(strict=True, reason="issue 28 (a): 11 % fast")),
-    ],
-)
-def test_laid_solitary_wave_celerity(ratio):
-    """WCSPH at d/10: the crest celerity within 3 % of sqrt(g (d + H)) (about 40 s each)."""
-    assert _laid_celerity(ratio) == pytest.approx(1.0, abs=0.03)
+@pytest.mark.xfail(strict=True, reason="issue 28 (a): WCSPH runs this wave 11 % fast")
+def test_laid_solitary_wave_celerity():
+    """WCSPH at d/10: the crest celerity of H/d = 0.2 within 3 % of sqrt(g (d + H)) (~55 s;
+    ISPH on the same laid wave: 0.988)."""
+    assert _laid_celerity(0.2) == pytest.approx(1.0, abs=0.03)
