@@ -145,6 +145,6 @@ def _laid_celerity(ratio):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 28 (a): WCSPH runs this wave 11 % fast")
 def test_laid_solitary_wave_celerity():
-    """WCSPH at d/10: the crest celerity of H/d = 0.2 within 3 % of sqrt(g (d + H)) (~55 s;
+    """WCSPH at d/10: the crest celerity of H/d = 0.2 within 3 % of sqrt(g (d + H)) (~30 s;
     ISPH on the same laid wave: 0.988)."""
     assert _laid_celerity(0.2) == pytest.approx(1.0, abs=0.03)
