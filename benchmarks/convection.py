@@ -41,7 +41,8 @@ def fitted_order(ns, errs) -> float | None:
 
 def one_run(case, n, coarse, args):
     """Run case on n x n; returns (row dict, final state, scheme)."""
-    scheme, state = build(n, case, steady_window=args.window, steady_tol=args.tol, cfl=args.cfl)
+    scheme, state = build(n, case, steady_window=args.window, steady_tol=args.tol, cfl=args.cfl,
+                          upwind=args.upwind)
     if coarse is not None:
         state = refine(coarse[0], coarse[1], state, n)
     T0 = scheme.diagnostics(state)["mean_temperature"]
@@ -71,6 +72,7 @@ def one_run(case, n, coarse, args):
         "mean_iterations": sum(hist["iterations"]) / max(1, len(hist["iterations"])),
         "start": "blankenbach" if coarse is None else f"refined from {coarse[1]}^2",
         "cfl": args.cfl,
+        "upwind": args.upwind,
     }
     print(
         f"{case} n={n:4d} Nu={row['nusselt']:.5f} ({100 * row['err_nusselt']:+.3f}%) "
@@ -144,6 +146,7 @@ def main():
     ap.add_argument("--window", type=float, default=0.02, help="steady window (time)")
     ap.add_argument("--tol", type=float, default=1e-4, help="steady tolerance")
     ap.add_argument("--cfl", type=float, default=0.6, help="advective CFL (0.3 from Ra 1e5)")
+    ap.add_argument("--upwind", type=float, default=0.0, help="upwind dissipation weight")
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     OUT.mkdir(parents=True, exist_ok=True)

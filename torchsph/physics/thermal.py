@@ -111,9 +111,36 @@ def temperature_ghosts(mm: MirrorMap, walls: ThermalWalls):
     return S, C
 
 
-def advection(ops: MirroredOperators, U: torch.Tensor, T: torch.Tensor, S, C) -> torch.Tensor:
-    """a = u . G T (n_f,) for fluid velocities U (n_f, d) and temperatures T (n_f,)."""
-    return (U * ops.gradient(T, S, C)).sum(-1)
+def advection(
+    ops: MirroredOperators, U: torch.Tensor, T: torch.Tensor, S, C, *, upwind: float = 0.0
+) -> torch.Tensor:
+    """a = u . G T - upwind * D T (n_f,) for fluid velocities U (n_f, d), temperatures T (n_f,).
+
+    D T: the upwind (numerical-diffusion) part of a pairwise upwind flux with a
+    gradient-corrected (MUSCL-type, second-order) jump, per fluid row i
+
+        (D T)_i = sum_j nu_ij a_ij [T_i - T_j - (G T_i + G T_j) . x_ij / 2],
+        nu_ij = |u_i . x_ij| / 2,
+
+    a_ij <= 0 the renormalised Morris weights (:class:`MirroredOperators`), so that
+    -nu L is the 1D upwind difference's diffusion |u| dx / 2 T'' (first-order upwind is
+    u . G T - L_nu T); the jump is the difference of the two one-sided linear
+    reconstructions of T at the pair midpoint, O(r^3) where T is smooth (a fourth-order
+    dissipation that leaves a second-order scheme second order) and the full jump
+    T_i - T_j on the grid-scale (odd-even) modes central advection cannot carry. The
+    ghost gradient is the mirror image G T_g = S R G T_src (R flips the components normal
+    to the crossed faces). Cf. the delta-SPH density diffusion (Antuono et al. 2010,
+    CPC 181:532) and MUSCL reconstruction (van Leer 1979). [K/s]"""
+    GT = ops.gradient(T, S, C)
+    a = (U * GT).sum(-1)
+    if upwind == 0.0:
+        return a
+    flip = ops.mm.flip[ops.j]  # (P, d)
+    Gj = S[ops.j][:, None] * torch.where(flip, -GT[ops.col], GT[ops.col])
+    x = ops.x_ij
+    jump = T[ops.row] - ops.pair_values(T, S, C) - 0.5 * ((GT[ops.row] + Gj) * x).sum(-1)
+    nu = 0.5 * (U[ops.row] * x).sum(-1).abs()
+    return a - upwind * ops._sum(nu * ops.a * jump, ops.row, ops.nf)
 
 
 def heat_multigrid_cycle(ops: MirroredOperators, pairs, V, S, grid, x, dtk: float, mg: dict):

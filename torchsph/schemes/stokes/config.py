@@ -22,6 +22,7 @@ CONFIG_KEYS = {
     "velocity_block": string({"multigrid", "jacobi"}),
     "transpose": boolean(),
     "precond_every": integer(*POS),
+    "upwind": number(*NONNEG),
     "steady_window": number(*POS),
     "steady_tol": number(*NONNEG),
     "stop_at_steady": boolean(),
