@@ -117,3 +117,42 @@ def test_temperature_ghosts_fixed_and_insulating():
     assert torch.allclose(T2, 2.0 - 3.0 * state.x[:, 1], atol=1e-12)
     side = (mm.face[:, 0] != 0) & (mm.face[:, 1] == 0)  # insulating sides: even images
     assert bool((S2[side] == 1).all()) and bool((C2[side] == 0).all())
+
+
+def _cellular(x: torch.Tensor, amp: float = 1.0) -> torch.Tensor:
+    """Free-slip cellular flow psi = sin(pi x) sin(pi z): u = (psi_z, -psi_x) (n_f, 2)."""
+    px, pz = math.pi * x[:, 0], math.pi * x[:, 1]
+    return amp * torch.stack([torch.sin(px) * torch.cos(pz), -torch.cos(px) * torch.sin(pz)], 1)
+
+
+def test_upwind_dissipation_exact_on_linear_third_order_on_smooth():
+    """D T = 0 on the conduction profile (walls included) and O(dx^3) on a smooth mode."""
+    from torchsph.physics.thermal import advection
+
+    errs = []
+    for n in (16, 32):
+        _, state, _, _, ops, S, C = _geometry(n)
+        x = state.x[ops.fidx]
+        U = _cellular(x)
+        lin = 1.0 - x[:, 1]
+        d_lin = advection(ops, U, lin, S, C, upwind=1.0) - advection(ops, U, lin, S, C)
+        assert float(d_lin.abs().max()) < 1e-12
+        T = lin + 0.1 * torch.cos(math.pi * x[:, 0]) * torch.sin(math.pi * x[:, 1])
+        d = advection(ops, U, T, S, C, upwind=1.0) - advection(ops, U, T, S, C)
+        errs.append(float(d.abs().max()))
+    assert math.log2(errs[0] / errs[1]) > 2.7, errs
+
+
+def test_upwind_makes_the_advection_operator_dissipative():
+    """Dense-matrix oracle (8^2, cellular flow): the central operator -u.G has eigenvalues
+    with positive real part (growth), the upwind-dissipated one none."""
+    from torchsph.physics.thermal import advection
+
+    _, state, _, _, ops, S, _ = _geometry(8)
+    U = _cellular(state.x[ops.fidx], 10.0)
+    eye = torch.eye(ops.nf, dtype=U.dtype)
+    re = {}
+    for up in (0.0, 1.0):
+        A = torch.stack([advection(ops, U, e, S, 0.0, upwind=up) for e in eye], 1)
+        re[up] = float(torch.linalg.eigvals(-A).real.max())
+    assert re[0.0] > 1.0 and re[1.0] < 0.0, re
