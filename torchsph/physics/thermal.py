@@ -54,6 +54,7 @@ __all__ = [
 ]
 
 WALL_KINDS = ("fixed", "insulating")
+UPWIND_LIMITERS = ("none", "barth_jespersen")
 
 
 def boussinesq_density(T: torch.Tensor, *, rho0: float, alpha: float, T0: float = 0.0):
@@ -112,7 +113,8 @@ def temperature_ghosts(mm: MirrorMap, walls: ThermalWalls):
 
 
 def advection(
-    ops: MirroredOperators, U: torch.Tensor, T: torch.Tensor, S, C, *, upwind: float = 0.0
+    ops: MirroredOperators, U: torch.Tensor, T: torch.Tensor, S, C, *, upwind: float = 0.0,
+    limiter: str = "none",
 ) -> torch.Tensor:
     """a = u . G T - upwind * D T (n_f,) for fluid velocities U (n_f, d), temperatures T (n_f,).
 
@@ -130,17 +132,41 @@ def advection(
     T_i - T_j on the grid-scale (odd-even) modes central advection cannot carry. The
     ghost gradient is the mirror image G T_g = S R G T_src (R flips the components normal
     to the crossed faces). Cf. the delta-SPH density diffusion (Antuono et al. 2010,
-    CPC 181:532) and MUSCL reconstruction (van Leer 1979). [K/s]"""
+    CPC 181:532) and MUSCL reconstruction (van Leer 1979).
+
+    ``limiter = 'barth_jespersen'``: each row's gradient in the reconstruction is scaled by
+    psi_i in [0, 1], the largest keeping every midpoint value T_i - G T_i . x_ij / 2 within
+    the neighbours' range [min_j T_j, max_j T_j] (Barth & Jespersen 1989, AIAA 89-0366):
+    psi = 1 where T is monotone on the support (second order kept), psi < 1 at steep fronts
+    and extrema (towards first-order upwind, no new extrema from the reconstruction). [K/s]"""
     GT = ops.gradient(T, S, C)
     a = (U * GT).sum(-1)
     if upwind == 0.0:
         return a
+    if limiter not in UPWIND_LIMITERS:
+        raise ValueError(f"advection: limiter = {limiter!r}; allowed {UPWIND_LIMITERS}")
+    x = ops.x_ij
+    Tj = ops.pair_values(T, S, C)
+    if limiter == "barth_jespersen":
+        GT = GT * _barth_jespersen(ops, T, Tj, GT)[:, None]
     flip = ops.mm.flip[ops.j]  # (P, d)
     Gj = S[ops.j][:, None] * torch.where(flip, -GT[ops.col], GT[ops.col])
-    x = ops.x_ij
-    jump = T[ops.row] - ops.pair_values(T, S, C) - 0.5 * ((GT[ops.row] + Gj) * x).sum(-1)
+    jump = T[ops.row] - Tj - 0.5 * ((GT[ops.row] + Gj) * x).sum(-1)
     nu = 0.5 * (U[ops.row] * x).sum(-1).abs()
     return a - upwind * ops._sum(nu * ops.a * jump, ops.row, ops.nf)
+
+
+def _barth_jespersen(ops: MirroredOperators, T, Tj, GT) -> torch.Tensor:
+    """psi (n_f,) of :func:`advection`'s limiter; Tj (P,) the pair values of T."""
+    nf, row = ops.nf, ops.row
+    hi = T.clone().scatter_reduce_(0, row, Tj, reduce="amax", include_self=True)
+    lo = T.clone().scatter_reduce_(0, row, Tj, reduce="amin", include_self=True)
+    delta = -0.5 * (GT[row] * ops.x_ij).sum(-1)  # midpoint change from row i
+    room = torch.where(delta > 0, hi[row] - T[row], lo[row] - T[row])
+    tiny = torch.finfo(T.dtype).tiny
+    ratio = torch.where(delta.abs() > tiny, room / torch.where(delta == 0, 1.0, delta), 1.0)
+    psi = torch.ones(nf, dtype=T.dtype, device=T.device)
+    return psi.scatter_reduce_(0, row, ratio.clamp(0.0, 1.0), reduce="amin", include_self=True)
 
 
 def heat_multigrid_cycle(ops: MirroredOperators, pairs, V, S, grid, x, dtk: float, mg: dict):

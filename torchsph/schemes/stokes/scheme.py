@@ -75,6 +75,7 @@ class Stokes(Scheme):
         dt=None, cfl=0.6, dt_max=None, u_floor=1.0, rtol=1e-6, maxiter=400, restart=50,
         velocity_block="multigrid", mg_options=None, steady_window=0.02, steady_tol=1e-4,
         stop_at_steady=False, transpose=True, precond_every=10, upwind=0.0,
+        limiter="none",
     ):  # fmt: skip
         super().__init__()
         self.neighbours = neighbours
@@ -88,7 +89,7 @@ class Stokes(Scheme):
         self.rtol, self.maxiter, self.restart = rtol, maxiter, restart
         self.velocity_block, self.mg_options = velocity_block, dict(mg_options or {})
         self.transpose = transpose
-        self.upwind = float(upwind)
+        self.upwind, self.limiter = float(upwind), limiter
         self.detector = SteadyState(window=steady_window, tol=steady_tol)
         self.stop_at_steady = stop_at_steady
         self.finished = False
@@ -210,7 +211,7 @@ class Stokes(Scheme):
         mm, ops, _ = self.geometry(state, pairs)
         T_full, T_f, S, C = self.temperature(state)
         sysm, U, P, stats = self.solve_stokes(state, pairs, ops, T_full)
-        adv = advection(ops, U, T_f, S, C, upwind=self.upwind)
+        adv = advection(ops, U, T_f, S, C, upwind=self.upwind, limiter=self.limiter)
         prev = state.extra.get("T_adv")
         a_star = adv
         if prev is not None and self._dt_prev is not None:
