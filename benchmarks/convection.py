@@ -41,8 +41,9 @@ def fitted_order(ns, errs) -> float | None:
 
 def one_run(case, n, coarse, args):
     """Run case on n x n; returns (row dict, final state, scheme)."""
-    scheme, state = build(n, case, steady_window=args.window, steady_tol=args.tol, cfl=args.cfl,
-                          upwind=args.upwind)
+    scheme, state = build(
+        n, case, steady_window=args.window, steady_tol=args.tol, cfl=args.cfl, upwind=args.upwind
+    )
     if coarse is not None:
         state = refine(coarse[0], coarse[1], state, n)
     T0 = scheme.diagnostics(state)["mean_temperature"]

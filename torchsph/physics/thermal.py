@@ -113,7 +113,13 @@ def temperature_ghosts(mm: MirrorMap, walls: ThermalWalls):
 
 
 def advection(
-    ops: MirroredOperators, U: torch.Tensor, T: torch.Tensor, S, C, *, upwind: float = 0.0,
+    ops: MirroredOperators,
+    U: torch.Tensor,
+    T: torch.Tensor,
+    S,
+    C,
+    *,
+    upwind: float = 0.0,
     limiter: str = "none",
 ) -> torch.Tensor:
     """a = u . G T - upwind * D T (n_f,) for fluid velocities U (n_f, d), temperatures T (n_f,).

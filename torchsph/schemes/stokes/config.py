@@ -23,6 +23,9 @@ CONFIG_KEYS = {
     "transpose": boolean(),
     "precond_every": integer(*POS),
     "upwind": number(*NONNEG),
+    "limiter": string({"none", "barth_jespersen"}),
+    "tau_contrast": number(lambda v: v >= 1, "a number >= 1", nullable=True),
+    "projection": boolean(),
     "steady_window": number(*POS),
     "steady_tol": number(*NONNEG),
     "stop_at_steady": boolean(),
@@ -44,6 +47,8 @@ def from_config(cfg: dict, *, neighbours, scene, solver=None) -> Stokes:
         )
     kw = dict(cfg)
     kw.pop("particles", None)
+    if kw.get("tau_contrast", 0) is None:
+        kw["tau_contrast"] = float("inf")
     info = scene.info
     mg = {}
     if solver:

@@ -75,7 +75,7 @@ class Stokes(Scheme):
         dt=None, cfl=0.6, dt_max=None, u_floor=1.0, rtol=1e-6, maxiter=400, restart=50,
         velocity_block="multigrid", mg_options=None, steady_window=0.02, steady_tol=1e-4,
         stop_at_steady=False, transpose=True, precond_every=10, upwind=0.0,
-        limiter="none",
+        limiter="none", tau_contrast=float("inf"), projection=False,
     ):  # fmt: skip
         super().__init__()
         self.neighbours = neighbours
@@ -90,6 +90,8 @@ class Stokes(Scheme):
         self.velocity_block, self.mg_options = velocity_block, dict(mg_options or {})
         self.transpose = transpose
         self.upwind, self.limiter = float(upwind), limiter
+        self.tau_contrast = float(tau_contrast)
+        self.projection = bool(projection)
         self.detector = SteadyState(window=steady_window, tol=steady_tol)
         self.stop_at_steady = stop_at_steady
         self.finished = False
@@ -156,7 +158,8 @@ class Stokes(Scheme):
         return StokesSystem(
             ops, eta, force, p_const, state.m / state.rho, h=h, h_e=h_e, c1=self.c1,
             eta_ref=self.eta0, transpose=self.transpose,
-            force_full=boussinesq_force(T_full, g, **kw),
+            force_full=boussinesq_force(T_full, g, **kw), tau_contrast=self.tau_contrast,
+            projection=self.projection,
         )  # fmt: skip
 
     def solve_stokes(self, state: ParticleState, pairs, ops, T_full):
@@ -165,7 +168,9 @@ class Stokes(Scheme):
         sysm = self.stokes_system(state, ops, T_full)
         ver = self.neighbours.version
         cache = self._matrix
-        if cache is not None and cache[0] == ver and self.gamma == 0.0:
+        if self.projection:
+            pass  # matrix-free rows
+        elif cache is not None and cache[0] == ver and self.gamma == 0.0:
             sysm.A = cache[1]  # constant viscosity: the operator does not depend on T
         else:
             pattern = cache[2] if cache is not None and cache[0] == ver else {}

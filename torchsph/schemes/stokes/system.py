@@ -71,13 +71,20 @@ class StokesSystem:
             eta_ref: viscosity scale of the unknowns [Pa s]. transpose: include the
             grad u^T grad eta term (variable viscosity). force_full: (N, d) the body force
             on every particle (ghosts from the ghost temperature) for the stabilisation's
-            residual form (None: zero).
+            residual form (None: zero). tau_contrast K: tau from max(eta, max eta / K) (inf:
+            the local eta; with a large contrast the local tau of the low-viscosity region
+            lets the stabilisation carry O(u / h) divergence driven by the dynamic pressure
+            of the stiff region). projection: the stabilisation on the gradient-corrected
+            jump p_i - p_j - (G p_i + G p_j) . x_ij / 2 (O(r^3) on smooth p, whatever its
+            dynamic part; a pressure-gradient projection, Rhie & Chow 1983 type) instead of
+            the residual form's hydrostatic one; matrix-free only (:meth:`assemble` refuses).
     """
 
     def __init__(
         self, ops: MirroredOperators, eta: torch.Tensor, force: torch.Tensor,
         p_const: torch.Tensor, V: torch.Tensor, *, h: float, h_e: float, c1: float = 4.0,
         eta_ref: float = 1.0, transpose: bool = True, force_full: torch.Tensor | None = None,
+        tau_contrast: float = float("inf"), projection: bool = False,
     ):  # fmt: skip
         self.ops, self.mm = ops, ops.mm
         mm: MirrorMap = ops.mm
@@ -90,15 +97,18 @@ class StokesSystem:
         self.force = force
         self.p_const = p_const
         self.h, self.h_e, self.c1 = h, h_e, c1
+        self.projection = bool(projection)
         self.p_scale = eta_ref / h
         self.eta_ij = ops.pair_mean(eta, "harmonic")
-        tau = viscous_tau(eta, h_e, c1)
+        # tau from eta clipped to a contrast of tau_contrast below the largest viscosity
+        tau = viscous_tau(eta.clamp(min=float(eta.amax()) / tau_contrast), h_e, c1)
         self.tau_ij = ops.pair_mean(tau, "harmonic")  # h_e^2 / (c1 mean(eta_i, eta_j))
         # ghost signs: component k odd across faces normal to k (free slip); p, eta even
         self.S_u = [mm.sign([a == k for a in range(self.d)]) for k in range(self.d)]
         self.S_e = mm.sign([False] * self.d)
         f_full = force_full if force_full is not None else force.new_zeros((V.shape[0], self.d))
         f_ij = 0.5 * (f_full[ops.i] + f_full[ops.j])
+        self.f_wall = 0.5 * (f_full[ops.j] + f_full[mm.src[ops.j]])  # (P, d) at the mirror line
         self.f_dot_x = (f_ij * ops.x_ij).sum(-1)  # (P,) the force's pressure difference
         self.grad_eta = None
         if transpose and bool((eta != eta[0]).any()):
@@ -129,7 +139,15 @@ class StokesSystem:
         ops = self.ops
         Cp = self.p_const if const else 0.0
         r2 = ops.divergence(U, self.S_u) - ops.laplacian(P, self.S_e, Cp, coef=self.tau_ij)
-        if const:  # residual form: tau_ij a_ij (p_i - p_j - f_ij . x_ij), f_ij the pair mean
+        if self.projection:  # tau_ij a_ij (p_i - p_j - (G p_i + G p_j) . x_ij / 2)
+            G = ops.gradient(P, self.S_e, Cp)
+            flip = self.mm.flip[ops.j]
+            Gj = torch.where(flip, -G[ops.col], G[ops.col])
+            if const:  # ghost p = p_src + f_w . (x_g - x_src): its normal slope 2 f_w - G
+                Gj = Gj + torch.where(flip, 2.0 * self.f_wall, 0.0)
+            gx = 0.5 * ((G[ops.row] + Gj) * ops.x_ij).sum(-1)
+            r2 = r2 + ops._sum(self.tau_ij * ops.a * gx, ops.row, self.nf)
+        elif const:  # residual form: tau_ij a_ij (p_i - p_j - f_ij . x_ij), f_ij the pair mean
             r2 = r2 + ops._sum(self.tau_ij * ops.a * self.f_dot_x, ops.row, self.nf)
         return self.project(self.p_scale * r2)
 
@@ -155,6 +173,8 @@ class StokesSystem:
         """The linear operator (without the gauge projection) as a CSR matrix over the
         interleaved unknowns X.reshape(-1) (row-major (n_f, d + 1)); stored in ``A``.
         ``pattern``: a dict kept between calls on the same pairs (:func:`csr_from_entries`)."""
+        if self.projection:
+            raise NotImplementedError("StokesSystem.assemble: projection=True is matrix-free")
         ops, d, ps = self.ops, self.d, self.p_scale
         R, C, W = [], [], []
 
