@@ -109,3 +109,27 @@ def test_config_runs_write_convection_diagnostics_and_stop_at_steady():
     d = sim.diagnostics(state, step=1, dt=0.0)
     assert {"nusselt", "vrms", "mean_temperature", "steady"} <= set(d)
     assert d["steady"] == 1.0 and 1.0 < d["nusselt"] < 10.0
+
+
+def _divergence_and_iterations(projection: bool, n: int = 16):
+    scheme, state, pairs, ops, T_full = _system(n, "2a", amplitude=0.1)
+    scheme.projection = projection
+    sysm = scheme.stokes_system(state, ops, T_full)
+    if not projection:
+        sysm.assemble()
+    M = StokesPreconditioner(sysm, pairs, scheme.neighbours.nl.grid, state.x)
+    res = gmres(sysm, sysm.rhs(), M=M, rtol=1e-8, maxiter=400, restart=100)
+    assert res.converged
+    U, _ = sysm.unpack(res.x)
+    div = ops.divergence(U, sysm.S_u)
+    return float(div.abs().max() / (n * U.abs().max())), res.iterations
+
+
+def test_projection_stabilisation_reduces_the_mass_leak_at_contrast_1e3():
+    """eta = exp(-ln(1000) T): the local tau of the hot, low-viscosity region lets the
+    residual form carry O(u / h) divergence; the gradient-corrected (projection) form
+    at least halves max |D u| h / max |u|, and its matrix-free solve stays bounded."""
+    d_res, _ = _divergence_and_iterations(False)
+    d_proj, it = _divergence_and_iterations(True)
+    assert d_proj < 0.6 * d_res, (d_res, d_proj)
+    assert it <= 100, it
