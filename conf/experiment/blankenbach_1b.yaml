@@ -11,6 +11,7 @@ scene:
   t_end: 0.3
 scheme:
   stop_at_steady: true
+  upwind: 1.0         # gradient-corrected upwind dissipation: 32^2 Nu +0.35 % (central +12.6 %)
   cfl: 0.3            # AB2 central advection: Ra 1e5 at 16^2 blew up at cfl 0.6 (cell Peclet ~ 25)
 output:
   every: 0.002

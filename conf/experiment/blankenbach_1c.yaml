@@ -11,6 +11,7 @@ scene:
   t_end: 0.1
 scheme:
   stop_at_steady: true
+  upwind: 1.0         # gradient-corrected upwind dissipation (cell Peclet >> 2)
   cfl: 0.25           # not run here: the boundary layers need ~128^2; AB2 advection needs a small cfl at high cell Peclet
 output:
   every: 0.0005

@@ -12,6 +12,9 @@ scene:
   t_end: 0.3
 scheme:
   stop_at_steady: true
-  cfl: 0.3            # AB2 central advection: Ra 1e5 at 16^2 blew up at cfl 0.6 (cell Peclet ~ 25)
+  upwind: 1.0         # cell Peclet ~ 100 in the hot low-viscosity layer
+  limiter: barth_jespersen  # monotone: T out of [0, 1] makes exp(-ln(1000) T) run away
+  projection: true    # the residual form leaks mass at the hot bottom (local tau ~ 1/eta)
+  cfl: 0.6            # stable in the 16^2 spin-up with the limited upwind advection
 output:
   every: 0.002
