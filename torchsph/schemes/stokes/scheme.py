@@ -8,7 +8,9 @@ One step of dt (diffusion units in the non-dimensional scene):
    right-preconditioned by :class:`.preconditioner.StokesPreconditioner`, warm-started
    from the previous velocity and pressure: u^n, p^n;
 2. T^{n+1} by :func:`torchsph.physics.thermal.heat_step` (implicit diffusion, AB2
-   advection u^n . G T^n with variable-step weights).
+   advection u^n . G T^n with variable-step weights; ``upwind`` > 0 adds the
+   gradient-corrected upwind dissipation of :func:`~torchsph.physics.thermal.advection`,
+   ``limiter`` its Barth-Jespersen limiter).
 
 Particles: ``particles = eulerian`` (the only mode built): the particles stay on their
 lattice and the advection term u . grad T enters the heat equation. At infinite Prandtl
@@ -66,7 +68,10 @@ class Stokes(Scheme):
             per-step (Nu, Vrms) in a time window [s] and whether it ends the run
             (``finished``).
         transpose: the grad u^T grad eta term. precond_every: preconditioner rebuild period
-            in steps with a temperature-dependent viscosity.
+            in steps with a temperature-dependent viscosity. upwind, limiter: the advection's
+            upwind weight and limiter ('none' | 'barth_jespersen'). tau_contrast,
+            projection: the stabilisation's viscosity clip and gradient-corrected form
+            (:class:`.system.StokesSystem`; projection solves matrix-free).
     """
 
     def __init__(
