@@ -76,7 +76,9 @@ def convection(
         gravity=[0.0, -float(Ra)],
         rho0=1.0,
         nu=1.0,
-        u_ref=max(1.0, 0.5 * math.sqrt(Ra)),
+        # velocity scale: 0.5 sqrt(Ra) at the viscosity of T = 1/2 (exp(-gamma / 2) of the
+        # T = 0 one): the step's floor and the runtime speed guard's scale
+        u_ref=max(1.0, 0.5 * math.sqrt(Ra * math.exp(0.5 * gamma))),
         t_end=t_end,
         free_surface=False,
         length=1.0,
