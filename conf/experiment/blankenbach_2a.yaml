@@ -13,7 +13,7 @@ scene:
 scheme:
   stop_at_steady: true
   upwind: 1.0         # cell Peclet ~ 100 in the hot low-viscosity layer
-  limiter: barth_jespersen  # monotone: T out of [0, 1] makes exp(-ln(1000) T) run away
+  limiter: barth_jespersen  # fewer overshoots: T out of [0, 1] makes exp(-ln(1000) T) run away
   projection: true    # the residual form leaks mass at the hot bottom (local tau ~ 1/eta)
   cfl: 0.6            # stable in the 16^2 spin-up with the limited upwind advection
 output:

@@ -16,7 +16,7 @@ restart: 50            # FGMRES restart length
 velocity_block: multigrid  # A11 preconditioner: multigrid (one V-cycle per component) | jacobi
 transpose: true        # include the grad u^T grad eta term (temperature-dependent viscosity)
 upwind: 0.0            # advection: gradient-corrected upwind dissipation weight (0 central, 1 upwind flux; for cell Peclet >> 2)
-limiter: none          # upwind reconstruction limiter: none | barth_jespersen (monotone fronts)
+limiter: none          # upwind reconstruction limiter: none | barth_jespersen (fewer over- and undershoots)
 tau_contrast: null     # tau from max(eta, max eta / tau_contrast); null = the local eta
 projection: false      # true: stabilise the gradient-corrected pressure jump (consistent with any dynamic pressure; matrix-free)
 precond_every: 10      # rebuild the block preconditioner every this many steps when eta depends on T

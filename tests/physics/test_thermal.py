@@ -156,3 +156,27 @@ def test_upwind_makes_the_advection_operator_dissipative():
         A = torch.stack([advection(ops, U, e, S, 0.0, upwind=up) for e in eye], 1)
         re[up] = float(torch.linalg.eigvals(-A).real.max())
     assert re[0.0] > 1.0 and re[1.0] < 0.0, re
+
+
+def test_barth_jespersen_limiter_keeps_linear_and_cuts_overshoots():
+    """psi = 1 on the conduction profile (limited == unlimited); on a step front carried by
+    the cellular flow (insulating ghosts, 20 forward-Euler steps at cfl 0.2) the limited
+    form's excursion out of [0, 1] is below 0.6 x the unlimited one's."""
+    from torchsph.physics.thermal import advection
+
+    _, state, _, _, ops, S, C = _geometry(16)
+    x = state.x[ops.fidx]
+    U = _cellular(x)
+    lin = 1.0 - x[:, 1]
+    a_lim = advection(ops, U, lin, S, C, upwind=1.0, limiter="barth_jespersen")
+    assert float((a_lim - advection(ops, U, lin, S, C, upwind=1.0)).abs().max()) < 1e-12
+    one, zero = torch.ones_like(S), torch.zeros_like(C)
+    out = {}
+    for lim in ("none", "barth_jespersen"):
+        T = (x[:, 0] + 0.5 * x[:, 1] < 0.6).to(x.dtype)
+        for _ in range(20):
+            T = T - (0.2 / 16) * advection(ops, U, T, one, zero, upwind=1.0, limiter=lim)
+        out[lim] = max(float(-T.min()), float(T.max() - 1.0))
+    assert out["barth_jespersen"] < 0.6 * out["none"], out
+    with pytest.raises(ValueError, match="limiter"):
+        advection(ops, U, lin, S, C, upwind=1.0, limiter="minmod")

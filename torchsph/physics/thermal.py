@@ -144,7 +144,8 @@ def advection(
     psi_i in [0, 1], the largest keeping every midpoint value T_i - G T_i . x_ij / 2 within
     the neighbours' range [min_j T_j, max_j T_j] (Barth & Jespersen 1989, AIAA 89-0366):
     psi = 1 where T is monotone on the support (second order kept), psi < 1 at steep fronts
-    and extrema (towards first-order upwind, no new extrema from the reconstruction). [K/s]"""
+    and extrema (towards first-order upwind, no new extrema from the reconstruction; the
+    whole operator is not strictly monotone: its central part u . G T is no upwind flux). [K/s]"""
     GT = ops.gradient(T, S, C)
     a = (U * GT).sum(-1)
     if upwind == 0.0:
