@@ -8,7 +8,9 @@ One step of dt (diffusion units in the non-dimensional scene):
    right-preconditioned by :class:`.preconditioner.StokesPreconditioner`, warm-started
    from the previous velocity and pressure: u^n, p^n;
 2. T^{n+1} by :func:`torchsph.physics.thermal.heat_step` (implicit diffusion, AB2
-   advection u^n . G T^n with variable-step weights).
+   advection u^n . G T^n with variable-step weights; ``upwind`` > 0 adds the
+   gradient-corrected upwind dissipation of :func:`~torchsph.physics.thermal.advection`,
+   ``limiter`` its Barth-Jespersen limiter).
 
 Particles: ``particles = eulerian`` (the only mode built): the particles stay on their
 lattice and the advection term u . grad T enters the heat equation. At infinite Prandtl
@@ -66,7 +68,10 @@ class Stokes(Scheme):
             per-step (Nu, Vrms) in a time window [s] and whether it ends the run
             (``finished``).
         transpose: the grad u^T grad eta term. precond_every: preconditioner rebuild period
-            in steps with a temperature-dependent viscosity.
+            in steps with a temperature-dependent viscosity. upwind, limiter: the advection's
+            upwind weight and limiter ('none' | 'barth_jespersen'). tau_contrast,
+            projection: the stabilisation's viscosity clip and gradient-corrected form
+            (:class:`.system.StokesSystem`; projection solves matrix-free).
     """
 
     def __init__(
@@ -74,7 +79,8 @@ class Stokes(Scheme):
         kappa=1.0, eta0=1.0, gamma=0.0, walls: ThermalWalls | None = None, c1=4.0, h_e=None,
         dt=None, cfl=0.6, dt_max=None, u_floor=1.0, rtol=1e-6, maxiter=400, restart=50,
         velocity_block="multigrid", mg_options=None, steady_window=0.02, steady_tol=1e-4,
-        stop_at_steady=False, transpose=True, precond_every=10,
+        stop_at_steady=False, transpose=True, precond_every=10, upwind=0.0,
+        limiter="none", tau_contrast=float("inf"), projection=False,
     ):  # fmt: skip
         super().__init__()
         self.neighbours = neighbours
@@ -88,6 +94,9 @@ class Stokes(Scheme):
         self.rtol, self.maxiter, self.restart = rtol, maxiter, restart
         self.velocity_block, self.mg_options = velocity_block, dict(mg_options or {})
         self.transpose = transpose
+        self.upwind, self.limiter = float(upwind), limiter
+        self.tau_contrast = float(tau_contrast)
+        self.projection = bool(projection)
         self.detector = SteadyState(window=steady_window, tol=steady_tol)
         self.stop_at_steady = stop_at_steady
         self.finished = False
@@ -154,7 +163,8 @@ class Stokes(Scheme):
         return StokesSystem(
             ops, eta, force, p_const, state.m / state.rho, h=h, h_e=h_e, c1=self.c1,
             eta_ref=self.eta0, transpose=self.transpose,
-            force_full=boussinesq_force(T_full, g, **kw),
+            force_full=boussinesq_force(T_full, g, **kw), tau_contrast=self.tau_contrast,
+            projection=self.projection,
         )  # fmt: skip
 
     def solve_stokes(self, state: ParticleState, pairs, ops, T_full):
@@ -163,7 +173,9 @@ class Stokes(Scheme):
         sysm = self.stokes_system(state, ops, T_full)
         ver = self.neighbours.version
         cache = self._matrix
-        if cache is not None and cache[0] == ver and self.gamma == 0.0:
+        if self.projection:
+            pass  # matrix-free rows
+        elif cache is not None and cache[0] == ver and self.gamma == 0.0:
             sysm.A = cache[1]  # constant viscosity: the operator does not depend on T
         else:
             pattern = cache[2] if cache is not None and cache[0] == ver else {}
@@ -209,7 +221,7 @@ class Stokes(Scheme):
         mm, ops, _ = self.geometry(state, pairs)
         T_full, T_f, S, C = self.temperature(state)
         sysm, U, P, stats = self.solve_stokes(state, pairs, ops, T_full)
-        adv = advection(ops, U, T_f, S, C)
+        adv = advection(ops, U, T_f, S, C, upwind=self.upwind, limiter=self.limiter)
         prev = state.extra.get("T_adv")
         a_star = adv
         if prev is not None and self._dt_prev is not None:
