@@ -20,7 +20,15 @@ import regression  # noqa: E402
 RTOL = 1e-12
 
 
-@pytest.mark.parametrize("name", list(regression.cases()))
+# the implicit 2-rank cases take ~20 s each: slow-marked (tests/distributed compares every
+# scheme's 2-rank run with its serial run in the default run)
+SLOW = {"isph_dam2d_2ranks", "vms_dam2d_2ranks"}
+
+
+@pytest.mark.parametrize(
+    "name",
+    [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in regression.cases()],
+)
 def test_regression_case(name, tmp_path):
     ref_path = regression.OUT / f"{name}.pt"
     assert ref_path.exists(), f"missing reference {ref_path}"

@@ -498,7 +498,11 @@ def _same_run_files(a: Path, b: Path):
                 np.testing.assert_allclose(fa[grp][col][()], y, rtol=1e-10, atol=1e-12, err_msg=col)
 
 
-@pytest.mark.parametrize("scheme", [[], ["scheme=isph", "solver=jacobi_cg"]], ids=["wcsph", "isph"])
+@pytest.mark.parametrize(
+    "scheme",
+    [[], pytest.param(["scheme=isph", "solver=jacobi_cg"], marks=pytest.mark.slow)],
+    ids=["wcsph", "isph"],
+)
 def test_torchrun_cli_writes_one_run_file(tmp_path, scheme):
     """torchrun -m torchsph: one HDF5 file, the serial layout, frames/diagnostics/probes equal
     to the serial run's (ISPH with Jacobi-PCG: the serial iterates)."""

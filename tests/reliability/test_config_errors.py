@@ -12,7 +12,7 @@ from torchsph.errors import ConfigError
     "override, words",
     [
         ("scene.foo=1", ["scene.foo", "unknown key", "dx", "+scene.foo"]),
-        ("scheme=ispx", ["scheme=ispx", "isph, vms, wcsph"]),
+        ("scheme=ispx", ["scheme=ispx", "isph, stokes, vms, wcsph"]),
         ("scene.dx=[1", ["scene.dx=[1", "does not parse"]),
         # an old spelling on the command line (no +) names its new key
         ("scheme=vms scheme.fs_method=divergence", ["renamed to scheme.surface_method"]),

@@ -26,10 +26,14 @@ SMALL = [
 RUN = Path(__file__).resolve().parents[2] / "torchsph" / "run"
 
 
+# a scheme that runs one scene only gets that scene, small
+SCENE_OF = {"stokes": ["scene=convection", "scene.dx=0.125"]}
+
+
 def _sim(name: str) -> Simulation:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return Simulation.from_config(compose([*SMALL, f"scheme={name}"]))
+        return Simulation.from_config(compose([*SMALL, *SCENE_OF.get(name, []), f"scheme={name}"]))
 
 
 def _same(a, b) -> bool:

@@ -97,6 +97,7 @@ def tg_error(dx: float) -> float:
     )
 
 
+@pytest.mark.slow  # ~13 s; the operator-set and second-order tests below cover Taylor-Green
 def test_taylor_green_three_resolutions():
     """Re = 100 to t = 1 with the scene's default shifting (A = 1): relative L2 velocity error
     at dx = 1/16, 1/32, 1/64 (measured 0.090, 0.013, 0.014 with the correction-matrix

@@ -301,7 +301,7 @@ class RunLoop:
         try:
             while self.state.t < self.t_end - self.eps and self.step < self.n_max:
                 self._iterate()
-                if getattr(sim.scheme, "finished", False):  # e.g. a steady state reached
+                if sim.scheme.finished:  # e.g. a steady state reached
                     break
             # the last steps since the last check: particles that left are removed, as in it
             self.state = sim.remove_lost(self.state, self.step)

@@ -368,9 +368,7 @@ class Simulation(nn.Module):
             "n_lost": self.n_lost,
             "n_spray": self.n_spray,
         }
-        scheme_diagnostics = getattr(self.scheme, "diagnostics", None)
-        if callable(scheme_diagnostics):  # a scheme's own series (convection: nusselt, vrms)
-            out.update(scheme_diagnostics(state))
+        out.update(self.scheme.diagnostics(state))  # its own series (convection: nusselt, vrms)
         return out
 
     def snapshot(self, step: int, schedule: dict) -> dict:

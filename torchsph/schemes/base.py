@@ -133,5 +133,15 @@ class Scheme(nn.Module):
         """Scalars the scheme carries from step to step, for a checkpoint (default: none)."""
         return {}
 
+    def diagnostics(self, state: ParticleState) -> dict:
+        """The scheme's own ``/diagnostics`` columns (host floats; default: none)."""
+        return {}
+
+    @property
+    def finished(self) -> bool:
+        """Whether the run may end before its end time (e.g. a steady state reached; the run
+        loop stops after the step that sets it; default: never)."""
+        return False
+
     def restored(self, saved: dict) -> None:
         """Take back :meth:`checkpoint_state`'s scalars; a continued run skips start-up."""

@@ -99,7 +99,7 @@ class Stokes(Scheme):
         self.projection = bool(projection)
         self.detector = SteadyState(window=steady_window, tol=steady_tol)
         self.stop_at_steady = stop_at_steady
-        self.finished = False
+        self._steady = False  # a steady state reached with stop_at_steady (``finished``)
         self._geom = None  # (version, mirror map, operators, T ghost map)
         self._heat_mg = None  # (version, dt, multigrid)
         self._dt_prev = None
@@ -122,6 +122,11 @@ class Stokes(Scheme):
     @property
     def last_solve(self) -> SolveRecord:
         return self._record
+
+    @property
+    def finished(self) -> bool:
+        """True once the steady state is reached with ``stop_at_steady`` (the run ends)."""
+        return self._steady
 
     def checkpoint_state(self) -> dict:
         return {"dt_prev": self._dt_prev}
@@ -285,7 +290,7 @@ class Stokes(Scheme):
     def _watch(self, state: ParticleState, ops) -> None:
         values = self.diagnostics(state)
         if self.detector.push(values, state.t) and self.stop_at_steady:
-            self.finished = True
+            self._steady = True
 
     def stable_dt(self, state: ParticleState) -> float:
         """dt = min(cfl dx / max(|u|max, u_floor), dt_max) (advection; diffusion implicit)."""
