@@ -12,4 +12,5 @@ scene:
 scheme:
   stop_at_steady: true
 output:
+  fields: [x, v, p, rho, kind, id, T]   # the temperature in every frame (ParaView: T)
   every: 0.005

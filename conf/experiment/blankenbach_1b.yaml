@@ -14,4 +14,5 @@ scheme:
   upwind: 1.0         # gradient-corrected upwind dissipation: 32^2 Nu +0.35 % (central +12.6 %)
   cfl: 0.3            # AB2 central advection: Ra 1e5 at 16^2 blew up at cfl 0.6 (cell Peclet ~ 25)
 output:
+  fields: [x, v, p, rho, kind, id, T]   # the temperature in every frame (ParaView: T)
   every: 0.002

@@ -14,4 +14,5 @@ scheme:
   upwind: 1.0         # gradient-corrected upwind dissipation (cell Peclet >> 2)
   cfl: 0.25           # not run here: the boundary layers need ~128^2; AB2 advection needs a small cfl at high cell Peclet
 output:
+  fields: [x, v, p, rho, kind, id, T]   # the temperature in every frame (ParaView: T)
   every: 0.0005

@@ -17,4 +17,5 @@ scheme:
   projection: true    # the residual form leaks mass at the hot bottom (local tau ~ 1/eta)
   cfl: 0.6            # stable in the 16^2 spin-up with the limited upwind advection
 output:
+  fields: [x, v, p, rho, kind, id, T]   # the temperature in every frame (ParaView: T)
   every: 0.002

@@ -1,7 +1,7 @@
 # What the run writes under its run folder.
 every: 0.02          # simulated seconds between frames (0 = only first and last)
 checkpoint_every: 0.2  # simulated seconds between checkpoints (0 = only at the end)
-fields: [x, v, p, rho, kind, id]   # per-frame datasets (x, v, p, rho, kind, id always allowed)
+fields: [x, v, p, rho, kind, id]   # per-frame datasets: x v p rho kind id m, speed (|v|), T (temperature, scheme=stokes)
 progress: true       # show a progress bar
 name: null           # HDF5 file stem; null = the scene name
 max_steps: null      # stop after this many steps (null = run to scene.t_end)

@@ -133,3 +133,30 @@ def test_projection_stabilisation_reduces_the_mass_leak_at_contrast_1e3():
     d_proj, it = _divergence_and_iterations(True)
     assert d_proj < 0.6 * d_res, (d_res, d_proj)
     assert it <= 100, it
+
+
+def test_blankenbach_experiment_writes_the_temperature_into_every_frame(tmp_path, capsys):
+    """``experiment=blankenbach_1a`` frames carry T (in the XDMF, so ParaView shows it); a run
+    without a temperature asking for T is refused with exit 2, naming the key."""
+    import h5py
+
+    from torchsph.cli import main
+    from torchsph.state import FLUID
+
+    common = ["output.progress=false", "output.picture=false", "runtime.threads=1"]
+    run = tmp_path / "conv"
+    args = ["experiment=blankenbach_1a", "scene.dx=0.125", "scene.t_end=0.004", *common]
+    assert main([*args, f"hydra.run.dir={run}"]) == 0
+    with h5py.File(run / "convection.h5", "r") as f:
+        frames = f["frames"]
+        assert len(frames) >= 2
+        for name in frames:
+            T, kind = frames[name]["T"][()], frames[name]["kind"][()]
+            assert T.shape == frames[name]["p"].shape
+            fluid = T[kind == FLUID]  # wall rows hold the mirror ghosts' reflected values
+            assert fluid.size and 0.0 <= fluid.min() <= fluid.max() <= 1.0
+    assert 'Attribute Name="T"' in (run / "convection.xdmf").read_text()
+    rc = main(
+        ["scene.dx=0.05", "output.fields=[x,v,T]", *common, f"hydra.run.dir={tmp_path / 'd'}"]
+    )
+    assert rc == 2 and "output.fields includes T" in capsys.readouterr().err

@@ -60,7 +60,7 @@ OUTPUT_KEYS = {
     "picture": boolean(),
 }
 
-FRAME_FIELDS = {"x", "v", "p", "rho", "kind", "id", "speed", "m"}
+FRAME_FIELDS = {"x", "v", "p", "rho", "kind", "id", "speed", "m", "T"}  # T: temperature (stokes)
 
 # scene keys whose values must be > 0 / >= 0 (others: type from the builder default)
 SCENE_POSITIVE = {

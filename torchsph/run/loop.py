@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from ..errors import RunInterrupted, SimulationError
+from ..errors import ConfigError, RunInterrupted, SimulationError
 from ..io.checkpoint import checkpoint_time, save_checkpoint
 from ..io.files import DiskFullError
 from ..logs import get as get_logger
@@ -152,13 +152,21 @@ def _dt_excess(fixed: float, limit: float) -> str:
 
 def frame_extras(state, writer) -> dict | None:
     """The derived per-frame fields the writer declares in ``derived_fields`` (``speed`` |v|
-    [m/s], ``m`` [kg]); None when it declares none."""
+    [m/s], ``m`` [kg], ``T`` the temperature of ``state.extra['T']``); None when it declares
+    none. ConfigError for ``T`` when the scheme carries no temperature."""
     fields = writer.derived_fields
     out = {}
     if "speed" in fields:
         out["speed"] = torch.linalg.vector_norm(state.v, dim=-1)
     if "m" in fields:
         out["m"] = state.m
+    if "T" in fields:
+        if "T" not in state.extra:
+            raise ConfigError(
+                "output.fields includes T: this run carries no temperature (scheme=stokes "
+                "with scene=convection does); leave T out of output.fields"
+            )
+        out["T"] = state.extra["T"]
     return out or None
 
 
