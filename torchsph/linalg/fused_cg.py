@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import torch
 
-from .monitor import Monitor, cg_check, exit_check, identity, start_guess
+from .monitor import Monitor, cg_check, cg_cycle_end, identity, start_guess
 from .reduce import Reducer, as_reducer
 from .result import SolveResult
 
@@ -71,16 +71,11 @@ def cg_fused(
             d = red.dots([(r, u), (w, u)])
             gamma, delta = d[0], d[1]
         x, r, rn, converged = _fused_cycle(A, M, red, mon, x, r, u, w, gamma, delta, callback)
-        out, r, tr = exit_check(mon, red, A, b, x, converged, check_true_residual)
+        out, r, tr = cg_cycle_end(
+            mon, red, A, b, x, converged, check_true_residual, restarts, max_restarts, rn
+        )
         if out is not None:
             return out
-        if restarts >= max_restarts or mon.iterations >= mon.maxiter:
-            return mon.fail(
-                x,
-                f"true residual {tr:.3e} stays above the tolerance {mon.tol:.3e} "
-                f"(recursive residual {rn:.3e}; precision limit?)",
-                tr,
-            )
         restarts += 1
         mon.history.append(tr)
 

@@ -34,6 +34,7 @@ from .fused_cg import cg_fused
 from .monitor import DEFAULT_MAXITER  # noqa: F401  (re-exported)
 from .monitor import Monitor as _Monitor
 from .monitor import cg_check as _cg_check
+from .monitor import cg_cycle_end as _cg_cycle_end
 from .monitor import exit_check as _exit_check
 from .monitor import finite as _finite
 from .monitor import identity as _identity
@@ -112,16 +113,11 @@ def cg(
     restarts = 0
     while True:
         x, r, rn, converged = _cg_cycle(A, M, red, mon, x, r, callback)
-        out, r, tr = _exit_check(mon, red, A, b, x, converged, check_true_residual)
+        out, r, tr = _cg_cycle_end(
+            mon, red, A, b, x, converged, check_true_residual, restarts, max_restarts, rn
+        )
         if out is not None:
             return out
-        if restarts >= max_restarts or mon.iterations >= mon.maxiter:
-            return mon.fail(
-                x,
-                f"true residual {tr:.3e} stays above the tolerance {mon.tol:.3e} "
-                f"(recursive residual {rn:.3e}; precision limit?)",
-                tr,
-            )
         restarts += 1
         mon.history.append(tr)
 

@@ -143,6 +143,20 @@ def exit_check(mon, red, A, b, x, converged: bool, check_true_residual: bool):
     return None, r, tr
 
 
+def cg_cycle_end(mon, red, A, b, x, converged, check_true_residual, restarts, max_restarts, rn):
+    """After a CG cycle (plain or fused): (final result or None to restart, r, true residual);
+    a restart is refused once ``max_restarts`` or ``maxiter`` is spent (a failed result)."""
+    out, r, tr = exit_check(mon, red, A, b, x, converged, check_true_residual)
+    if out is None and (restarts >= max_restarts or mon.iterations >= mon.maxiter):
+        out = mon.fail(
+            x,
+            f"true residual {tr:.3e} stays above the tolerance {mon.tol:.3e} "
+            f"(recursive residual {rn:.3e}; precision limit?)",
+            tr,
+        )
+    return out, r, tr
+
+
 def start_guess(A, b, x0):
     """x, r for the initial guess (x0 None -> zeros, r = b without an operator call)."""
     if x0 is None:
