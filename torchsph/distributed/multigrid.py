@@ -39,8 +39,7 @@ import torch
 import torch.distributed as dist
 
 from ..linalg.multigrid import (
-    CYCLES,
-    PROLONGATIONS,
+    check_options,
     factor_coarse,
     jacobi_dinv,
 )
@@ -216,8 +215,16 @@ class GlobalMultigrid(Preconditioner):
                 f"solver.cycle_precision = {cycle_dtype!r}: the global multigrid over ranks "
                 "allows 'same' only"
             )
-        if cycle not in CYCLES or prolongation not in PROLONGATIONS:
-            raise ValueError(f"cycle {cycle!r} / prolongation {prolongation!r} not allowed")
+        check_options(
+            prolongation,
+            coarse_solver,
+            cycle,
+            omega,
+            pre_sweeps,
+            post_sweeps,
+            max_levels,
+            coarse_size,
+        )
         self.comm, self.domain = _Comm(domain), domain
         self.pre, self.post, self.omega = int(pre_sweeps), int(post_sweeps), float(omega)
         self.gamma = 1 if cycle == "V" else 2

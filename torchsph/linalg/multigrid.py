@@ -143,7 +143,7 @@ class Level:
         return int(self.A.values().numel())
 
 
-def _check_options(
+def check_options(
     prolongation, coarse_solver, cycle, omega, pre_sweeps, post_sweeps, max_levels, coarse_size
 ) -> None:
     """ValueError naming the multigrid option and what is allowed."""
@@ -223,7 +223,7 @@ class BackgroundCellMultigrid(Preconditioner):
         cycle_dtype: torch.dtype | str | None = None,
     ):
         t0 = time.perf_counter()
-        _check_options(
+        check_options(
             prolongation,
             coarse_solver,
             cycle,
