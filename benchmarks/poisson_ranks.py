@@ -131,15 +131,9 @@ def worker(args) -> None:
     comm.shutdown()
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def launch(P: int, args, out: Path) -> dict:
+    from torchsph.distributed.comm import free_port
+
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO), TORCHSPH_DIST_TIMEOUT="600")
     me = [str(Path(__file__).resolve()), "--worker", "--n-side", str(args.n_side),
           "--method", args.method, "--out", str(out)]  # fmt: skip
@@ -147,7 +141,7 @@ def launch(P: int, args, out: Path) -> dict:
         cmd = [sys.executable, *me]
     else:
         torchrun = str(Path(sys.executable).with_name("torchrun"))
-        cmd = [torchrun, f"--nproc_per_node={P}", f"--master_port={_free_port()}", *me]
+        cmd = [torchrun, f"--nproc_per_node={P}", f"--master_port={free_port()}", *me]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
     if r.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}")

@@ -181,15 +181,9 @@ def worker(args) -> None:
     comm.shutdown()
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def launch(ranks: int, dx: float, args, out: Path) -> dict:
+    from torchsph.distributed.comm import free_port
+
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO), TORCHSPH_DIST_TIMEOUT="120")
     me = [
         str(Path(__file__).resolve()),
@@ -213,7 +207,7 @@ def launch(ranks: int, dx: float, args, out: Path) -> dict:
         cmd = [sys.executable, *me]
     else:
         torchrun = str(Path(sys.executable).with_name("torchrun"))
-        cmd = [torchrun, f"--nproc_per_node={ranks}", f"--master_port={_free_port()}", *me]
+        cmd = [torchrun, f"--nproc_per_node={ranks}", f"--master_port={free_port()}", *me]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
     if r.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{r.stdout[-2000:]}\n{r.stderr[-4000:]}")

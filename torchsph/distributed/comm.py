@@ -54,7 +54,7 @@ def default_backend() -> str:
     return "gloo"
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("", 0))
         return int(s.getsockname()[1])
@@ -78,7 +78,7 @@ def _mpi_env() -> None:
             socket.getaddrinfo(host, None)
         except OSError:  # pragma: no cover
             host = "127.0.0.1"
-        port = os.environ.get("MASTER_PORT") or str(_free_port())
+        port = os.environ.get("MASTER_PORT") or str(free_port())
         addr = (host, port)
     host, port = comm.bcast(addr, root=0)
     local = comm.Split_type(MPI.COMM_TYPE_SHARED).Get_rank()

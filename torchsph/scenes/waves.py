@@ -26,6 +26,7 @@ from ..physics.damping import DampingZone
 from ..physics.motion import PrescribedMotion, moving_wall_extras
 from ..physics.wavemaker import GoringSolitary, PistonRegular, synolakis_runup
 from ..probes import wet_tip
+from ..state import FLUID
 from .base import Scene, assemble, lattice, layers_for
 
 G = 9.81  # gravity [m/s^2] (as torchsph.scenes.builders)
@@ -67,7 +68,7 @@ def _flume(*, dx, depth, nl, x_back, x_end, x_toe, tan_beta, z_top, end_wall, de
 def _moving_state(fluid, wall, paddle, *, rho0, dx, depth, g):
     """The assembled state at hydrostatic pressure with the paddle rows marked as moving."""
     state = assemble(fluid, wall, rho0=rho0, dx=dx)
-    fl = state.kind == 0
+    fl = state.kind == FLUID
     state = state.replace(p=torch.where(fl, rho0 * g * (depth - state.x[:, -1]), state.p))
     moving = torch.cat([torch.zeros(fluid.shape[0], dtype=torch.bool, device=fluid.device), paddle])
     return state.with_extra(**moving_wall_extras(state.x, moving))
