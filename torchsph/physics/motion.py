@@ -86,15 +86,14 @@ class PrescribedMotion:
         mv = state.extra["moving"] > 0
         x0 = state.extra["x_wall0"]
         t = state.t
-        vw = (self.positions(x0, t + dt) - self.positions(x0, t)) / dt
+        x_now, x_next = self.positions(x0, t), self.positions(x0, t + dt)
+        vw = (x_next - x_now) / dt
         if self.kind == "piston":
             aw = torch.zeros_like(x0)
             aw[:, self.axis] = self.law.acceleration(t + 0.5 * dt)
         else:  # second difference of the rotation over the step
             h = 0.5 * dt
-            aw = (
-                self.positions(x0, t + dt) - 2 * self.positions(x0, t + h) + self.positions(x0, t)
-            ) / (h * h)
+            aw = (x_next - 2 * self.positions(x0, t + h) + x_now) / (h * h)
         m = mv[:, None]
         return state.with_extra(
             v_wall=torch.where(m, vw, state.extra["v_wall"]),
